@@ -1,0 +1,357 @@
+"""Typed parameter sets, the paper's values as defaults, loadable from TOML.
+
+Every value the paper (Cheng & Wang, CECNet 2011, section V) gives is marked "paper".
+Every value it omits is chosen here and the reason sits next to it; docs/parameters.md
+repeats the list. SI units throughout (m, s, N, Pa, m^3, V).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+class ParameterError(ValueError):
+    """A parameter file or value is wrong: names the section, the key and the problem."""
+
+
+@dataclass(frozen=True)
+class FrictionParams:
+    """LuGre friction (Canudas de Wit 1995), equations.md section 2."""
+
+    sigma0_n_per_m: float = 1.2e5  # paper: bristle stiffness
+    sigma1_ns_per_m: float = 759.3  # paper: bristle damping
+    sigma2_ns_per_m: float = 24.5  # paper: viscous friction
+    stribeck_velocity_m_per_s: float = 0.015  # paper: vs
+    # Not in the paper: a few hundred newtons is typical of a 52 kg slide on a
+    # cylinder of this size (equations.md section 1); Fs > Fc gives the Stribeck dip.
+    coulomb_n: float = 300.0
+    static_n: float = 450.0
+
+    def _check(self) -> None:
+        _positive(self, "sigma0_n_per_m", "sigma1_ns_per_m", "stribeck_velocity_m_per_s")
+        _non_negative(self, "sigma2_ns_per_m", "coulomb_n")
+        if self.static_n < self.coulomb_n:
+            raise ParameterError("friction.static_n must be >= friction.coulomb_n (Fs >= Fc)")
+        if self.coulomb_n <= 0.0:
+            raise ParameterError("friction.coulomb_n must be > 0 (g(v) > 0 is needed by LuGre)")
+
+
+@dataclass(frozen=True)
+class CylinderParams:
+    """Valve-controlled asymmetric cylinder, equations.md section 1."""
+
+    mass_kg: float = 52.0  # paper: m_t
+    bulk_modulus_pa: float = 7e8  # paper: beta_e
+    area_cap_m2: float = 3.1e-4  # paper: Ap (chamber 1, no rod)
+    # Not in the paper: n = Ah/Ap = 0.5 is the common 2:1 differential cylinder.
+    area_ratio: float = 0.5
+    # paper: Vt = 1.6e-3 m^3 total; split evenly between the chambers at mid stroke
+    # (hoses and bores dominate: Ap*stroke is only 3 % of Vt).
+    total_volume_m3: float = 1.6e-3
+    # Not in the paper: +-0.1 m stroke around mid position.
+    stroke_half_m: float = 0.1
+    supply_pressure_pa: float = 21e6  # not in the paper: a common 210 bar supply
+    tank_pressure_pa: float = 0.0  # paper: 0
+    # Internal leakage Ci*(p1-p2). The paper lumps leakage into Kce; with a zero-lapped
+    # valve an asymmetric cylinder cannot hold zero force at null once p1 and p2 equalise,
+    # so it is off by default (a user can switch it on to study the drift it causes).
+    internal_leakage_m3_per_s_pa: float = 0.0
+    # End stops: stiff spring-damper at the stroke limits.
+    end_stop_stiffness_n_per_m: float = 1e8
+    end_stop_damping_ns_per_m: float = 2e5
+    external_load_n: float = 0.0  # paper: FL = 0
+
+    @property
+    def area_rod_m2(self) -> float:
+        """Ah, rod-side (chamber 2) annulus area."""
+        return self.area_cap_m2 * self.area_ratio
+
+    @property
+    def chamber1_dead_volume_m3(self) -> float:
+        return 0.5 * self.total_volume_m3
+
+    @property
+    def chamber2_dead_volume_m3(self) -> float:
+        return 0.5 * self.total_volume_m3
+
+    def rest_pressures_pa(self) -> tuple[float, float]:
+        """Equations (8)-(10): p1 = n^3 ps / (1 + n^3), p2 = p1 / n (zero net force)."""
+        n = self.area_ratio
+        p1 = self.tank_pressure_pa + n**3 * (self.supply_pressure_pa - self.tank_pressure_pa) / (1.0 + n**3)
+        return p1, self.tank_pressure_pa + (p1 - self.tank_pressure_pa) / n
+
+    def _check(self) -> None:
+        _positive(
+            self,
+            "mass_kg",
+            "bulk_modulus_pa",
+            "area_cap_m2",
+            "area_ratio",
+            "total_volume_m3",
+            "stroke_half_m",
+            "supply_pressure_pa",
+        )
+        _non_negative(self, "internal_leakage_m3_per_s_pa", "end_stop_stiffness_n_per_m", "end_stop_damping_ns_per_m")
+        if self.area_ratio > 1.0:
+            raise ParameterError("cylinder.area_ratio (Ah/Ap) must be in (0, 1]")
+        if self.tank_pressure_pa < 0 or self.tank_pressure_pa >= self.supply_pressure_pa:
+            raise ParameterError("cylinder.tank_pressure_pa must be in [0, supply_pressure_pa)")
+        if self.area_cap_m2 * self.stroke_half_m >= self.chamber1_dead_volume_m3:
+            raise ParameterError("cylinder.stroke_half_m too long: chamber volume would reach zero")
+
+
+@dataclass(frozen=True)
+class ValveParams:
+    """Servo valve and amplifier, equations (2)-(5)."""
+
+    ksv_m3_per_s_a: float = 0.02625  # paper: Ksv
+    ka_a_per_v: float = 0.02  # paper: Ka
+    kce_m3_per_s_pa: float = 7.5e-12  # paper: Kce (used by the linearised control model)
+    # Not in the paper: +-10 V is the usual servo-amplifier input range.
+    saturation_v: float = 10.0
+    # Not in the paper: first-order spool lag. 0 = ideal valve (the paper's model);
+    # a typical servo valve has about 2 ms.
+    spool_time_constant_s: float = 0.0
+    # Regularisation of sqrt(dp): below this pressure drop the orifice flow is laminar
+    # (linear in dp), continuous in value and slope at the edge (equations.md section 1).
+    laminar_dp_pa: float = 1e4
+
+    @property
+    def flow_gain_m3_per_s_v(self) -> float:
+        """Ksv*Ka: volume flow per volt at the linearisation point."""
+        return self.ksv_m3_per_s_a * self.ka_a_per_v
+
+    def orifice_coefficient(self, cyl: CylinderParams) -> float:
+        """c1..c4 (symmetric valve), m^3/(s V sqrt(Pa)).
+
+        Chosen so the nonlinear flow at the null point matches the linear gain:
+        Q1 = Ksv*Ka*u at a pressure drop of ps/2 (equations.md section 1).
+        """
+        return self.flow_gain_m3_per_s_v / math.sqrt(0.5 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa))
+
+    def _check(self) -> None:
+        _positive(self, "ksv_m3_per_s_a", "ka_a_per_v", "kce_m3_per_s_pa", "saturation_v", "laminar_dp_pa")
+        _non_negative(self, "spool_time_constant_s")
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Sensors as the drive samples them. Zero quantisation / noise = ideal floats.
+
+    The defaults are the resolution the wire carries (docs/protocol.md): 1 nm position,
+    125 Pa pressure; noise is off unless asked for (the `realistic()` set switches it on).
+    """
+
+    position_quantum_m: float = 0.0
+    pressure_quantum_pa: float = 0.0
+    position_noise_std_m: float = 0.0
+    pressure_noise_std_pa: float = 0.0
+    seed: int = 0
+
+    @staticmethod
+    def realistic() -> "SensorParams":
+        """Wire resolution plus noise of a good linear encoder and 0.02 %-FS pressure sensors."""
+        return SensorParams(
+            position_quantum_m=1e-9,
+            pressure_quantum_pa=125.0,
+            position_noise_std_m=2e-9,
+            pressure_noise_std_pa=5e3,
+            seed=1,
+        )
+
+    def _check(self) -> None:
+        _non_negative(self, "position_quantum_m", "pressure_quantum_pa", "position_noise_std_m", "pressure_noise_std_pa")
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Gains of the dual-observer adaptive compensator and its baselines (docs/controller.md)."""
+
+    # Paper: h = 100, k = 50. With m = 52 kg, h = 100 gives m/h = 0.5 s, far slower than the
+    # paper's own figures (equations.md section 4), so we choose our own: the error dynamics
+    # e1'' + (k + h/m) e1' + k (h/m) e1 = 0 get a double pole at -k when h = m*k.
+    h_ns_per_m: float = 52.0 * 300.0
+    k_per_s: float = 300.0
+    # Inner force loop bandwidth: dFg/dt = dFd/dt - kf (Fg - Fd).
+    force_loop_rad_per_s: float = 800.0
+    # Adaptation gains (not in the paper).
+    gamma0: float = 1e9
+    gamma1: float = 1e5
+    gamma_beta: float = 1e5
+    # Projection bounds: estimates stay within [lo, hi] * nominal; observer states within
+    # +-z_bound_factor * Fs/sigma0 (the physical range of z is |z| <= Fs/sigma0).
+    param_lower_factor: float = 0.2
+    param_upper_factor: float = 5.0
+    z_bound_factor: float = 3.0
+    # Velocity observer bandwidth from position (rad/s).
+    velocity_observer_rad_per_s: float = 1500.0
+    # Reference prefilter: third-order critically damped, pole at -prefilter_rad_per_s.
+    prefilter_rad_per_s: float = 300.0
+    # PID baseline (parallel form, derivative on measurement with filter).
+    pid_kp_v_per_m: float = 6.0
+    pid_ki_v_per_m_s: float = 2.0
+    pid_kd_v_s_per_m: float = 0.01
+    pid_derivative_filter_s: float = 0.001
+
+    def _check(self) -> None:
+        _positive(
+            self,
+            "h_ns_per_m",
+            "k_per_s",
+            "force_loop_rad_per_s",
+            "gamma0",
+            "gamma1",
+            "gamma_beta",
+            "param_lower_factor",
+            "param_upper_factor",
+            "z_bound_factor",
+            "velocity_observer_rad_per_s",
+            "prefilter_rad_per_s",
+            "pid_derivative_filter_s",
+        )
+        _non_negative(self, "pid_kp_v_per_m", "pid_ki_v_per_m_s", "pid_kd_v_s_per_m")
+        if self.param_lower_factor > 1.0 or self.param_upper_factor < 1.0:
+            raise ParameterError("controller: param_lower_factor <= 1 <= param_upper_factor is required")
+
+
+@dataclass(frozen=True)
+class SystemParams:
+    """Everything one run needs: plant, friction, valve, sensors, controller."""
+
+    cylinder: CylinderParams = field(default_factory=CylinderParams)
+    friction: FrictionParams = field(default_factory=FrictionParams)
+    valve: ValveParams = field(default_factory=ValveParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+
+    def __post_init__(self) -> None:
+        for section in (self.cylinder, self.friction, self.valve, self.sensors, self.controller):
+            section._check()
+
+    # The linearised control-design model (15)-(16): m dv/dt = a u - b v - c dFg/dt - Ff.
+    @property
+    def model_a_n_per_v(self) -> float:
+        return self.valve.flow_gain_m3_per_s_v * self.cylinder.area_cap_m2 / self.valve.kce_m3_per_s_pa
+
+    @property
+    def model_b_ns_per_m(self) -> float:
+        return self.cylinder.area_cap_m2**2 / self.valve.kce_m3_per_s_pa
+
+    @property
+    def model_c_s(self) -> float:
+        return self.cylinder.total_volume_m3 / (4.0 * self.cylinder.bulk_modulus_pa * self.valve.kce_m3_per_s_pa)
+
+    def replace(self, **sections: Any) -> "SystemParams":
+        """Copy with whole sections or `section__key=value` overrides replaced."""
+        updates: dict[str, Any] = {}
+        nested: dict[str, dict[str, Any]] = {}
+        for key, value in sections.items():
+            if "__" in key:
+                sec, name = key.split("__", 1)
+                nested.setdefault(sec, {})[name] = value
+            else:
+                updates[key] = value
+        for sec, values in nested.items():
+            base = updates.get(sec, getattr(self, sec))
+            updates[sec] = dataclasses.replace(base, **values)
+        return dataclasses.replace(self, **updates)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return dataclasses.asdict(self)
+
+
+_SECTIONS = {
+    "cylinder": CylinderParams,
+    "friction": FrictionParams,
+    "valve": ValveParams,
+    "sensors": SensorParams,
+    "controller": ControllerParams,
+}
+
+
+def params_from_dict(data: dict[str, Any], base: SystemParams | None = None, source: str = "<dict>") -> SystemParams:
+    """Build a SystemParams from nested dicts, overriding `base` (default: the paper's set).
+
+    Unknown sections or keys and values of the wrong type raise ParameterError naming them.
+    """
+    base = base or SystemParams()
+    sections: dict[str, Any] = {}
+    for sec_name, values in data.items():
+        if sec_name not in _SECTIONS:
+            raise ParameterError(f"{source}: unknown section [{sec_name}] (known: {', '.join(_SECTIONS)})")
+        if not isinstance(values, dict):
+            raise ParameterError(f"{source}: [{sec_name}] must be a table")
+        cls = _SECTIONS[sec_name]
+        known = {f.name: f for f in fields(cls)}
+        clean: dict[str, Any] = {}
+        for key, value in values.items():
+            if key not in known:
+                raise ParameterError(f"{source}: unknown key {sec_name}.{key} (known: {', '.join(known)})")
+            default = getattr(getattr(base, sec_name), key)
+            if isinstance(default, bool) or isinstance(value, bool):
+                ok = isinstance(value, bool) and isinstance(default, bool)
+            elif isinstance(default, int) and not isinstance(default, bool) and known[key].type in ("int", int):
+                ok = isinstance(value, int)
+            else:
+                ok = isinstance(value, (int, float))
+                value = float(value) if ok else value
+            if not ok:
+                raise ParameterError(
+                    f"{source}: {sec_name}.{key} must be a number like {default!r}, got {type(value).__name__} {value!r}"
+                )
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ParameterError(f"{source}: {sec_name}.{key} must be finite, got {value!r}")
+            clean[key] = value
+        sections[sec_name] = dataclasses.replace(getattr(base, sec_name), **clean)
+    try:
+        return dataclasses.replace(base, **sections)
+    except ParameterError as exc:
+        raise ParameterError(f"{source}: {exc}") from None
+
+
+def load_params(path: str | Path | None, base: SystemParams | None = None) -> SystemParams:
+    """Load a TOML parameter file (sections as in SystemParams); None gives the defaults."""
+    if path is None:
+        return base or SystemParams()
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ParameterError(f"parameter file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{path}: not valid TOML: {exc}") from None
+    return params_from_dict(data, base=base, source=str(path))
+
+
+def _positive(obj: Any, *names: str) -> None:
+    section = _section_name(obj)
+    for name in names:
+        value = getattr(obj, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ParameterError(f"{section}.{name} must be a finite number > 0, got {value!r}")
+
+
+def _non_negative(obj: Any, *names: str) -> None:
+    section = _section_name(obj)
+    for name in names:
+        value = getattr(obj, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise ParameterError(f"{section}.{name} must be a finite number >= 0, got {value!r}")
+
+
+def _section_name(obj: Any) -> str:
+    for name, cls in _SECTIONS.items():
+        if isinstance(obj, cls):
+            return name
+    return type(obj).__name__

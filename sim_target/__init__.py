@@ -1,0 +1,1 @@
+"""The virtual servo-valve drive: nonlinear asymmetric-cylinder plant and a CAN node around it."""

@@ -1,0 +1,218 @@
+"""Nonlinear valve-controlled asymmetric cylinder with LuGre friction (equations.md section 1).
+
+The one implementation of the plant physics: the in-process simulation, the CAN target and
+the batch simulator (sim_target.batch, same equations over numpy arrays) all use it.
+
+State: x (m, from mid stroke), v (m/s), p1, p2 (Pa), z (m, LuGre bristle), spool (V, the
+valve opening in volts when a first-order spool lag is modelled). Input: valve command u
+(V), held constant over a call to `step` (zero-order hold, as a drive does). Fixed-step RK4
+with sub-stepping; deterministic. Scalar Python floats on purpose: numpy per-scalar calls
+are several times slower in a loop like this.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass
+
+from ehs_hil.friction import LuGre
+from ehs_hil.params import SystemParams
+
+DEFAULT_INTERNAL_DT_S = 2.5e-4  # 4 RK4 sub-steps per 1 ms control period (docs/plant.md)
+
+# RK4's stability limit on the real axis is |lambda*dt| < 2.78; keep a margin.
+_RK4_SAFE_LAMBDA_DT = 2.0
+
+
+@dataclass(frozen=True, slots=True)
+class PlantState:
+    position_m: float
+    velocity_m_per_s: float
+    p1_pa: float
+    p2_pa: float
+    z_m: float
+    spool_v: float
+
+
+@dataclass(frozen=True, slots=True)
+class SensorSample:
+    """What the drive's sensors read: no velocity (a real encoder gives position only)."""
+
+    position_m: float
+    p1_pa: float
+    p2_pa: float
+    ps_pa: float
+
+
+def regularised_sqrt(dp: float, dp_lam: float, inv_sqrt_lam: float) -> float:
+    """sign(dp)*sqrt(|dp|), laminar (cubic, C1-continuous) for |dp| < dp_lam."""
+    if dp >= dp_lam:
+        return math.sqrt(dp)
+    if dp <= -dp_lam:
+        return -math.sqrt(-dp)
+    r = dp / dp_lam
+    return dp * inv_sqrt_lam * (1.25 - 0.25 * r * r)
+
+
+class CylinderPlant:
+    """The plant. `step(u, dt)` advances, `state` reads the truth, `sample()` reads sensors."""
+
+    def __init__(self, params: SystemParams | None = None, internal_dt_s: float = DEFAULT_INTERNAL_DT_S) -> None:
+        params = params or SystemParams()
+        self.params = params
+        cyl, val = params.cylinder, params.valve
+        self.friction = LuGre(params.friction)
+        self.internal_dt_s = float(internal_dt_s)
+        # Cached floats for the hot loop.
+        self._m_inv = 1.0 / cyl.mass_kg
+        self._beta = cyl.bulk_modulus_pa
+        self._ap = cyl.area_cap_m2
+        self._ah = cyl.area_rod_m2
+        self._v10 = cyl.chamber1_dead_volume_m3
+        self._v20 = cyl.chamber2_dead_volume_m3
+        self._ps = cyl.supply_pressure_pa
+        self._pt = cyl.tank_pressure_pa
+        self._ci = cyl.internal_leakage_m3_per_s_pa
+        self._xmax = cyl.stroke_half_m
+        self._load = cyl.external_load_n
+        self._cv = val.orifice_coefficient(cyl)
+        self._usat = val.saturation_v
+        self._tau_spool = val.spool_time_constant_s
+        self._dp_lam = val.laminar_dp_pa
+        self._inv_sqrt_lam = 1.0 / math.sqrt(val.laminar_dp_pa)
+        f = self.friction
+        self._s0, self._s1, self._s2 = f.sigma0, f.sigma1, f.sigma2
+        self._fc, self._dfs, self._inv_vs2 = f.fc, f.fs - f.fc, 1.0 / (f.vs * f.vs)
+        s = params.sensors
+        self._qx, self._qp = s.position_quantum_m, s.pressure_quantum_pa
+        self._nx, self._np = s.position_noise_std_m, s.pressure_noise_std_pa
+        self._rng = random.Random(s.seed)
+        self.reset()
+
+    # --- state ---
+    def reset(self, position_m: float = 0.0, p1_pa: float | None = None, p2_pa: float | None = None) -> None:
+        """At rest, pressures at the zero-force equilibrium (8)-(10) unless given."""
+        rest1, rest2 = self.params.cylinder.rest_pressures_pa()
+        self._x = float(position_m)
+        self._v = 0.0
+        self._p1 = rest1 if p1_pa is None else float(p1_pa)
+        self._p2 = rest2 if p2_pa is None else float(p2_pa)
+        self._z = 0.0
+        self._spool = 0.0
+        self.time_s = 0.0
+        self._rng = random.Random(self.params.sensors.seed)
+
+    @property
+    def state(self) -> PlantState:
+        return PlantState(self._x, self._v, self._p1, self._p2, self._z, self._spool)
+
+    def set_state(self, st: PlantState) -> None:
+        self._x, self._v, self._p1, self._p2 = st.position_m, st.velocity_m_per_s, st.p1_pa, st.p2_pa
+        self._z, self._spool = st.z_m, st.spool_v
+
+    def hydraulic_force_n(self) -> float:
+        """Fg = Ap p1 - Ah p2 (12)."""
+        return self._ap * self._p1 - self._ah * self._p2
+
+    def friction_force_n(self) -> float:
+        return self.friction.force(self._v, self._z)
+
+    # --- physics ---
+    def _derivs(self, x, v, p1, p2, z, sp, u, load):
+        """Right-hand side. Returns (dx, dv, dp1, dp2, dz, dspool)."""
+        # Valve: spool opening in volts, saturated.
+        if self._tau_spool > 0.0:
+            dsp = (u - sp) / self._tau_spool
+            uv = sp
+        else:
+            dsp = 0.0
+            uv = u
+        dpl, inv_l = self._dp_lam, self._inv_sqrt_lam
+        cv = self._cv
+        if uv >= 0.0:
+            q1 = cv * uv * regularised_sqrt(self._ps - p1, dpl, inv_l)
+            q2 = cv * uv * regularised_sqrt(p2 - self._pt, dpl, inv_l)
+        else:
+            q1 = cv * uv * regularised_sqrt(p1 - self._pt, dpl, inv_l)
+            q2 = cv * uv * regularised_sqrt(self._ps - p2, dpl, inv_l)
+        leak = self._ci * (p1 - p2)
+        v1 = self._v10 + self._ap * x
+        v2 = self._v20 - self._ah * x
+        beta = self._beta
+        dp1 = beta / v1 * (q1 - self._ap * v - leak)
+        dp2 = beta / v2 * (-q2 + self._ah * v + leak)
+        # LuGre friction (inlined friction.LuGre.force for speed; same formula).
+        g = (self._fc + self._dfs * math.exp(-v * v * self._inv_vs2)) / self._s0
+        dz = v - abs(v) / g * z
+        ff = self._s0 * z + self._s1 * dz + self._s2 * v
+        fg = self._ap * p1 - self._ah * p2
+        dv = (fg - ff - load) * self._m_inv
+        return v, dv, dp1, dp2, dz, dsp
+
+    def _substeps(self, u: float, dt: float) -> int:
+        """Sub-steps so RK4 stays inside its stability region.
+
+        The stiffest mode is the chamber pressure at a small pressure drop (laminar region
+        of the orifice): lambda = beta/V * cv*|u|*1.25/sqrt(dp_lam). Normal operation never
+        gets near it; a saturated valve against a stop does. The count depends only on u,
+        so runs stay deterministic.
+        """
+        n = max(1, math.ceil(dt / self.internal_dt_s - 1e-9))
+        lam = self._beta / min(self._v10, self._v20) * self._cv * abs(u) * 1.25 * self._inv_sqrt_lam
+        if self._tau_spool > 0.0:
+            lam = max(lam, 1.0 / self._tau_spool)
+        if lam * dt / n > _RK4_SAFE_LAMBDA_DT:
+            n = math.ceil(lam * dt / _RK4_SAFE_LAMBDA_DT)
+        return n
+
+    def step(self, command_v: float, dt_s: float, load_n: float | None = None) -> None:
+        """Advance dt_s with the valve command held (saturated at +-saturation_v)."""
+        u = min(self._usat, max(-self._usat, float(command_v)))
+        load = self._load if load_n is None else float(load_n)
+        n = self._substeps(u, dt_s)
+        h = dt_s / n
+        x, v, p1, p2, z, sp = self._x, self._v, self._p1, self._p2, self._z, self._spool
+        xmax = self._xmax
+        f = self._derivs
+        for _ in range(n):
+            k1 = f(x, v, p1, p2, z, sp, u, load)
+            hh = 0.5 * h
+            k2 = f(x + hh * k1[0], v + hh * k1[1], p1 + hh * k1[2], p2 + hh * k1[3], z + hh * k1[4], sp + hh * k1[5], u, load)
+            k3 = f(x + hh * k2[0], v + hh * k2[1], p1 + hh * k2[2], p2 + hh * k2[3], z + hh * k2[4], sp + hh * k2[5], u, load)
+            k4 = f(x + h * k3[0], v + h * k3[1], p1 + h * k3[2], p2 + h * k3[3], z + h * k3[4], sp + h * k3[5], u, load)
+            h6 = h / 6.0
+            x += h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+            v += h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+            p1 += h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+            p2 += h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+            z += h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
+            sp += h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5])
+            # Inelastic end stops: the piston stops at the stroke limit, no rebound, and
+            # the chamber volumes can never reach zero.
+            if x > xmax:
+                x = xmax
+                if v > 0.0:
+                    v = 0.0
+            elif x < -xmax:
+                x = -xmax
+                if v < 0.0:
+                    v = 0.0
+        self._x, self._v, self._p1, self._p2, self._z, self._spool = x, v, p1, p2, z, sp
+        self.time_s += dt_s
+
+    # --- sensors ---
+    def sample(self) -> SensorSample:
+        """Sensor readings with the configured noise (seeded) and quantisation."""
+        x, p1, p2, ps = self._x, self._p1, self._p2, self._ps
+        if self._nx > 0.0:
+            x += self._rng.gauss(0.0, self._nx)
+        if self._np > 0.0:
+            p1 += self._rng.gauss(0.0, self._np)
+            p2 += self._rng.gauss(0.0, self._np)
+        if self._qx > 0.0:
+            x = round(x / self._qx) * self._qx
+        if self._qp > 0.0:
+            q = self._qp
+            p1, p2, ps = round(p1 / q) * q, round(p2 / q) * q, round(ps / q) * q
+        return SensorSample(x, p1, p2, ps)
