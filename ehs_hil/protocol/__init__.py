@@ -1,0 +1,46 @@
+"""CAN protocol layer: DBC-driven codec, typed records, E2E protection, CiA 408-style words."""
+
+from .cia408 import (
+    Command,
+    ControlBit,
+    StatusBit,
+    control_word,
+    fault_reset_edge,
+    requested_state,
+    state_from_status_word,
+    status_word,
+)
+from .codec import (
+    CONTROLLER_SENDS,
+    DEFAULT_DBC_PATH,
+    DRIVE_SENDS,
+    Codec,
+    Decoded,
+    E2ESession,
+    ProtocolError,
+)
+from .e2e import E2EChecker, E2EProtector, E2EStatus, crc8_sae_j1850, e2e_crc
+from .messages import (
+    ControllerDiagAdaptation,
+    ControllerDiagObserver,
+    ControllerDiagTiming,
+    ControllerDiagTracking,
+    DriveCommand,
+    DriveState,
+    DriveStatus,
+    FaultCode,
+    PositionFeedback,
+    PressureFeedback,
+    Record,
+)
+
+__all__ = [
+    "Codec", "Decoded", "E2ESession", "ProtocolError", "DEFAULT_DBC_PATH",
+    "CONTROLLER_SENDS", "DRIVE_SENDS",
+    "E2EChecker", "E2EProtector", "E2EStatus", "crc8_sae_j1850", "e2e_crc",
+    "Command", "ControlBit", "StatusBit", "control_word", "fault_reset_edge",
+    "requested_state", "state_from_status_word", "status_word",
+    "DriveCommand", "PositionFeedback", "PressureFeedback", "DriveStatus",
+    "ControllerDiagTracking", "ControllerDiagObserver", "ControllerDiagAdaptation",
+    "ControllerDiagTiming", "DriveState", "FaultCode", "Record",
+]

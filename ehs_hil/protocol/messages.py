@@ -1,0 +1,132 @@
+"""Typed records for every ehs-hil CAN message, in physical SI units.
+
+The controller and the drive only ever see these; the DBC and the bit layout stay in
+the codec. Records are frozen and slotted: cheap to build at 1 kHz, safe to share.
+AliveCounter and CRC are not fields: the E2E layer owns them.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+__all__ = [
+    "DriveState",
+    "FaultCode",
+    "DriveCommand",
+    "PositionFeedback",
+    "PressureFeedback",
+    "DriveStatus",
+    "ControllerDiagTracking",
+    "ControllerDiagObserver",
+    "ControllerDiagAdaptation",
+    "ControllerDiagTiming",
+    "Record",
+]
+
+
+class DriveState(enum.IntEnum):
+    """CiA 408-style device states (values are the DBC DriveState VAL_ table)."""
+
+    INIT = 0
+    DISABLED = 1
+    HOLD = 2
+    ACTIVE = 3
+    FAULT = 4
+
+
+class FaultCode(enum.IntEnum):
+    """Why the drive is in FAULT (values are the DBC FaultCode VAL_ table, 4 bits on the wire)."""
+
+    NONE = 0
+    COMMAND_TIMEOUT = 1  # no valid command frame within the supervision time
+    SENSOR_TIMEOUT = 2
+    E2E_CRC = 3
+    E2E_COUNTER = 4
+    INVALID_FRAMES = 5  # too many consecutive command frames failed E2E
+    POSITION_LIMIT = 6
+    OVERPRESSURE = 7
+    INTERNAL = 8
+    USER_STOP = 9
+    CONTROLLER = 10  # controller-side fault reported to the drive
+
+
+@dataclass(frozen=True, slots=True)
+class DriveCommand:
+    """Controller -> Drive, every cycle. `control_word`: see cia408.ControlBit."""
+
+    control_word: int
+    valve_command_v: float
+
+
+@dataclass(frozen=True, slots=True)
+class PositionFeedback:
+    """Drive -> Controller, every cycle. `sample_index`: drive cycle index modulo 65536."""
+
+    position_m: float
+    sample_index: int
+
+
+@dataclass(frozen=True, slots=True)
+class PressureFeedback:
+    p1_pa: float
+    p2_pa: float
+    ps_pa: float
+
+
+@dataclass(frozen=True, slots=True)
+class DriveStatus:
+    """`fault_code` stays an int so a code unknown to this side does not drop the frame."""
+
+    status_word: int
+    fault_code: int
+    drive_state: DriveState
+    valve_actual_v: float
+    rejected_frames: int
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerDiagTracking:
+    """e1 = x - xd and the friction estimate. The reference is Position - TrackingError
+    at the same sample (no room for it in the frame). `sample_index` is modulo 4096."""
+
+    tracking_error_m: float
+    friction_estimate_n: float
+    sample_index: int
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerDiagObserver:
+    """Bristle deflection estimates of the two observers; `sample_index` modulo 4096."""
+
+    z0_hat_m: float
+    z1_hat_m: float
+    sample_index: int
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerDiagAdaptation:
+    """Adaptive estimates; split from the observer frame to fit 52 payload bits."""
+
+    sigma0_hat_n_per_m: float
+    sigma1_hat_ns_per_m: float
+    beta_hat_ns_per_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerDiagTiming:
+    loop_period_us: float
+    latency_us: float
+    missed_deadlines: int
+
+
+Record = (
+    DriveCommand
+    | PositionFeedback
+    | PressureFeedback
+    | DriveStatus
+    | ControllerDiagTracking
+    | ControllerDiagObserver
+    | ControllerDiagAdaptation
+    | ControllerDiagTiming
+)
