@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass
 from operator import attrgetter
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, NamedTuple
 
 import cantools
 
@@ -146,9 +146,9 @@ DRIVE_SENDS = ("PositionFeedback", "PressureFeedback", "DriveStatus")
 _ENUM_FIELDS = {"drive_state": {int(s): s for s in DriveState}}
 
 
-@dataclass(frozen=True, slots=True)
-class Decoded:
-    """Result of decoding one frame. `record` is None whenever the frame is rejected."""
+class Decoded(NamedTuple):
+    """Result of decoding one frame. `record` is None whenever the frame is rejected.
+    A NamedTuple, not a dataclass: one is built per received frame and this is 4x cheaper."""
 
     name: str | None
     record: Record | None
