@@ -1,0 +1,34 @@
+"""Shared pytest configuration for ehs-hil."""
+
+import functools
+import os
+import socket
+
+import pytest
+
+# --- SocketCAN vcan0 (tests marked @pytest.mark.vcan) ---------------------------------
+
+VCAN_CHANNEL = "vcan0"
+VCAN_SKIP_REASON = "no SocketCAN vcan0 here: run through tools/with-vcan0 (see README)"
+
+
+@functools.lru_cache(maxsize=None)
+def vcan0_available(channel: str = VCAN_CHANNEL) -> bool:
+    """True when `channel` exists and a raw AF_CAN socket can be bound to it."""
+    if not os.path.exists(f"/sys/class/net/{channel}"):
+        return False
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+            s.bind((channel,))
+    except (OSError, AttributeError):  # errno 97 on kernels without CAN; no AF_CAN off Linux
+        return False
+    return True
+
+
+def pytest_runtest_setup(item):
+    if item.get_closest_marker("vcan") is None or vcan0_available():
+        return
+    # Under tools/with-vcan0 a missing vcan0 is a failure, never a silent skip.
+    if os.environ.get("EHS_HIL_REQUIRE_VCAN0") == "1":
+        pytest.fail(f"{VCAN_CHANNEL} is not usable although tools/with-vcan0 set it up", pytrace=False)
+    pytest.skip(VCAN_SKIP_REASON)
