@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 from .filters import Prefilter, VelocityObserver
 from .friction import LuGre
+from .hydraulics import regularised_sqrt
 from .params import SystemParams
 
 CONTROLLER_KINDS = ("compensated", "uncompensated", "pid")
@@ -70,7 +71,11 @@ class _Base:
         self._ps, self._pt = cyl.supply_pressure_pa, cyl.tank_pressure_pa
         self._cv = val.orifice_coefficient(cyl)
         self._usat = val.saturation_v
-        self._sqrt_floor = math.sqrt(val.laminar_dp_pa)
+        self._dp_lam = val.laminar_dp_pa
+        self._inv_sqrt_lam = 1.0 / math.sqrt(val.laminar_dp_pa)
+        # Floor on the orifice terms so the inversion never divides by ~0 when a chamber
+        # reaches supply or tank pressure (the flow there is laminar and tiny).
+        self._sqrt_floor = 0.25 * math.sqrt(val.laminar_dp_pa)
         self.last_output: ControlOutput | None = None
 
     def reset(self, position_m: float) -> None:
@@ -88,18 +93,19 @@ class _Base:
 
         dFg/dt = -beta (Ap^2/V1 + Ah^2/V2) v + beta nu(p1, p2, sign u) u, with nu the
         orifice terms over the volumes. nu > 0 on both branches, so the sign of u is the
-        sign of the numerator; a floor on the square roots keeps nu away from zero when a
-        chamber pressure reaches supply or tank.
+        sign of the numerator. The orifice terms are the plant's own (regularised sqrt),
+        floored so nu stays away from zero when a chamber reaches supply or tank.
         """
         ap, ah, beta = self._ap, self._ah, self._beta_e
         v1 = self._v10 + ap * x
         v2 = self._v20 - ah * x
         num = fdot_n_per_s / beta + (ap * ap / v1 + ah * ah / v2) * v
-        floor = self._sqrt_floor
+        lam, inv, floor = self._dp_lam, self._inv_sqrt_lam, self._sqrt_floor
         if num >= 0.0:
-            nu = ap * math.sqrt(max(ps - p1, 0.0) + floor * floor) / v1 + ah * math.sqrt(max(p2 - self._pt, 0.0) + floor * floor) / v2
+            s1, s2 = regularised_sqrt(ps - p1, lam, inv), regularised_sqrt(p2 - self._pt, lam, inv)
         else:
-            nu = ap * math.sqrt(max(p1 - self._pt, 0.0) + floor * floor) / v1 + ah * math.sqrt(max(ps - p2, 0.0) + floor * floor) / v2
+            s1, s2 = regularised_sqrt(p1 - self._pt, lam, inv), regularised_sqrt(ps - p2, lam, inv)
+        nu = ap * max(s1, floor) / v1 + ah * max(s2, floor) / v2
         return num / (self._cv * nu)
 
     def _saturate(self, u: float) -> tuple[float, bool]:
@@ -172,7 +178,7 @@ class AdaptiveLuGreController(_Base):
         fdot = fd_rate - self._kf * (fg - fd)
         u, sat = self._saturate(self._force_to_command(fdot, x, v, p1, p2, ps))
         if self.compensate:
-            self._adapt(v, e2, T)
+            self.adapt(v, e2, T)
         out = ControlOutput(
             command_v=u,
             reference_m=xd,
@@ -191,7 +197,7 @@ class AdaptiveLuGreController(_Base):
         self.last_output = out
         return out
 
-    def _adapt(self, v: float, e2: float, T: float) -> None:
+    def adapt(self, v: float, e2: float, T: float) -> None:
         """Observers (25)-(26) and adaptive laws (31), one period, with projection.
 
         Observers: exact exponential update (stable for any |v|/g * T). Adaptive laws:

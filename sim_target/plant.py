@@ -17,6 +17,7 @@ import random
 from dataclasses import dataclass
 
 from ehs_hil.friction import LuGre
+from ehs_hil.hydraulics import regularised_sqrt
 from ehs_hil.params import SystemParams
 
 DEFAULT_INTERNAL_DT_S = 2.5e-4  # 4 RK4 sub-steps per 1 ms control period (docs/plant.md)
@@ -43,16 +44,6 @@ class SensorSample:
     p1_pa: float
     p2_pa: float
     ps_pa: float
-
-
-def regularised_sqrt(dp: float, dp_lam: float, inv_sqrt_lam: float) -> float:
-    """sign(dp)*sqrt(|dp|), laminar (cubic, C1-continuous) for |dp| < dp_lam."""
-    if dp >= dp_lam:
-        return math.sqrt(dp)
-    if dp <= -dp_lam:
-        return -math.sqrt(-dp)
-    r = dp / dp_lam
-    return dp * inv_sqrt_lam * (1.25 - 0.25 * r * r)
 
 
 class CylinderPlant:

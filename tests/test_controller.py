@@ -1,0 +1,209 @@
+"""Properties of the compensator, its observers and filters (equations.md sections 3-4)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from ehs_hil.controller import AdaptiveLuGreController, Measurement, make_controller
+from ehs_hil.filters import Prefilter, VelocityObserver, zoh
+from ehs_hil.friction import LuGre
+from ehs_hil.params import FrictionParams, SystemParams
+from sim_target.plant import CylinderPlant
+
+P = SystemParams()
+
+
+def _rigid_body_lyapunov_run(flip_tau0=False, t_end=1.0, dt=2e-5):
+    """Rigid-body model (force applied instantly), true LuGre differs from the nominal.
+
+    g(v) stays identical (Fc, Fs scaled with sigma0), as the paper's proof assumes.
+    Returns V(t) and the integral of the dissipation h e2^2 + sigma0 r z0~^2 + sigma1 r z1~^2.
+    """
+    scale = 1.3
+    true_f = FrictionParams(
+        sigma0_n_per_m=scale * P.friction.sigma0_n_per_m,
+        sigma1_ns_per_m=0.7 * P.friction.sigma1_ns_per_m,
+        sigma2_ns_per_m=2.0 * P.friction.sigma2_ns_per_m,
+        coulomb_n=scale * P.friction.coulomb_n,
+        static_n=scale * P.friction.static_n,
+        stribeck_velocity_m_per_s=P.friction.stribeck_velocity_m_per_s,
+    )
+    plant_f = LuGre(true_f)
+    params = P.replace(controller__gamma0=2e9, controller__gamma1=2e5, controller__gamma_beta=2e5)
+    ctl = AdaptiveLuGreController(params, period_s=dt)
+    assert plant_f.g(0.01) == pytest.approx(ctl.friction.g(0.01), rel=1e-12)
+    m, h, k = P.cylinder.mass_kg, params.controller.h_ns_per_m, params.controller.k_per_s
+    s0, s1, beta = true_f.sigma0_n_per_m, true_f.sigma1_ns_per_m, true_f.sigma1_ns_per_m + true_f.sigma2_ns_per_m
+    g0, g1, gb = params.controller.gamma0, params.controller.gamma1, params.controller.gamma_beta
+    amp, w = 0.02, 2 * math.pi * 1.5
+
+    def ref(t):
+        return amp * math.sin(w * t), amp * w * math.cos(w * t), -amp * w * w * math.sin(w * t)
+
+    x, v, z = 2e-4, 0.0, 0.0  # small initial error: large e2 would saturate the observers (projection)
+    vs_, dissipation = [], 0.0
+
+    def lyap(t, x, v, z):
+        xd, vd, _ = ref(t)
+        e2 = (v - vd) + k * (x - xd)
+        return (
+            0.5 * m * e2 * e2
+            + 0.5 * s0 * (z - ctl.z0_hat) ** 2
+            + 0.5 * s1 * (z - ctl.z1_hat) ** 2
+            + (s0 - ctl.sigma0_hat) ** 2 / (2 * g0)
+            + (s1 - ctl.sigma1_hat) ** 2 / (2 * g1)
+            + (beta - ctl.beta_hat) ** 2 / (2 * gb)
+        )
+
+    def rhs(t, x, v, z):
+        xd, vd, ad = ref(t)
+        e1, de1 = x - xd, v - vd
+        e2 = de1 + k * e1
+        force = -h * e2 + ctl.friction_estimate(v) + m * (ad - k * de1)
+        return v, (force - plant_f.force(v, z)) / m, plant_f.z_dot(v, z)
+
+    n = int(t_end / dt)
+    for i in range(n):
+        t = i * dt
+        vs_.append(lyap(t, x, v, z))
+        xd, vd, _ = ref(t)
+        e2 = (v - vd) + k * (x - xd)
+        r = plant_f.rate(v)
+        dissipation += dt * (h * e2 * e2 + s0 * r * (z - ctl.z0_hat) ** 2 + s1 * r * (z - ctl.z1_hat) ** 2)
+        k1 = rhs(t, x, v, z)
+        k2 = rhs(t + dt / 2, x + dt / 2 * k1[0], v + dt / 2 * k1[1], z + dt / 2 * k1[2])
+        k3 = rhs(t + dt / 2, x + dt / 2 * k2[0], v + dt / 2 * k2[1], z + dt / 2 * k2[2])
+        k4 = rhs(t + dt, x + dt * k3[0], v + dt * k3[1], z + dt * k3[2])
+        if flip_tau0:
+            e2_used = -e2
+            z0_keep = ctl.z0_hat
+            ctl.adapt(v, e2, dt)
+            # redo the z0 observer with the injection sign flipped: tau0 = +e2
+            ctl.z0_hat = ctl.friction.step_z(v, z0_keep, dt, injection=-e2_used)
+        else:
+            ctl.adapt(v, e2, dt)
+        x += dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        v += dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        z += dt / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+    vs_.append(lyap(n * dt, x, v, z))
+    return np.array(vs_), dissipation, ctl
+
+
+def test_lyapunov_function_never_increases_on_the_rigid_body_model():
+    V, dissipation, ctl = _rigid_body_lyapunov_run()
+    dV = np.diff(V)
+    # never increases beyond integration error (per step, relative to V)
+    assert np.max(dV) <= 1e-7 * V[0]
+    # and it decreases by exactly the dissipation of equations.md section 3 (to 1 %):
+    # every cross term cancels, or this identity breaks.
+    assert V[0] - V[-1] == pytest.approx(dissipation, rel=0.01)
+    assert V[-1] < 0.5 * V[0]
+    # projection was never needed here (so the test checks the bare adaptive laws)
+    lo, hi = ctl._lo, ctl._hi
+    assert lo[0] < ctl.sigma0_hat < hi[0] and lo[1] < ctl.sigma1_hat < hi[1] and lo[2] < ctl.beta_hat < hi[2]
+
+
+def test_a_flipped_observer_sign_breaks_the_lyapunov_identity():
+    V, dissipation, _ = _rigid_body_lyapunov_run(flip_tau0=True, t_end=0.3)
+    assert abs((V[0] - V[-1]) - dissipation) > 0.05 * dissipation or np.max(np.diff(V)) > 1e-7 * V[0]
+
+
+def test_prefilter_unity_gain_and_consistent_derivatives():
+    dt = 1e-3
+    pf = Prefilter(300.0, dt)
+    xs, vs, accs = [], [], []
+    for _ in range(200):
+        x, v, a = pf.update(1e-3)
+        xs.append(x)
+        vs.append(v)
+        accs.append(a)
+    assert xs[-1] == pytest.approx(1e-3, rel=1e-9)
+    xs, vs, accs = map(np.array, (xs, vs, accs))
+    # central differences of x give v, of v give a (to discretisation error)
+    assert np.allclose(np.gradient(xs, dt)[5:-5], vs[5:-5], atol=0.03 * vs.max())
+    assert np.allclose(np.gradient(vs, dt)[5:-5], accs[5:-5], atol=0.05 * np.abs(accs).max())
+    assert np.all(np.diff(xs) >= -1e-15)  # critically damped: no overshoot
+
+
+def test_zoh_discretisation_of_an_integrator():
+    ad, bd = zoh(np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]]), 0.1)
+    assert np.allclose(ad, [[1, 0.1], [0, 1]]) and np.allclose(bd[:, 0], [0.005, 0.1])
+
+
+def test_velocity_observer_poles_and_unbiased_under_constant_force():
+    dt, w = 1e-3, 1500.0
+    obs = VelocityObserver(w, dt, mass_kg=52.0)
+    phi = np.array(obs._phi)
+    gain = np.array(obs._gain).reshape(3, 1)
+    c = np.array([[1.0, 0.0, 0.0]])
+    eig = np.linalg.eigvals((np.eye(3) - gain @ c) @ phi)
+    assert np.allclose(np.abs(eig), math.exp(-w * dt), rtol=2e-3)
+    # Constant net acceleration with an unknown friction part: velocity estimate converges.
+    force, friction, m = 400.0, 300.0, 52.0
+    acc = (force - friction) / m
+    for i in range(400):
+        t = i * dt
+        v_est = obs.update(0.5 * acc * t * t, force)
+    assert v_est == pytest.approx(acc * 399 * dt, rel=1e-6)
+
+
+def test_valve_inversion_gives_the_asked_force_rate():
+    # The command from _force_to_command, put through the plant's own pressure equations,
+    # gives the requested dFg/dt (outside the laminar region and saturation).
+    ctl = make_controller("compensated", P, 1e-3)
+    plant = CylinderPlant(P)
+    cyl = P.cylinder
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        x = rng.uniform(-0.05, 0.05)
+        v = rng.uniform(-0.1, 0.1)
+        p1 = rng.uniform(1e6, 15e6)
+        p2 = rng.uniform(1e6, 15e6)
+        fdot = rng.uniform(-2e5, 2e5)
+        u = ctl._force_to_command(fdot, x, v, p1, p2, cyl.supply_pressure_pa)
+        _, _, dp1, dp2, _, _ = plant._derivs(x, v, p1, p2, 0.0, 0.0, u, 0.0)
+        assert cyl.area_cap_m2 * dp1 - cyl.area_rod_m2 * dp2 == pytest.approx(fdot, rel=1e-3, abs=1.0)
+
+
+def test_estimates_stay_bounded_under_noise_and_sensor_spikes():
+    params = P.replace(sensors__position_noise_std_m=1e-7, sensors__pressure_noise_std_pa=1e5)
+    ctl = make_controller("compensated", params, 1e-3)
+    plant = CylinderPlant(params)
+    rng = np.random.default_rng(0)
+    zmax = params.controller.z_bound_factor * params.friction.static_n / params.friction.sigma0_n_per_m
+    nominal = (P.friction.sigma0_n_per_m, P.friction.sigma1_ns_per_m, P.friction.sigma1_ns_per_m + P.friction.sigma2_ns_per_m)
+    for k in range(3000):
+        s = plant.sample()
+        x = s.position_m + (rng.normal(0, 1e-3) if k % 97 == 0 else 0.0)  # occasional spike
+        out = ctl.update(Measurement(x, s.p1_pa, s.p2_pa), 1e-3 if (k // 500) % 2 else 0.0)
+        plant.step(out.command_v, 1e-3)
+        assert abs(out.z0_hat_m) <= zmax and abs(out.z1_hat_m) <= zmax
+        for est, nom in zip((out.sigma0_hat, out.sigma1_hat, out.beta_hat), nominal):
+            assert params.controller.param_lower_factor * nom <= est <= params.controller.param_upper_factor * nom
+        assert abs(out.command_v) <= params.valve.saturation_v and math.isfinite(out.command_v)
+
+
+def test_reset_clears_integrators():
+    ctl = make_controller("compensated", P, 1e-3)
+    for _ in range(100):
+        ctl.update(Measurement(0.0, *P.cylinder.rest_pressures_pa()), 1e-3)
+    assert ctl.z0_hat != 0.0
+    ctl.reset(0.002)
+    assert ctl.z0_hat == 0.0 and ctl.z1_hat == 0.0 and ctl.prefilter.xd == 0.002
+    pid = make_controller("pid", P, 1e-3)
+    for _ in range(100):
+        pid.update(Measurement(0.0, *P.cylinder.rest_pressures_pa()), 1e-3)
+    pid.reset(0.0)
+    assert pid._integral == 0.0
+
+
+def test_unknown_controller_name_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown controller 'pd'.*compensated, uncompensated, pid"):
+        make_controller("pd", P, 1e-3)
+
+
+def test_nan_measurement_gives_a_null_not_nan_command():
+    ctl = make_controller("compensated", P, 1e-3)
+    out = ctl.update(Measurement(float("nan"), *P.cylinder.rest_pressures_pa()), 0.0)
+    assert out.command_v == 0.0 and out.saturated
