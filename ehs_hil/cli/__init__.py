@@ -1,0 +1,1 @@
+"""The `ehs-hil` command line: one module per subcommand (each registers its own parser)."""
