@@ -51,6 +51,56 @@ class ControlOutput:
     saturated: bool
 
 
+class _ValveTiming:
+    """What the valve opening does over the next period, given the command sent now.
+
+    Two known lags between the command and the flow: the transport delay d (the drive
+    applies a command when it arrives, so the previous command stays on for d) and a
+    first-order spool of time constant tau. The average opening over the period is affine
+    in the new command u, avg = A + B u, with A from the previous command u0 and the
+    modelled spool position sp0:
+
+        [0, d]:  input u0, sp(d) = u0 + (sp0 - u0) e1,       e1 = exp(-d/tau)
+        [d, T]:  input u,  sp(T) = u + (sp(d) - u) e2,        e2 = exp(-(T-d)/tau)
+        T*avg  = u0 d + (sp0 - u0) q1 + (T - d) u + (sp(d) - u) q2,  qi = tau (1 - ei)
+
+    With tau = d = 0 it is the identity (the ideal valve of the paper).
+    """
+
+    __slots__ = ("ideal", "_t", "_d", "_e1", "_e2", "_q1", "_q2", "_b", "u0", "sp0")
+
+    def __init__(self, tau_s: float, delay_s: float, period_s: float) -> None:
+        if not 0.0 <= delay_s < period_s:
+            raise ValueError(f"controller.command_delay_s must be in [0, period), got {delay_s!r}")
+        self.ideal = tau_s == 0.0 and delay_s == 0.0
+        self._t, self._d = period_s, delay_s
+        rest = period_s - delay_s
+        if tau_s > 0.0:
+            self._e1, self._e2 = math.exp(-delay_s / tau_s), math.exp(-rest / tau_s)
+            self._q1, self._q2 = tau_s * (1.0 - self._e1), tau_s * (1.0 - self._e2)
+        else:
+            self._e1 = self._e2 = 0.0
+            self._q1 = self._q2 = 0.0
+        self._b = (rest - self._q2) / period_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.u0 = 0.0
+        self.sp0 = 0.0
+
+    def affine(self) -> tuple[float, float]:
+        u0, sp0 = self.u0, self.sp0
+        sp_d = u0 + (sp0 - u0) * self._e1
+        a = (u0 * self._d + (sp0 - u0) * self._q1 + sp_d * self._q2) / self._t
+        return a, self._b
+
+    def sent(self, u: float) -> None:
+        """Advance the model by one period with u sent now."""
+        sp_d = self.u0 + (self.sp0 - self.u0) * self._e1
+        self.sp0 = u + (sp_d - u) * self._e2
+        self.u0 = u
+
+
 class _Base:
     """Shared pieces: prefilter, velocity observer, valve inversion, saturation."""
 
@@ -62,7 +112,7 @@ class _Base:
         self.params = params
         self.period_s = float(period_s)
         cp, cyl, val = params.controller, params.cylinder, params.valve
-        self.prefilter = Prefilter(cp.prefilter_rad_per_s, period_s)
+        self.prefilter = Prefilter(cp.prefilter_rad_per_s, period_s, cp.prefilter_order)
         self.velocity = VelocityObserver(cp.velocity_observer_rad_per_s, period_s, cyl.mass_kg)
         self._m = cyl.mass_kg
         self._ap, self._ah = cyl.area_cap_m2, cyl.area_rod_m2
@@ -76,6 +126,7 @@ class _Base:
         # Floor on the orifice terms so the inversion never divides by ~0 when a chamber
         # reaches supply or tank pressure (the flow there is laminar and tiny).
         self._sqrt_floor = 0.25 * math.sqrt(val.laminar_dp_pa)
+        self._valve = _ValveTiming(val.spool_time_constant_s, cp.command_delay_s, period_s)
         self.last_output: ControlOutput | None = None
 
     def reset(self, position_m: float) -> None:
@@ -86,7 +137,18 @@ class _Base:
         """
         self.prefilter.reset(position_m)
         self.velocity.reset(position_m)
+        self._valve.reset()
         self.last_output = None
+
+    def _through_valve(self, opening_v: float) -> tuple[float, bool]:
+        """Command that gives `opening_v` on average over the next period; saturated."""
+        v = self._valve
+        if v.ideal:
+            return self._saturate(opening_v)
+        a, b = v.affine()
+        u, sat = self._saturate((opening_v - a) / b)
+        v.sent(u)
+        return u, sat
 
     def _force_to_command(self, fdot_n_per_s: float, x: float, v: float, p1: float, p2: float, ps: float) -> float:
         """Invert the nonlinear pressure dynamics (17): the u that gives dFg/dt = fdot.
@@ -176,7 +238,7 @@ class AdaptiveLuGreController(_Base):
         fd_rate = h * ad + m * jd + m * k * ad - h * k * vd
         # Inner force loop: dFg/dt = dFd/dt - kf (Fg - Fd), realised by valve inversion.
         fdot = fd_rate - self._kf * (fg - fd)
-        u, sat = self._saturate(self._force_to_command(fdot, x, v, p1, p2, ps))
+        u, sat = self._through_valve(self._force_to_command(fdot, x, v, p1, p2, ps))
         if self.compensate:
             self.adapt(v, e2, T)
         out = ControlOutput(

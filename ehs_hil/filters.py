@@ -36,25 +36,38 @@ def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
 
 
 class Prefilter:
-    """Third-order critically damped reference prefilter, pole at -p (rad/s).
+    """Critically damped reference prefilter of order 3 or 4, all poles at -p (rad/s).
 
-    Gives xd, dxd/dt, d2xd/dt2 with bounded derivatives from any raw setpoint (a step
-    included), as the compensator needs (equations.md section 3). Unity DC gain.
+    Gives xd, dxd/dt, d2xd/dt2 (and the jerk) with bounded derivatives from any raw
+    setpoint, a step included, as the compensator needs (equations.md section 3). Unity DC
+    gain, no overshoot. Order 4 (the default) also makes the jerk continuous: the force
+    demand then starts from zero rate instead of jumping, so the valve command does not
+    swing from sample to sample after a step.
     """
 
-    __slots__ = ("_ad", "_bd", "_p", "xd", "vd", "ad", "jd")
+    __slots__ = ("_ad", "_bd", "_a_last", "_gain", "_order", "_state", "xd", "vd", "ad", "jd")
 
-    def __init__(self, pole_rad_per_s: float, dt_s: float) -> None:
+    def __init__(self, pole_rad_per_s: float, dt_s: float, order: int = 4) -> None:
+        if order not in (3, 4):
+            raise ValueError("prefilter order must be 3 or 4")
         p = float(pole_rad_per_s)
-        self._p = p
-        a = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-(p**3), -3.0 * p * p, -3.0 * p]])
-        b = np.array([[0.0], [0.0], [p**3]])
+        self._order = order
+        self._gain = p**order
+        # Companion form of p^n / (s + p)^n.
+        coeffs = np.poly([-p] * order)[1:]  # s^n + c1 s^(n-1) + ... + cn
+        a = np.zeros((order, order))
+        a[:-1, 1:] = np.eye(order - 1)
+        a[-1, :] = -coeffs[::-1]
+        b = np.zeros((order, 1))
+        b[-1, 0] = p**order
         ad, bd = zoh(a, b, dt_s)
         self._ad = tuple(tuple(float(v) for v in row) for row in ad)
         self._bd = tuple(float(v) for v in bd[:, 0])
+        self._a_last = tuple(float(v) for v in a[-1, :])
         self.reset(0.0)
 
     def reset(self, position_m: float) -> None:
+        self._state = [float(position_m)] + [0.0] * (self._order - 1)
         self.xd, self.vd, self.ad, self.jd = float(position_m), 0.0, 0.0, 0.0
 
     def update(self, setpoint_m: float) -> tuple[float, float, float]:
@@ -62,14 +75,14 @@ class Prefilter:
 
         The jerk d3xd/dt3 at that instant (setpoint still held) is left in `jd`.
         """
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._ad
-        b0, b1, b2 = self._bd
-        x, v, a = self.xd, self.vd, self.ad
-        self.xd = a00 * x + a01 * v + a02 * a + b0 * setpoint_m
-        self.vd = a10 * x + a11 * v + a12 * a + b1 * setpoint_m
-        self.ad = a20 * x + a21 * v + a22 * a + b2 * setpoint_m
-        p = self._p
-        self.jd = p * p * p * (setpoint_m - self.xd) - 3.0 * p * p * self.vd - 3.0 * p * self.ad
+        st = self._state
+        new = [sum(a * x for a, x in zip(row, st)) + b * setpoint_m for row, b in zip(self._ad, self._bd)]
+        self._state = new
+        self.xd, self.vd, self.ad = new[0], new[1], new[2]
+        if self._order == 4:
+            self.jd = new[3]
+        else:  # jerk from the state equation: p^3 (r - x) - 3 p^2 v - 3 p a
+            self.jd = sum(a * x for a, x in zip(self._a_last, new)) + self._gain * setpoint_m
         return self.xd, self.vd, self.ad
 
 

@@ -184,6 +184,10 @@ class ControllerParams:
     k_per_s: float = 300.0
     # Inner force loop bandwidth: dFg/dt = dFd/dt - kf (Fg - Fd).
     force_loop_rad_per_s: float = 800.0
+    # Expected delay between taking a sample and the drive applying the command computed
+    # from it (transport latency of a real-time CAN loop). The valve command is corrected
+    # for it (controller._ValveTiming); 0 for the in-process and lock-step loops.
+    command_delay_s: float = 0.0
     # Adaptation gains (not in the paper).
     gamma0: float = 1e9
     gamma1: float = 1e5
@@ -195,8 +199,9 @@ class ControllerParams:
     z_bound_factor: float = 3.0
     # Velocity observer bandwidth from position (rad/s).
     velocity_observer_rad_per_s: float = 1500.0
-    # Reference prefilter: third-order critically damped, pole at -prefilter_rad_per_s.
-    prefilter_rad_per_s: float = 300.0
+    # Reference prefilter: critically damped, all poles at -prefilter_rad_per_s, order 3 or 4.
+    prefilter_rad_per_s: float = 350.0
+    prefilter_order: int = 4
     # PID baseline (parallel form, derivative on measurement with filter).
     pid_kp_v_per_m: float = 6.0
     pid_ki_v_per_m_s: float = 2.0
@@ -219,7 +224,9 @@ class ControllerParams:
             "prefilter_rad_per_s",
             "pid_derivative_filter_s",
         )
-        _non_negative(self, "pid_kp_v_per_m", "pid_ki_v_per_m_s", "pid_kd_v_s_per_m")
+        _non_negative(self, "pid_kp_v_per_m", "pid_ki_v_per_m_s", "pid_kd_v_s_per_m", "command_delay_s")
+        if self.prefilter_order not in (3, 4):
+            raise ParameterError(f"controller.prefilter_order must be 3 or 4, got {self.prefilter_order!r}")
         if self.param_lower_factor > 1.0 or self.param_upper_factor < 1.0:
             raise ParameterError("controller: param_lower_factor <= 1 <= param_upper_factor is required")
 

@@ -58,10 +58,15 @@ def simulate(
     plant_params: SystemParams | None = None,
     period_s: float = DEFAULT_PERIOD_S,
     internal_dt_s: float | None = None,
+    command_delay_s: float = 0.0,
 ) -> SimulationResult:
     """Run one scenario in process. `plant_params` (default: `params`) lets the plant differ
-    from the controller's model, for robustness tests.
+    from the controller's model, for robustness tests. `command_delay_s` (< period) holds
+    the previous command that long into each period, as the transport latency of a real-time
+    CAN loop does (the drive applies a command when it arrives).
     """
+    if not 0.0 <= command_delay_s < period_s:
+        raise ValueError(f"command_delay_s must be in [0, period_s), got {command_delay_s!r}")
     # Local import keeps the dependency direction: ehs_hil's core never imports sim_target;
     # only this composition module does.
     from sim_target.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant
@@ -73,6 +78,7 @@ def simulate(
     cols = {name: np.empty(n) for name in TRACE_FIELDS}
     start = plant.state.position_m
     ctl.reset(plant.sample().position_m)
+    previous_command = 0.0
     for k in range(n):
         t = k * period_s
         s = plant.sample()
@@ -102,6 +108,11 @@ def simulate(
         )
         for name, value in zip(TRACE_FIELDS, row):
             cols[name][k] = value
-        plant.step(out.command_v, period_s)
+        if command_delay_s > 0.0:
+            plant.step(previous_command, command_delay_s)
+            plant.step(out.command_v, period_s - command_delay_s)
+        else:
+            plant.step(out.command_v, period_s)
+        previous_command = out.command_v
     metrics = scenario_metrics(scenario, cols["time_s"], cols["position_m"] - start, cols["setpoint_m"] - start, cols["command_v"])
     return SimulationResult(scenario, controller, period_s, cols, metrics)

@@ -207,3 +207,59 @@ def test_nan_measurement_gives_a_null_not_nan_command():
     ctl = make_controller("compensated", P, 1e-3)
     out = ctl.update(Measurement(float("nan"), *P.cylinder.rest_pressures_pa()), 0.0)
     assert out.command_v == 0.0 and out.saturated
+
+
+@pytest.mark.parametrize("tau, delay", [(0.0, 3e-4), (1e-3, 0.0), (2e-3, 0.0), (1e-3, 2e-4)])
+def test_valve_timing_model_gives_the_asked_average_opening(tau, delay):
+    # The command chosen through _ValveTiming, put through the plant's own spool lag and
+    # the transport delay, gives the average opening asked for over each period.
+    from ehs_hil.controller import _ValveTiming
+
+    T = 1e-3
+    vt = _ValveTiming(tau, delay, T)
+    rng = np.random.default_rng(1)
+    sp, u_prev, n = 0.0, 0.0, 2000
+    for _ in range(50):
+        want = rng.uniform(-0.5, 0.5)
+        a, b = vt.affine()
+        u = (want - a) / b
+        vt.sent(u)
+        # integrate the spool finely: [0, delay] with u_prev, [delay, T] with u
+        total = 0.0
+        h = T / n
+        for i in range(n):
+            cmd = u_prev if (i + 0.5) * h < delay else u
+            if tau > 0:
+                sp += h * (cmd - sp) / tau
+            else:
+                sp = cmd
+            total += sp * h
+        assert total / T == pytest.approx(want, abs=2e-3 * max(1.0, abs(u)))
+        u_prev = u
+
+
+@pytest.mark.parametrize("tau, delay", [(1e-3, 0.0), (2e-3, 0.0), (0.0, 3e-4), (0.0, 4e-4)])
+def test_known_spool_lag_and_transport_delay_keep_the_step_result(tau, delay):
+    from ehs_hil import scenarios
+    from ehs_hil.simulation import simulate
+
+    p = P.replace(valve__spool_time_constant_s=tau, controller__command_delay_s=delay)
+    m = simulate(scenarios.step(), "compensated", p, command_delay_s=delay).metrics
+    assert m["settling_time_s"] <= 0.04 and m["overshoot_pct"] <= 8.0
+
+
+def test_fourth_order_prefilter_has_continuous_jerk():
+    # Order 3 jumps to the jerk p^3*A at the step; order 4 starts from zero and rises.
+    dt = 1e-5
+    third, fourth = Prefilter(350.0, dt, order=3), Prefilter(350.0, dt, order=4)
+    third.update(1e-3)
+    fourth.update(1e-3)
+    assert third.jd == pytest.approx(350.0**3 * 1e-3, rel=0.02)
+    assert abs(fourth.jd) < 0.02 * third.jd
+    jerks = []
+    for _ in range(3000):
+        fourth.update(1e-3)
+        jerks.append(fourth.jd)
+    # continuous: per 10 us step it changes by about p*dt = 0.35 % of its peak per unit, never jumps
+    assert max(np.abs(np.diff(jerks))) < 0.05 * max(np.abs(jerks))
+    assert fourth.xd == pytest.approx(1e-3, rel=0.01)  # 30 ms in: within 1 %
