@@ -151,3 +151,12 @@ def test_spool_lag_delays_the_flow():
         ideal.step(0.01, 1e-3)
     assert 0 < lag.state.spool_v < 0.01
     assert lag.state.position_m < ideal.state.position_m
+
+
+def test_shipped_realistic_sensor_file_matches_the_code():
+    from pathlib import Path
+
+    from ehs_hil.params import SensorParams, load_params
+
+    path = Path(__file__).resolve().parents[1] / "params" / "realistic-sensors.toml"
+    assert load_params(path).sensors == SensorParams.realistic()
