@@ -74,6 +74,9 @@ def _scalar_controllers(factory, params_list: Sequence[SystemParams]) -> list:
     return out
 
 
+_min_reduce = np.minimum.reduce
+
+
 def regularised_sqrt_array(dp: np.ndarray, dp_lam, inv_sqrt_lam, dp_lam_max: float | None = None) -> np.ndarray:
     """ehs_hil.hydraulics.regularised_sqrt elementwise (same branches, same rounding).
 
@@ -82,7 +85,7 @@ def regularised_sqrt_array(dp: np.ndarray, dp_lam, inv_sqrt_lam, dp_lam_max: flo
     broadcast against dp. With `dp_lam_max` (the largest dp_lam) given, the common case of
     every drop above every laminar band costs one reduction and one sqrt.
     """
-    if dp_lam_max is not None and dp.min() >= dp_lam_max:
+    if dp_lam_max is not None and _min_reduce(dp, axis=None) >= dp_lam_max:
         return np.sqrt(dp)
     adp = np.abs(dp)
     out = np.copysign(np.sqrt(adp), dp)
@@ -474,7 +477,7 @@ def simulate_batch(
         s = plant.sample()
         r = start + scenario.setpoint(t)
         out = ctl.update(s.position_m, s.p1_pa, s.p2_pa, r, s.ps_pa)
-        st = plant._s if need_truth else None
+        st = plant.state_rows if need_truth else None
         for name, buf in bufs.items():
             if name == "setpoint_m":
                 buf[k] = r

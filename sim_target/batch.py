@@ -10,8 +10,9 @@ Floating-point order. Every expression is evaluated in the same order as in the 
 code, so each member's arithmetic is the scalar arithmetic; rows are stacked only where
 the stacked form is exactly the same IEEE operation (for example `v20 - Ah*x` is written
 `v20 + (-Ah)*x`, which rounds identically). The one known difference is `exp`: numpy's
-SIMD `exp` and the C library's `math.exp` can differ by one ulp, so traces match the
-scalar plant to roughly 1e-12 relative, not bit for bit.
+SIMD `exp` and the C library's `math.exp` differ by one ulp for a few per cent of
+arguments, so closed-loop traces match the scalar ones to about 1e-14 relative (1e-10
+with quantised sensors, where an ulp can move a rounding), not always bit for bit.
 
 Sub-steps. The scalar rule (`CylinderPlant._substeps`) picks the number of RK4 sub-steps
 per call from the command of that call. By default (`substeps="max"`) every member uses
@@ -192,6 +193,13 @@ class BatchPlant:
         s[_X], s[_V], s[_P1], s[_P2] = st.position_m, st.velocity_m_per_s, st.p1_pa, st.p2_pa
         s[_Z], s[_SP] = st.z_m, st.spool_v
         self._s = s
+
+    @property
+    def state_rows(self) -> np.ndarray:
+        """The state as one read-only (6, N) array: rows x, v, p1, p2, z, spool (no copy)."""
+        view = self._s.view()
+        view.flags.writeable = False
+        return view
 
     @property
     def position_m(self) -> np.ndarray:
