@@ -1,0 +1,369 @@
+"""`ehs-hil report`: the paper's claims side by side with our runs.
+
+    ehs-hil report                         # simulate step and ramp x 3 controllers into out/report
+    ehs-hil report out/a.json out/b.json   # use existing results (simulate now, CAN `run` later)
+
+`build_report(results, out_dir)` does the work and does not care where a Result came from
+(an in-process simulation, a CAN run, a decoded log): it writes `paper_figures.png`, one
+plot per run, `report.md` and `report.json`, and returns the report as a dict;
+`render_text(report)` gives the table the command prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any, Iterable
+
+from ..metrics import json_safe
+from ..paper import PAPER_CLAIMS, PAPER_NOTES, PAPER_SOURCE
+from ..results import METRIC_DISPLAY, VOLT_FACTORS, Result, ResultError, format_number, read_result, save_result, scale_volts, utc_now_iso
+from .main import CliError
+from .simulate import add_common_options, build_params, check_period, run_one
+
+REPORT_SCHEMA = "ehs-hil/report/1"
+DEFAULT_OUT_DIR = "out/report"
+DEFAULT_SCENARIOS = ("step", "ramp")
+
+# Rows of the table, in order: (scenario, metric). A section appears when some run has it.
+ROWS: tuple[tuple[str, str], ...] = (
+    ("step", "settling_time_s"),
+    ("step", "overshoot_pct"),
+    ("step", "rise_time_s"),
+    ("step", "steady_state_error_m"),
+    ("step", "rms_tracking_error_m"),
+    ("step", "max_tracking_error_m"),
+    ("step", "peak_command_v"),
+    ("step", "rms_command_v"),
+    ("ramp", "rms_tracking_error_m"),
+    ("ramp", "max_tracking_error_m"),
+    ("ramp", "stick_slip_events"),
+    ("ramp", "peak_command_v"),
+    ("ramp", "rms_command_v"),
+    ("trajectory", "rms_tracking_error_m"),
+    ("trajectory", "max_tracking_error_m"),
+    ("trajectory", "peak_command_v"),
+    ("trajectory", "rms_command_v"),
+)
+ROW_NOTES = {
+    ("ramp", "rms_tracking_error_m"): "break-away excluded",
+    ("ramp", "max_tracking_error_m"): "break-away excluded",
+}
+PAPER_COLUMNS = ("uncompensated", "compensated")  # the paper has no PID
+
+
+# --- building the report (no argparse, no printing) -----------------------------------
+
+
+def _column_name(res: Result) -> str:
+    name = f"ours {res.controller}"
+    return name if res.kind == "simulate" else f"{name} (CAN)"
+
+
+def assign_columns(results: Iterable[Result]) -> list[tuple[str, list[Result]]]:
+    """Group runs into columns 'ours <controller>' (one step and one ramp run each); a second
+    run of the same scenario and controller opens a column '... #2'. Ordered uncompensated,
+    compensated, pid, then the rest."""
+    columns: dict[str, dict[str, Result]] = {}
+    controller_of: dict[str, str] = {}
+    for res in results:
+        base = _column_name(res)
+        name, n = base, 1
+        while name in columns and res.scenario_name in columns[name]:
+            n += 1
+            name = f"{base} #{n}"
+        columns.setdefault(name, {})[res.scenario_name] = res
+        controller_of[name] = res.controller
+    rank = {"uncompensated": 0, "compensated": 1, "pid": 2}
+    ordered = sorted(columns, key=lambda c: rank.get(controller_of[c], len(rank)))  # stable
+    return [(name, list(columns[name].values())) for name in ordered]
+
+
+def _row_unit(metric: str, values: list[Any]) -> tuple[str, float]:
+    _label, unit, factor = METRIC_DISPLAY.get(metric, (metric, "", 1.0))
+    if unit == "V":
+        finite = [abs(v) for v in values if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)]
+        _, unit = scale_volts(max(finite) if finite else 0.0)
+        factor = VOLT_FACTORS[unit]
+    return unit, factor
+
+
+def _cell(metric: str, value: Any, factor: float, duration_s: Any = None) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        if metric == "settling_time_s":
+            return f"> {duration_s:g} (not settled)" if isinstance(duration_s, (int, float)) else "not settled"
+        return "n/a"
+    if isinstance(value, str):
+        return value
+    if metric == "settling_time_s" and isinstance(duration_s, (int, float)) and value >= 0.98 * duration_s:
+        return f"{format_number(float(value))} (end of record)"
+    if metric == "stick_slip_events":
+        return f"{int(value)} ({'stick-slip' if value > 0 else 'smooth'})"
+    return format_number(float(value) * factor)
+
+
+def build_table(results: list[Result]) -> dict:
+    """The comparison table as plain data: columns, and rows with SI values and display text."""
+    cols = assign_columns(results)
+    col_names = [f"paper {c}" for c in PAPER_COLUMNS] + [name for name, _ in cols]
+    present = {r.scenario_name for r in results}
+    rows = []
+    for scenario, metric in ROWS:
+        if scenario not in present:
+            continue
+        ours: dict[str, tuple[Any, Any]] = {}
+        for name, runs in cols:
+            run = next((r for r in runs if r.scenario_name == scenario), None)
+            if run is not None and metric in run.metrics:
+                ours[name] = (run.metrics[metric], run.scenario.get("duration_s"))
+        if not ours:
+            continue
+        paper = {f"paper {c}": PAPER_CLAIMS.get(scenario, {}).get(c, {}).get(metric) for c in PAPER_COLUMNS}
+        unit, factor = _row_unit(metric, [v for v, _ in ours.values()] + list(paper.values()))
+        label = METRIC_DISPLAY.get(metric, (metric, "", 1.0))[0]
+        note = ROW_NOTES.get((scenario, metric))
+        display: dict[str, str] = {}
+        for name in col_names:
+            if name in paper:
+                v = paper[name]
+                display[name] = "–" if v is None else (v if isinstance(v, str) else f"≈ {format_number(v * factor)}")
+            elif name in ours:
+                display[name] = _cell(metric, ours[name][0], factor, ours[name][1])
+            else:
+                display[name] = "–"
+        rows.append(
+            {
+                "scenario": scenario,
+                "metric": metric,
+                "label": f"{scenario}: {label}" + (f" ({note})" if note else ""),
+                "unit": unit,
+                "values_si": {**{k: v for k, v in paper.items()}, **{k: v for k, (v, _) in ours.items()}},
+                "display": display,
+            }
+        )
+    return {"columns": col_names, "rows": rows, "runs_by_column": {name: [r.label for r in runs] for name, runs in cols}}
+
+
+def render_text(report: dict) -> str:
+    """Fixed-width text table of a report (what the command prints)."""
+    table = report["table"]
+    cols = table["columns"]
+    head = ["metric", "unit", *cols]
+    body = [[r["label"], r["unit"], *(r["display"][c] for c in cols)] for r in table["rows"]]
+    widths = [max(len(str(row[i])) for row in [head, *body]) for i in range(len(head))]
+    lines = ["  ".join(str(h).ljust(w) for h, w in zip(head, widths)).rstrip()]
+    lines.append("  ".join("-" * w for w in widths))
+    for row in body:
+        lines.append("  ".join(str(v).ljust(w) if i < 2 else str(v).rjust(w) for i, (v, w) in enumerate(zip(row, widths))).rstrip())
+    return "\n".join(lines)
+
+
+def render_markdown(report: dict) -> str:
+    table = report["table"]
+    cols = table["columns"]
+    out = [
+        "# ehs-hil report",
+        "",
+        f"Created {report['created_utc']}. Paper: {PAPER_SOURCE}. Our runs: "
+        + ", ".join(f"{r['label']} ({r['kind']})" for r in report["runs"])
+        + ".",
+        "",
+        "| metric | unit | " + " | ".join(cols) + " |",
+        "|---|---|" + "---:|" * len(cols),
+    ]
+    def md(text: str) -> str:
+        return str(text).replace("|", "\\|")
+
+    for r in table["rows"]:
+        out.append(f"| {md(r['label'])} | {md(r['unit'])} | " + " | ".join(md(r["display"][c]) for c in cols) + " |")
+    out += [
+        "",
+        "Definitions: docs/metrics.md. Step metrics are measured against the raw step at t = 0"
+        " (the reference prefilter's delay counts against the controller).",
+        "",
+        "Paper values are read off its Figures 1-4 (\"about\"):",
+    ]
+    out += [f"- {k}: {v}" for k, v in PAPER_NOTES.items()]
+    out += ["", "## Runs", ""]
+    for r in report["runs"]:
+        bits = [f"**{r['label']}** ({r['kind']}, column {r['column']})", f"period {r['period_s'] * 1e3:g} ms"]
+        if r.get("sensors"):
+            bits.append(r["sensors"])
+        if r.get("result_file"):
+            bits.append(f"result `{r['result_file']}`")
+        if r.get("plot_file"):
+            bits.append(f"plot `{r['plot_file']}`")
+        out.append("- " + ", ".join(bits))
+    if report["files"].get("paper_figures"):
+        out += ["", f"![paper figures]({Path(report['files']['paper_figures']).name})"]
+    return "\n".join(out) + "\n"
+
+
+def _sensors(res: Result) -> str:
+    s = res.params.get("sensors") if isinstance(res.params, dict) else None
+    if not isinstance(s, dict):
+        return ""
+    keys = ("position_quantum_m", "pressure_quantum_pa", "position_noise_std_m", "pressure_noise_std_pa")
+    return "ideal sensors" if all(not s.get(k) for k in keys) else "quantised, noisy sensors"
+
+
+def _plot_names(results: list[Result]) -> list[str]:
+    names, seen = [], set()
+    for r in results:
+        base = r.path.stem if r.path is not None else f"{r.scenario_name}_{r.controller}"
+        name, n = base, 1
+        while name in seen or name == "paper_figures":
+            n += 1
+            name = f"{base}_{n}"
+        seen.add(name)
+        names.append(name + ".png")
+    return names
+
+
+def _rel(path: str | Path | None, base: Path) -> str | None:
+    """A path relative to the report directory when it lies inside it, else as given."""
+    if path is None:
+        return None
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(base.resolve()))
+    except ValueError:
+        return str(p)
+
+
+def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = True) -> dict:
+    """Write paper_figures.png, one plot per run, report.md and report.json into out_dir.
+
+    `results` may come from anywhere (simulate, CAN run, decoded logs): only their
+    metadata (scenario, controller, kind) and metrics are used, and their traces for
+    the plots. Returns the report dict (as written to report.json).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results = list(results)
+    table = build_table(results)
+    col_of: dict[int, str] = {}
+    for name, runs in assign_columns(results):
+        for r in runs:
+            col_of[id(r)] = name
+    files: dict[str, str | None] = {"report_md": str(out / "report.md"), "report_json": str(out / "report.json"), "paper_figures": None}
+    plot_files = [None] * len(results)
+    if plots:
+        from ..plotting import plot_paper_figures, plot_run
+
+        for i, (r, name) in enumerate(zip(results, _plot_names(results))):
+            if r.trace:
+                plot_files[i] = str(plot_run(r, out / name))
+        by_key: dict[tuple[str, str], Result] = {}
+        for r in results:
+            by_key.setdefault((r.scenario_name, r.controller), r)
+        files["paper_figures"] = str(plot_paper_figures(by_key, out / "paper_figures.png"))
+    runs = [
+        {
+            "label": r.label,
+            "column": col_of[id(r)],
+            "kind": r.kind,
+            "scenario": r.scenario,
+            "controller": r.controller,
+            "period_s": r.period_s,
+            "sensors": _sensors(r),
+            "result_file": _rel(r.path, out),
+            "plot_file": _rel(plot_files[i], out),
+            "created_utc": r.created_utc,
+            "versions": r.versions,
+            "metrics": r.metrics,
+        }
+        for i, r in enumerate(results)
+    ]
+    report = {
+        "schema": REPORT_SCHEMA,
+        "created_utc": utc_now_iso(),
+        "paper": {"source": PAPER_SOURCE, "claims": PAPER_CLAIMS, "notes": PAPER_NOTES},
+        "table": table,
+        "runs": runs,
+        "files": files,
+    }
+    report = json_safe(report)
+    (out / "report.json").write_text(json.dumps(report, indent=2, ensure_ascii=False, allow_nan=False) + "\n")
+    (out / "report.md").write_text(render_markdown(report))
+    return report
+
+
+# --- the command ------------------------------------------------------------------------
+
+
+def simulate_default_runs(out_dir: Path, params, period_s: float, extra: dict) -> list[Result]:
+    """Step and ramp x compensated, uncompensated, pid, saved as result files in out_dir."""
+    from ..scenarios import by_name
+
+    results = []
+    for scen in DEFAULT_SCENARIOS:
+        sc = by_name(scen)
+        for ctl in ("uncompensated", "compensated", "pid"):
+            res = run_one(sc, ctl, params, period_s, extra)
+            save_result(res, out_dir / f"{scen}_{ctl}.json")
+            results.append(res)
+    return results
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    out_dir = Path(args.out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CliError(f"--out {out_dir} exists and is not a directory")
+    if not args.no_plots:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise CliError("plots need matplotlib: pip install ehs-hil[plot] (or pass --no-plots)") from None
+    if args.results:
+        sim_opts = [o for o, given in (("--params", args.params), ("--realistic-sensors", args.realistic_sensors),
+                                       ("--period-s", args.period_s is not None)) if given]
+        if sim_opts:
+            raise CliError(f"{', '.join(sim_opts)} only apply when report runs the simulations itself (no RESULT files)")
+        results = []
+        for path in args.results:
+            try:
+                results.append(read_result(path))
+            except ResultError as exc:
+                raise CliError(str(exc)) from None
+    else:
+        period_s = check_period(args.period_s if args.period_s is not None else 1e-3)
+        params = build_params(args)
+        extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params}
+        out_dir.mkdir(parents=True, exist_ok=True)
+        results = simulate_default_runs(out_dir, params, period_s, extra)
+    report = build_report(results, out_dir, plots=not args.no_plots)
+    if not args.quiet:
+        print(render_text(report))
+        print()
+        written = [report["files"]["report_md"], report["files"]["report_json"]]
+        if report["files"].get("paper_figures"):
+            written.append(report["files"]["paper_figures"])
+        n_plots = sum(1 for r in report["runs"] if r.get("plot_file"))
+        print(f"wrote {', '.join(written)}" + (f" and {n_plots} run plots" if n_plots else "") + f" in {out_dir}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "report",
+        help="compare our runs with the paper's claims: table, paper figures, one plot per run",
+        description=(
+            "Compare runs with the claims of Cheng & Wang 2011 (Figures 1-4). Without RESULT files, "
+            "simulate the step and the ramp with the uncompensated, compensated and PID controllers "
+            "first and save them into --out. With RESULT files (from `ehs-hil simulate --json` or a "
+            "CAN run), use those; scenario and controller come from each file's metadata. Writes "
+            "paper_figures.png, one PNG per run, report.md and report.json, and prints the table."
+        ),
+        epilog="Metric definitions: docs/metrics.md (or `ehs-hil simulate --help`).",
+    )
+    p.add_argument("results", nargs="*", metavar="RESULT.json", help="result files (default: run the simulations)")
+    p.add_argument("--out", default=DEFAULT_OUT_DIR, metavar="DIR", help=f"output directory (default {DEFAULT_OUT_DIR})")
+    add_common_options(p)
+    # None = not given, so giving it together with RESULT files can be refused.
+    p.set_defaults(period_s=None)
+    p.add_argument("--no-plots", action="store_true", help="skip the PNGs (no matplotlib needed)")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    p.set_defaults(func=_cmd)

@@ -1,0 +1,183 @@
+"""`ehs-hil simulate`: one closed-loop run in process (no CAN), metrics, JSON, plot.
+
+    ehs-hil simulate --scenario step --controller compensated --json out/step.json --plot out/step.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import textwrap
+from pathlib import Path
+
+from ..controller import CONTROLLER_KINDS
+from ..params import SensorParams, SystemParams, load_params
+from ..results import METRIC_DISPLAY, Result, format_metric, from_simulation, save_result
+from ..simulation import DEFAULT_PERIOD_S
+from .main import CliError
+
+METRICS_HELP = """\
+metrics (docs/metrics.md has the exact definitions):
+  step (measured against the RAW 1 mm step at t = 0, prefilter delay included):
+    rise_time_s           10 % -> 90 % of the step
+    time_to_90pct_s       time from the step to 90 %
+    overshoot_pct         peak above the step, % of the step
+    settling_time_s       last entry into the +-2 % band (null/"not settled" if never)
+    steady_state_error_m  mean error over the last 10 % of the record
+  ramp (0.01 mm/s):
+    stick_slip_events     stop-go cycles of a 100 ms windowed velocity
+                          (stopped < 25 %, moving > 75 % of the ramp speed)
+    rms/max_tracking_error_m  from t = min(1 s, 10 % of the record): break-away excluded
+  all scenarios:
+    rms_tracking_error_m, max_tracking_error_m  |x - raw setpoint|
+    peak_command_v, rms_command_v               valve command
+"""
+
+
+def add_common_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by `simulate` and `report` (the simulation set-up)."""
+    p.add_argument(
+        "--period-s",
+        type=float,
+        default=DEFAULT_PERIOD_S,
+        metavar="S",
+        help=f"control period in seconds (default {DEFAULT_PERIOD_S:g} = 1 kHz, a rate a CAN loop can keep)",
+    )
+    p.add_argument(
+        "--params",
+        metavar="FILE.toml",
+        help="parameter file (TOML, sections cylinder/friction/valve/sensors/controller) overriding the "
+        "defaults (the paper's values plus our documented choices, docs/parameters.md)",
+    )
+    p.add_argument(
+        "--realistic-sensors",
+        action="store_true",
+        help="replace the [sensors] section by SensorParams.realistic(): the quantisation the wire carries "
+        "(1 nm, 125 Pa) plus encoder and pressure-sensor noise (seeded)",
+    )
+
+
+def build_params(args: argparse.Namespace) -> SystemParams:
+    """SystemParams from --params and --realistic-sensors (ParameterError goes to main)."""
+    params = load_params(args.params)
+    if args.realistic_sensors:
+        params = params.replace(sensors=SensorParams.realistic())
+    return params
+
+
+def check_period(period_s: float) -> float:
+    if not (math.isfinite(period_s) and 0 < period_s <= 0.1):
+        raise CliError(f"--period-s must be in (0, 0.1] s, got {period_s!r}")
+    return period_s
+
+
+def check_controller(name: str) -> str:
+    if name not in CONTROLLER_KINDS:
+        raise CliError(f"unknown controller {name!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+    return name
+
+
+def run_one(scenario, controller: str, params: SystemParams, period_s: float, extra: dict | None = None) -> Result:
+    """Simulate in process and wrap the outcome as a Result (kind 'simulate')."""
+    from ..simulation import simulate
+
+    sim = simulate(scenario, controller, params=params, period_s=period_s)
+    return from_simulation(sim, params, extra=extra)
+
+
+def summary_lines(result: Result) -> list[str]:
+    """Short human summary of a result's metrics."""
+    sc = result.scenario
+    head = f"{result.scenario_name}"
+    if result.scenario_name == "step":
+        head += f" {format_metric('max_tracking_error_m', sc.get('step_amplitude_m'))}"
+    elif result.scenario_name == "ramp":
+        head += f" {sc.get('ramp_rate_m_per_s', 0) * 1e3:g} mm/s"
+    else:
+        head += f" {sc.get('source', '')}"
+    head += f", {sc.get('duration_s', 0):g} s, {result.controller} controller, period {result.period_s * 1e3:g} ms"
+    if result.extra.get("realistic_sensors"):
+        head += ", realistic sensors"
+    lines = [head]
+    width = max((len(n) for n in result.metrics), default=0)
+    for name, value in result.metrics.items():
+        label = METRIC_DISPLAY.get(name, (name, "", 1.0))[0]
+        lines.append(f"  {name:<{width}}  {format_metric(name, value):>14}   {label}")
+    return lines
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    from ..scenarios import by_name
+
+    controller = check_controller(args.controller)
+    period_s = check_period(args.period_s)
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
+        raise CliError(f"--duration-s must be > 0, got {args.duration_s!r}")
+    for opt, path in (("--json", args.json), ("--plot", args.plot)):
+        if path and Path(path).is_dir():
+            raise CliError(f"{opt} {path} is a directory; give a file name")
+    if args.json and not args.json.endswith(".json"):
+        raise CliError(f"--json {args.json}: the file name must end in .json (the trace goes next to it as .trace.csv)")
+    params = build_params(args)
+    scenario = by_name(args.scenario, args.duration_s)
+    extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params}
+    try:
+        result = run_one(scenario, controller, params, period_s, extra)
+    except ValueError as exc:  # metrics on a record too short, a bad period for the controller
+        raise CliError(str(exc)) from None
+    if args.json:
+        save_result(result, args.json)
+    if args.plot:
+        from ..plotting import PlottingUnavailable, plot_run
+
+        try:
+            plot_run(result, args.plot)
+        except PlottingUnavailable as exc:
+            raise CliError(str(exc)) from None
+    if not args.quiet:
+        for line in summary_lines(result):
+            print(line)
+        if args.json:
+            print(f"wrote {args.json} and {result.trace_file}")
+        if args.plot:
+            print(f"wrote {args.plot}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate",
+        help="run one scenario in process (plant + controller, no CAN) and report its metrics",
+        description=textwrap.fill(
+            "Run one closed-loop scenario in process: the nonlinear cylinder plant with LuGre "
+            "friction and one of the controllers, stepped once per control period as a drive "
+            "would. Prints the metrics; optionally writes a result JSON (+ trace CSV next to it, "
+            "the format `ehs-hil report` reads) and a plot.",
+            width=79,
+        ),
+        epilog=METRICS_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--scenario",
+        required=True,
+        metavar="step|ramp|FILE.csv",
+        help="step: 1 mm step, 0.5 s; ramp: 0.01 mm/s for 10 s; FILE.csv: a trajectory with columns "
+        "time_s,position_m (relative to the start position)",
+    )
+    p.add_argument(
+        "--controller",
+        default="compensated",
+        metavar="|".join(CONTROLLER_KINDS),
+        help="compensated: the paper's dual-observer adaptive LuGre compensator; uncompensated: the same "
+        "law without friction compensation; pid: a PID baseline (default compensated)",
+    )
+    add_common_options(p)
+    p.add_argument("--duration-s", type=float, metavar="S", help="override the scenario's duration (seconds)")
+    p.add_argument("--json", metavar="OUT.json", help="write the result JSON here and the trace to OUT.trace.csv")
+    p.add_argument("--plot", metavar="OUT.png", help="write a plot of every signal (needs matplotlib)")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    p.set_defaults(func=_cmd)
+
+
+__all__ = ["register", "add_common_options", "build_params", "run_one", "summary_lines"]
