@@ -202,10 +202,13 @@ class ControllerParams:
     # Reference prefilter: critically damped, all poles at -prefilter_rad_per_s, order 3 or 4.
     prefilter_rad_per_s: float = 350.0
     prefilter_order: int = 4
-    # PID baseline (parallel form, derivative on measurement with filter).
-    pid_kp_v_per_m: float = 6.0
-    pid_ki_v_per_m_s: float = 2.0
-    pid_kd_v_s_per_m: float = 0.01
+    # PID baseline (parallel form, derivative on the velocity estimate). Gains from
+    # tools/tune_pid.py: the best 2 % settling on the 1 mm step has Ki = Kd = 0 -- the
+    # valve already integrates (it is a velocity source) and integral action only makes
+    # the axis hunt against stiction.
+    pid_kp_v_per_m: float = 7.0
+    pid_ki_v_per_m_s: float = 0.0
+    pid_kd_v_s_per_m: float = 0.0
     pid_derivative_filter_s: float = 0.001
 
     def _check(self) -> None:
