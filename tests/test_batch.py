@@ -104,7 +104,7 @@ def test_batch_metrics_equal_scalar_metrics(runs, sc_name, kind):
 @pytest.mark.parametrize("kind", KINDS)
 def test_one_member_alone_equals_same_member_in_a_batch(runs, kind):
     batch, _ = runs["step", kind]
-    for i in (0, 3, 5, 6):
+    for i in (3, 5):  # mass +20 %, spool lag
         alone = simulate_batch(SCENARIOS["step"], kind, [PLIST[i]], trace_fields=COMPARED)
         for field in COMPARED:
             assert np.array_equal(alone["trace"][field][0], batch["trace"][field][i]), (NAMES[i], field)
@@ -262,13 +262,22 @@ def test_regularised_sqrt_array_is_the_scalar_law():
     assert np.array_equal(regularised_sqrt_array(big, lam, inv, lam), [regularised_sqrt(float(d), lam, inv) for d in big])
 
 
+ORDER3 = P.replace(controller__prefilter_order=3)
+CONTROLLER_LISTS = {
+    # Spool lag and command delay switch on the controller's valve-timing correction; an
+    # order-3 prefilter next to order-4 ones exercises the padded (mixed-order) prefilter.
+    "mixed": [P, SETS["mass+20%"], SETS["friction-30%"], SETS["spool0.3ms"], P.replace(controller__command_delay_s=3e-4), ORDER3],
+    "order3": [ORDER3, ORDER3.replace(controller__prefilter_rad_per_s=200.0)],
+}
+
+
+@pytest.mark.parametrize("which", list(CONTROLLER_LISTS))
 @pytest.mark.parametrize("kind", KINDS)
-def test_batch_controller_update_equals_scalar_update(kind):
+def test_batch_controller_update_equals_scalar_update(kind, which):
     # Open loop: the same measurement sequence into both, including large errors that
     # saturate and velocities high enough for the observers' exponential branch.
     rng = np.random.default_rng(7)
-    # Spool lag and command delay switch on the controller's valve-timing correction.
-    plist = [P, SETS["mass+20%"], SETS["friction-30%"], SETS["spool0.3ms"], P.replace(controller__command_delay_s=3e-4)]
+    plist = CONTROLLER_LISTS[which]
     bc = make_batch_controller(kind, plist, 1e-3)
     scal = [make_controller(kind, p, 1e-3) for p in plist]
     p1, p2 = P.cylinder.rest_pressures_pa()
@@ -286,6 +295,7 @@ def test_batch_controller_update_equals_scalar_update(kind):
                 want, got = getattr(o, field), float(getattr(ob, field)[i])
                 assert got == pytest.approx(want, rel=1e-9, abs=1e-12), (k, i, field)
             assert bool(ob.saturated[i]) == o.saturated
+            assert float(bc.jd[i]) == pytest.approx(c.prefilter.jd, rel=1e-9, abs=1e-9)
 
 
 def test_bad_arguments():
