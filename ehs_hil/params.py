@@ -66,9 +66,8 @@ class CylinderParams:
     # valve an asymmetric cylinder cannot hold zero force at null once p1 and p2 equalise,
     # so it is off by default (a user can switch it on to study the drift it causes).
     internal_leakage_m3_per_s_pa: float = 0.0
-    # End stops: stiff spring-damper at the stroke limits.
-    end_stop_stiffness_n_per_m: float = 1e8
-    end_stop_damping_ns_per_m: float = 2e5
+    # End stops are inelastic: the piston stops at +-stroke_half_m without rebound
+    # (sim_target/plant.py), so chamber volumes never reach zero.
     external_load_n: float = 0.0  # paper: FL = 0
 
     @property
@@ -101,7 +100,7 @@ class CylinderParams:
             "stroke_half_m",
             "supply_pressure_pa",
         )
-        _non_negative(self, "internal_leakage_m3_per_s_pa", "end_stop_stiffness_n_per_m", "end_stop_damping_ns_per_m")
+        _non_negative(self, "internal_leakage_m3_per_s_pa")
         if self.area_ratio > 1.0:
             raise ParameterError("cylinder.area_ratio (Ah/Ap) must be in (0, 1]")
         if self.tank_pressure_pa < 0 or self.tank_pressure_pa >= self.supply_pressure_pa:

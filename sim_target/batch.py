@@ -278,7 +278,8 @@ class BatchPlant:
     def substep_counts(self, u: np.ndarray, dt_s: float) -> np.ndarray:
         """The scalar sub-step rule for each member's (saturated) command, shape (N,)."""
         n0 = max(1, math.ceil(dt_s / self.internal_dt_s - 1e-9))
-        lam = self._lam_sub * self._cv * np.abs(u) * 1.25 * self._inv_sqrt_lam
+        # opening: the command, or the larger of command and spool position (scalar rule)
+        lam = self._lam_sub * self._cv * np.maximum(np.abs(u), np.abs(self._s[_SP])) * 1.25 * self._inv_sqrt_lam
         if self._spool_mode != "none":
             lam = np.where(self._has_tau, np.maximum(lam, self._inv_tau_sub), lam)
         ldt = lam * dt_s
@@ -287,8 +288,8 @@ class BatchPlant:
     def step(self, command_v, dt_s: float, load_n=None) -> None:
         """Advance dt_s with each member's valve command held (saturated at +-saturation_v)."""
         u = np.broadcast_to(np.asarray(command_v, dtype=float), (self.n,))
-        # min(usat, max(-usat, u)) as the scalar plant (fmax/fmin: NaN handled the same way).
-        u = np.fmin(self._usat, np.fmax(-self._usat, u))
+        # As the scalar plant: NaN is the null command, then saturation.
+        u = np.fmin(self._usat, np.fmax(-self._usat, np.nan_to_num(u, nan=0.0, posinf=np.inf, neginf=-np.inf)))
         if load_n is None:
             load = self._load if self._has_load else None
         else:

@@ -20,7 +20,9 @@ from ehs_hil.friction import LuGre
 from ehs_hil.hydraulics import regularised_sqrt
 from ehs_hil.params import SystemParams
 
-DEFAULT_INTERNAL_DT_S = 2.5e-4  # 4 RK4 sub-steps per 1 ms control period (docs/plant.md)
+# 2 RK4 sub-steps per 1 ms control period: halving it changes every step and ramp metric by
+# well under 1 % (tests/test_closed_loop.py, tools/bench_core.py).
+DEFAULT_INTERNAL_DT_S = 5e-4
 
 # RK4's stability limit on the real axis is |lambda*dt| < 2.78; keep a margin.
 _RK4_SAFE_LAMBDA_DT = 2.0
@@ -146,11 +148,14 @@ class CylinderPlant:
 
         The stiffest mode is the chamber pressure at a small pressure drop (laminar region
         of the orifice): lambda = beta/V * cv*|u|*1.25/sqrt(dp_lam). Normal operation never
-        gets near it; a saturated valve against a stop does. The count depends only on u,
+        gets near it; a saturated valve against a stop does. The opening is the command, or
+        with a spool lag the larger of command and spool position (the spool may still be
+        wide open after the command dropped). The count depends only on the state and u,
         so runs stay deterministic.
         """
         n = max(1, math.ceil(dt / self.internal_dt_s - 1e-9))
-        lam = self._beta / min(self._v10, self._v20) * self._cv * abs(u) * 1.25 * self._inv_sqrt_lam
+        opening = max(abs(u), abs(self._spool))
+        lam = self._beta / min(self._v10, self._v20) * self._cv * opening * 1.25 * self._inv_sqrt_lam
         if self._tau_spool > 0.0:
             lam = max(lam, 1.0 / self._tau_spool)
         if lam * dt / n > _RK4_SAFE_LAMBDA_DT:
@@ -158,8 +163,12 @@ class CylinderPlant:
         return n
 
     def step(self, command_v: float, dt_s: float, load_n: float | None = None) -> None:
-        """Advance dt_s with the valve command held (saturated at +-saturation_v)."""
-        u = min(self._usat, max(-self._usat, float(command_v)))
+        """Advance dt_s with the valve command held (saturated at +-saturation_v).
+
+        A NaN command is taken as the null command: the safe valve position.
+        """
+        u = float(command_v)
+        u = 0.0 if u != u else min(self._usat, max(-self._usat, u))
         load = self._load if load_n is None else float(load_n)
         n = self._substeps(u, dt_s)
         h = dt_s / n

@@ -25,9 +25,11 @@ from ehs_hil.hydraulics import regularised_sqrt
 from ehs_hil.params import SystemParams
 from ehs_hil.simulation import TRACE_FIELDS, simulate
 from sim_target.batch import BatchPlant
-from sim_target.plant import CylinderPlant
+from sim_target.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant
 
 P = SystemParams()
+N0 = math.ceil(1e-3 / DEFAULT_INTERNAL_DT_S - 1e-9)  # base sub-step count per 1 ms period
+FINE_DT = 2.5e-4
 SETS = {
     "paper": P,
     "friction+30%": P.replace(friction__coulomb_n=1.3 * 300.0, friction__static_n=1.3 * 450.0),
@@ -114,7 +116,7 @@ def test_one_member_alone_equals_same_member_in_a_batch(runs, kind):
 def test_default_max_substeps_equals_member_mode_when_the_rule_agrees(runs, kind):
     batch, _ = runs["ramp", kind]
     default = simulate_batch(SCENARIOS["ramp"], kind, PLIST, trace_fields=COMPARED)
-    assert default["max_substeps"] == 4  # small commands: every member's rule gives 4
+    assert default["max_substeps"] == N0  # small commands: every member's rule gives the base count
     for field in COMPARED:
         assert np.array_equal(default["trace"][field], batch["trace"][field]), field
 
@@ -123,18 +125,21 @@ def test_controller_and_plant_params_can_differ():
     # Controller tuned on the paper set, plants with +30 % friction / +20 % mass.
     plants = [SETS["friction+30%"], SETS["mass+20%"]]
     sc = SCENARIOS["step"]
-    batch = simulate_batch(sc, "compensated", [P, P], plant_params_list=plants)
+    # At the finer step the 1-ulp differences between numpy's and libm's exp stay below the
+    # tolerance; at the default step this chaotic-ish compensated run amplifies them to
+    # ~7e-12 m (0.007 nm). The equivalence under test does not depend on the step size.
+    batch = simulate_batch(sc, "compensated", [P, P], plant_params_list=plants, internal_dt_s=FINE_DT)
     for i, pp in enumerate(plants):
-        ref = simulate(sc, "compensated", P, plant_params=pp)
+        ref = simulate(sc, "compensated", P, plant_params=pp, internal_dt_s=FINE_DT)
         for field in COMPARED:
             assert_trace_close(ref.trace[field], batch["trace"][field][i], field, f"mismatch/{i}")
 
 
 def test_command_delay_matches_scalar():
     sc = SCENARIOS["step"]
-    batch = simulate_batch(sc, "compensated", [P, SETS["mass+20%"]], command_delay_s=3e-4, trace_fields=COMPARED)
+    batch = simulate_batch(sc, "compensated", [P, SETS["mass+20%"]], command_delay_s=3e-4, trace_fields=COMPARED, internal_dt_s=FINE_DT)
     for i, p in enumerate([P, SETS["mass+20%"]]):
-        ref = simulate(sc, "compensated", p, command_delay_s=3e-4)
+        ref = simulate(sc, "compensated", p, command_delay_s=3e-4, internal_dt_s=FINE_DT)
         for field in COMPARED:
             assert_trace_close(ref.trace[field], batch["trace"][field][i], field, f"delay/{i}")
 
@@ -185,7 +190,7 @@ def test_batch_plant_equals_scalar_plant_open_loop_member_substeps():
         for i, pl in enumerate(plants):
             assert hyd[i] == pytest.approx(pl.hydraulic_force_n(), rel=1e-9, abs=1e-6)
             assert fr[i] == pytest.approx(pl.friction_force_n(), rel=1e-9, abs=1e-6)
-    assert max(counts_seen) > 4 and 4 in counts_seen  # the rule really differed between members
+    assert max(counts_seen) > N0 and N0 in counts_seen  # the rule really differed between members
     assert hit_stop
 
 
@@ -196,7 +201,7 @@ def test_max_substeps_integrates_every_member_at_least_as_finely():
     bp = BatchPlant([quiet, hard], substeps="max")
     counts = bp.substep_counts(np.array([0.02, 9.0]), 1e-3)
     n_hard = int(counts[1])
-    assert counts[0] == 4 and n_hard > 4
+    assert counts[0] == N0 and n_hard > N0
     scalar_quiet = CylinderPlant(quiet)
     fine_quiet = CylinderPlant(quiet, internal_dt_s=1e-3 / n_hard)
     for k in range(40):

@@ -160,3 +160,19 @@ def test_shipped_realistic_sensor_file_matches_the_code():
 
     path = Path(__file__).resolve().parents[1] / "params" / "realistic-sensors.toml"
     assert load_params(path).sensors == SensorParams.realistic()
+
+
+def test_nan_command_is_the_null_command():
+    a, b = CylinderPlant(P), CylinderPlant(P)
+    for _ in range(20):
+        a.step(float("nan"), 1e-3)
+        b.step(0.0, 1e-3)
+    assert a.state == b.state
+
+
+def test_substeps_follow_a_spool_still_open_after_the_command_dropped():
+    plant = CylinderPlant(P.replace(valve__spool_time_constant_s=2e-3))
+    for _ in range(200):
+        plant.step(10.0, 1e-3)
+    assert plant.state.spool_v > 9.0
+    assert plant._substeps(0.0, 1e-3) == plant._substeps(plant.state.spool_v, 1e-3) > 2
