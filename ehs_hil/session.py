@@ -1,0 +1,639 @@
+"""Controller side of the bridge: a pure session core, stepped by frames and time.
+
+    session = ControllerSession(params, "compensated", scenarios.step(), period_s=1e-3, mode="lockstep")
+    out = session.on_frame(arbitration_id, data, arrival_s)   # -> [(arbitration_id, data), ...]
+    out = session.on_tick(now_s)                                # supervision
+    session.command_sent(sent_s)                                # shell: after sending a DriveCommand
+    session.finished, session.exit_status, session.result()
+
+No I/O and no clock: `arrival_s` / `now_s` / `sent_s` are seconds on one clock chosen by
+the shell (`ehs_hil.cli.run` uses `time.time()` and the frames' kernel timestamps), so a
+recorded log can drive it too. It never sees a `can.Message`, only IDs and bytes.
+
+Phases:
+    CONNECTING  wait for a DriveStatus (connect timeout -> FAULT CONNECT_TIMEOUT)
+    ARMING      one command per sensor sample, walking the drive's state machine with
+                rising edges, one step per frame: INIT -> DISABLE; DISABLED -> HOLD;
+                HOLD -> ENABLE_ACTIVE (valve 0 V). A drive in FAULT gets one FAULT_RESET
+                edge (at most 3 tries) unless `fault_reset=False`. A step not confirmed
+                by a DriveStatus within ARM_RETRY_SAMPLES samples is retried by dropping
+                one level for one frame (a new edge). Arm timeout -> FAULT ARM_TIMEOUT.
+    RUNNING     starts at the first sensor sample whose PositionFeedback arrives after a
+                DriveStatus saying ACTIVE: scenario t = 0 there, controller.reset(measured
+                position), setpoint = that position + scenario.setpoint(t). Per paired
+                sample (PositionFeedback, then the PressureFeedback that follows it):
+                controller.update, soft position limit, saturation, rate limit,
+                DriveCommand(ENABLE_ACTIVE, u); ControllerDiag* every `diag_every` samples.
+                After the scenario's round(duration / period) + 1 samples (as `simulate`)
+                -> DISARMING.
+    DISARMING   DriveCommand(DISABLE, 0 V) per sample until a DriveStatus says DISABLED
+                (or INIT/FAULT) -> DONE; `disarm_timeout_s` -> DONE with a warning.
+    DONE, FAULT terminal. Entering FAULT sends one DriveCommand(DISABLE, 0 V).
+
+Supervision (exact rules):
+  * Sensor timeout, real time: FAULT SENSOR_TIMEOUT when `now - a > sensor_timeout_cycles
+    * period` (3 periods), where `a` is the arrival of the PositionFeedback of the last
+    complete, accepted, new sample (both frames E2E-accepted, SampleIndex advanced). A
+    frame that fails E2E counts as not received, a repeated SampleIndex as stale (not
+    new), so missing, invalid and stale data all end here, with the rejected frames by
+    kind in the message. The shell checks at least every period, so the fault and the
+    null command go out at most 3 periods after the last good sample.
+  * Sensor timeout, lock step: the same rule with `lockstep_timeout_s` (0.5 s) of wall time.
+    A repeated sample (the drive re-sends while it waits) re-sends the last command once
+    per `lockstep_resend_s`, so a lost frame costs a re-send, not the run; a SampleIndex
+    jump while RUNNING is FAULT SEQUENCE.
+  * Drive status: FAULT -> FAULT DRIVE_FAULT (the drive's fault code in the message);
+    leaving ACTIVE while RUNNING -> FAULT DRIVE_STATE.
+  * Soft position limit |x| > position_limit_fraction * stroke_half (0.9) -> FAULT
+    POSITION_LIMIT (ARMING and RUNNING).
+  * Command: saturation at +-valve.saturation_v, then rate limit |du| <= rate_limit_v_per_s
+    * period (default 2e4 V/s; the nominal step needs at most 3.1e3 V/s, see
+    docs/bridge.md); both counted. A non-finite command -> FAULT CONTROLLER.
+  * Mode check: in real time, the mean interval of the first 32 samples must lie within
+    0.6..1.6 periods, else FAULT MODE_MISMATCH (a lock-step drive, or another period);
+    in lock step, a new SampleIndex before any command was sent is FAULT MODE_MISMATCH.
+
+Trace: the columns of `ehs_hil.simulation.TRACE_FIELDS`. Over the bus `position_m` is the
+measured position (the truth is not on the wire; it equals `measured_position_m`),
+`p1_pa`/`p2_pa` the measured pressures, and `velocity_m_per_s`, `friction_force_n`,
+`z_m` are NaN. Extra columns: `sample_index`, `latency_s`.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .controller import Measurement, make_controller
+from .metrics import scenario_metrics
+from .params import SystemParams
+from .protocol import (
+    Codec,
+    Command,
+    ControlBit,
+    ControllerDiagAdaptation,
+    ControllerDiagObserver,
+    ControllerDiagTiming,
+    ControllerDiagTracking,
+    DriveCommand,
+    DriveState,
+    DriveStatus,
+    E2ESession,
+    FaultCode,
+    control_word,
+)
+from .scenarios import Scenario
+from .simulation import TRACE_FIELDS
+
+__all__ = ["Phase", "SessionLimits", "SessionFault", "ControllerSession", "EXTRA_TRACE_FIELDS", "timing_summary"]
+
+log = logging.getLogger(__name__)
+
+MODES = ("realtime", "lockstep")
+EXTRA_TRACE_FIELDS = ("sample_index", "latency_s")
+ARM_RETRY_SAMPLES = 25  # > status gap (10) + cyclic status (10) + slack
+MAX_FAULT_RESETS = 3
+MODE_CHECK_SAMPLES = 32
+SAMPLE_MODULO = 65536
+
+_DISABLE = control_word(Command.DISABLE)
+_HOLD = control_word(Command.HOLD)
+_ACTIVE = control_word(Command.ENABLE_ACTIVE)
+_RESET = control_word(Command.FAULT_RESET)
+_LOWER = {_HOLD: _DISABLE, _ACTIVE: _HOLD}
+
+
+class Phase(enum.Enum):
+    CONNECTING = "CONNECTING"
+    ARMING = "ARMING"
+    RUNNING = "RUNNING"
+    DISARMING = "DISARMING"
+    DONE = "DONE"
+    FAULT = "FAULT"
+
+
+@dataclass(frozen=True)
+class SessionLimits:
+    position_limit_fraction: float = 0.9  # soft limit: fraction of the half stroke
+    rate_limit_v_per_s: float = 2e4
+    sensor_timeout_cycles: int = 3  # real time
+    lockstep_timeout_s: float = 0.5  # lock step, wall time
+    lockstep_resend_s: float = 0.05  # the drive's re-send interval while waiting
+    connect_timeout_s: float = 5.0
+    arm_timeout_s: float = 2.0
+    disarm_timeout_s: float = 1.0
+    fault_reset: bool = True
+    diag_every: int = 10
+
+
+@dataclass(frozen=True)
+class SessionFault:
+    kind: str  # FaultCode name where one fits, else CONNECT_TIMEOUT, ARM_TIMEOUT, DRIVE_FAULT, ...
+    detail: str
+    phase: Phase
+    t_s: float | None  # scenario time of the last sample, when RUNNING
+
+    @property
+    def message(self) -> str:
+        where = f"at t={self.t_s:.3f} s" if self.t_s is not None else f"during {self.phase.value}"
+        return f"FAULT {self.kind}: {self.detail} {where}"
+
+
+def _pct(values, q: float) -> float:
+    return float(np.percentile(values, q)) if len(values) else math.nan
+
+
+def timing_summary(period_s: float, arrivals: list[float], sends: list[float], latencies: list[float],
+                   missed: int, mode: str) -> dict[str, Any]:
+    """Timing statistics in microseconds (JSON-ready, NaN where there is no data)."""
+    a = np.asarray(arrivals, dtype=float)
+    s = np.asarray(sends, dtype=float)
+    lat = np.asarray(latencies, dtype=float) * 1e6
+    out: dict[str, Any] = {"mode": mode, "period_us": period_s * 1e6, "samples": int(a.size)}
+    for name, times in (("sample_period", a), ("loop_period", s)):
+        d = np.diff(times) * 1e6 if times.size > 1 else np.zeros(0)
+        dev = np.abs(d - period_s * 1e6)
+        out[f"{name}_us"] = {
+            "mean": float(d.mean()) if d.size else math.nan,
+            "std": float(d.std()) if d.size else math.nan,
+            "min": float(d.min()) if d.size else math.nan,
+            "max": float(d.max()) if d.size else math.nan,
+        }
+        if mode == "lockstep":  # no clock to keep: the period is the round trip
+            out[f"{name}_jitter_us"] = {"p99": math.nan, "max": math.nan}
+        else:
+            out[f"{name}_jitter_us"] = {"p99": _pct(dev, 99), "max": float(dev.max()) if dev.size else math.nan}
+    out["latency_us"] = {
+        "p50": _pct(lat, 50), "p99": _pct(lat, 99),
+        "max": float(lat.max()) if lat.size else math.nan,
+        "mean": float(lat.mean()) if lat.size else math.nan,
+    }
+    out["missed_deadlines"] = int(missed)
+    out["deadline_us"] = period_s * 1e6
+    return out
+
+
+class ControllerSession:
+    """Pure controller-side core (module docstring)."""
+
+    def __init__(
+        self,
+        params: SystemParams | None,
+        controller_kind: str,
+        scenario: Scenario,
+        period_s: float = 1e-3,
+        mode: str = "realtime",
+        codec: Codec | None = None,
+        limits: SessionLimits | None = None,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, not {mode!r}")
+        self.params = params or SystemParams()
+        self.controller_kind = controller_kind
+        self.controller = make_controller(controller_kind, self.params, period_s)
+        self.scenario = scenario
+        self.period_s = float(period_s)
+        self.mode = mode
+        self.lockstep = mode == "lockstep"
+        self.limits = limits or SessionLimits()
+        self.e2e = E2ESession.controller(codec or Codec())
+        codec = self.e2e.codec
+        self._pos_id = codec.frame_id("PositionFeedback")
+        self._press_id = codec.frame_id("PressureFeedback")
+        self._status_id = codec.frame_id("DriveStatus")
+        self.command_id = codec.frame_id("DriveCommand")
+        self.n_samples = int(round(scenario.duration_s / self.period_s)) + 1
+        self._usat = self.params.valve.saturation_v
+        self._du_max = self.limits.rate_limit_v_per_s * self.period_s
+        self._x_limit = self.limits.position_limit_fraction * self.params.cylinder.stroke_half_m
+
+        self.phase = Phase.CONNECTING
+        self.fault: SessionFault | None = None
+        self.warnings: list[str] = []
+        self.stop_signal: str | None = None
+        self.drive_status: DriveStatus | None = None
+        self.drive_fault_at_connect: str | None = None
+        self._first_s: float | None = None
+        self._phase_s: float | None = None
+        self._pending_pos = None  # (PositionFeedback, arrival_s)
+        self._last_index: int | None = None
+        self._last_sample_s: float | None = None
+        self._rejected_since: dict[str, int] = {}
+        self._samples_seen = 0
+        self._arrivals_check: list[float] = []
+        self._last_word = _DISABLE
+        self._last_command: DriveCommand | None = None
+        self._last_command_s: float | None = None
+        self._arm_target: int | None = None
+        self._arm_since = 0
+        self._fault_resets = 0
+        self._last_reset_sample = -(10**9)
+        self._active_seen = False
+        # running
+        self._k = 0
+        self._start_m = 0.0
+        self.t0_sample_index: int | None = None
+        self._u_prev = 0.0
+        self._awaiting_send: float | None = None
+        self._rows: dict[str, list[float]] = {name: [] for name in TRACE_FIELDS + EXTRA_TRACE_FIELDS}
+        # counters and timing
+        self.counters = {
+            "stale_samples": 0, "lost_samples": 0, "unpaired_frames": 0, "resent_commands": 0,
+            "saturated_commands": 0, "rate_limited_commands": 0, "status_frames": 0,
+            "fault_resets": 0,
+        }
+        self._arrivals: list[float] = []
+        self._sends: list[float] = []
+        self._latencies: list[float] = []
+        self._missed = 0
+        self._last_period_us = 0.0
+        self._last_latency_us = 0.0
+
+    # -- outcome ------------------------------------------------------------------
+
+    @property
+    def finished(self) -> bool:
+        return self.phase in (Phase.DONE, Phase.FAULT)
+
+    @property
+    def completed(self) -> bool:
+        """The whole scenario ran and the drive was brought back (or disarm timed out)."""
+        return self.phase is Phase.DONE and self._k >= self.n_samples and self.stop_signal is None
+
+    @property
+    def exit_status(self) -> int:
+        if self.stop_signal == "SIGINT":
+            return 130
+        if self.stop_signal == "SIGTERM":
+            return 143
+        return 0 if self.completed else 1
+
+    @property
+    def scenario_time_s(self) -> float | None:
+        return (self._k - 1) * self.period_s if self._k > 0 else None
+
+    # -- inputs -------------------------------------------------------------------
+
+    def on_frame(self, arbitration_id: int, data: bytes, arrival_s: float) -> list[tuple[int, bytes]]:
+        if self._first_s is None:
+            self._first_s = self._phase_s = arrival_s
+        if self.finished:
+            return []
+        decoded = self.e2e.decode(arbitration_id, data)
+        if arbitration_id == self._pos_id:
+            if decoded.record is None:
+                self._note_rejected(decoded)
+                return []
+            if self._pending_pos is not None:
+                self.counters["unpaired_frames"] += 1
+            self._pending_pos = (decoded.record, arrival_s)
+            return []
+        if arbitration_id == self._press_id:
+            pending, self._pending_pos = self._pending_pos, None
+            if decoded.record is None:
+                self._note_rejected(decoded)  # the sample is not received
+                return []
+            if pending is None:
+                self.counters["unpaired_frames"] += 1
+                return []
+            return self._on_sample(pending[0], decoded.record, pending[1], arrival_s)
+        if arbitration_id == self._status_id:
+            if decoded.record is None:
+                self._note_rejected(decoded)
+                return []
+            return self._on_status(decoded.record, arrival_s)
+        return []
+
+    def on_tick(self, now_s: float) -> list[tuple[int, bytes]]:
+        if self._first_s is None:
+            self._first_s = self._phase_s = now_s
+        phase = self.phase
+        if phase in (Phase.DONE, Phase.FAULT):
+            return []
+        lim = self.limits
+        if phase is Phase.CONNECTING:
+            if now_s - self._first_s > lim.connect_timeout_s:
+                return self._fault("CONNECT_TIMEOUT",
+                                   f"no DriveStatus within {lim.connect_timeout_s:g} s: is `ehs-hil target` "
+                                   f"running on this bus (same interface, channel and --mode)?")
+            return []
+        ref = self._last_sample_s if self._last_sample_s is not None else self._phase_s
+        elapsed = now_s - ref
+        if self.lockstep:
+            if elapsed > lim.lockstep_timeout_s:
+                return self._fault("SENSOR_TIMEOUT", f"no {self._missing_frame()} for {elapsed:.2f} s "
+                                   f"(lock step, timeout {lim.lockstep_timeout_s:g} s){self._rejected_text()}")
+        elif elapsed > lim.sensor_timeout_cycles * self.period_s:
+            cycles = int(elapsed / self.period_s)
+            return self._fault("SENSOR_TIMEOUT", f"no {self._missing_frame()} for {cycles} cycles "
+                               f"({elapsed * 1e3:.1f} ms){self._rejected_text()}")
+        if phase is Phase.ARMING and now_s - self._phase_s > lim.arm_timeout_s:
+            state = self.drive_status.drive_state.name if self.drive_status else "unknown"
+            return self._fault("ARM_TIMEOUT", f"drive did not reach ACTIVE within {lim.arm_timeout_s:g} s (state {state})")
+        if phase is Phase.DISARMING and now_s - self._phase_s > lim.disarm_timeout_s:
+            self.warnings.append(f"drive did not confirm DISABLED within {lim.disarm_timeout_s:g} s")
+            self._enter(Phase.DONE, now_s)
+        return []
+
+    def next_deadline_s(self) -> float | None:
+        """Latest time the shell must call on_tick (the sensor-timeout instant)."""
+        if self.finished or self.phase is Phase.CONNECTING:
+            return None
+        ref = self._last_sample_s if self._last_sample_s is not None else self._phase_s
+        if ref is None:
+            return None
+        limit = self.limits.lockstep_timeout_s if self.lockstep else self.limits.sensor_timeout_cycles * self.period_s
+        return ref + limit
+
+    def expected_sample_s(self) -> float | None:
+        """Real time: when the next sensor sample is due (last arrival + one period)."""
+        if self.lockstep or self._last_sample_s is None or self.finished or self.phase is Phase.CONNECTING:
+            return None
+        return self._last_sample_s + self.period_s
+
+    def command_sent(self, sent_s: float) -> None:
+        """The shell sent the DriveCommand the last sample produced, at `sent_s`."""
+        arrival, self._awaiting_send = self._awaiting_send, None
+        if arrival is None:
+            return
+        latency = sent_s - arrival
+        if self._sends:
+            self._last_period_us = (sent_s - self._sends[-1]) * 1e6
+        self._sends.append(sent_s)
+        self._latencies.append(latency)
+        self._last_latency_us = latency * 1e6
+        if latency > self.period_s:
+            self._missed += 1
+        if self._rows["latency_s"]:
+            self._rows["latency_s"][-1] = latency
+
+    def stop(self, signal_name: str, now_s: float) -> list[tuple[int, bytes]]:
+        """SIGINT/SIGTERM: null command and DISABLE now; then DISARMING until DISABLED."""
+        self.stop_signal = signal_name
+        if self.finished:
+            return []
+        frames = [self._command(_DISABLE, 0.0)]
+        if self.phase is Phase.CONNECTING:
+            self._enter(Phase.DONE, now_s)
+        else:
+            self._enter(Phase.DISARMING, now_s)
+        return frames
+
+    # -- internals ----------------------------------------------------------------
+
+    def _enter(self, phase: Phase, now_s: float | None) -> None:
+        if phase is not self.phase:
+            log.debug("phase %s -> %s", self.phase.value, phase.value)
+        self.phase = phase
+        self._phase_s = now_s
+
+    def _fault(self, kind: str, detail: str, now_s: float | None = None) -> list[tuple[int, bytes]]:
+        self.fault = SessionFault(kind, detail, self.phase, self.scenario_time_s if self._k else None)
+        log.warning("%s", self.fault.message)
+        self._enter(Phase.FAULT, now_s)
+        return [self._command(_DISABLE, 0.0)]
+
+    def _command(self, word: int, valve_v: float) -> tuple[int, bytes]:
+        cmd = DriveCommand(word, valve_v)
+        self._last_word = word
+        self._last_command = cmd
+        return self.e2e.encode(cmd)
+
+    def _note_rejected(self, decoded) -> None:
+        kind = decoded.status.name if decoded.status is not None else "MALFORMED"
+        self._rejected_since[kind] = self._rejected_since.get(kind, 0) + 1
+
+    def _rejected_text(self) -> str:
+        if not self._rejected_since:
+            return ""
+        kinds = ", ".join(f"{k} {n}" for k, n in sorted(self._rejected_since.items()))
+        return f"; rejected frames: {kinds}"
+
+    def _missing_frame(self) -> str:
+        return "PressureFeedback" if self._pending_pos is not None else "PositionFeedback"
+
+    def _on_status(self, st: DriveStatus, now_s: float) -> list[tuple[int, bytes]]:
+        self.drive_status = st
+        self.counters["status_frames"] += 1
+        state = st.drive_state
+        phase = self.phase
+        if phase is Phase.CONNECTING:
+            log.info("drive found: %s", state.name)
+            if state is DriveState.FAULT:
+                self.drive_fault_at_connect = _fault_name(st.fault_code)
+            self._enter(Phase.ARMING, now_s)
+            self._last_sample_s = None
+        elif phase is Phase.ARMING:
+            if state is DriveState.ACTIVE:
+                self._active_seen = True
+        elif phase is Phase.RUNNING:
+            if state is DriveState.FAULT:
+                return self._fault("DRIVE_FAULT", f"drive reported FAULT {_fault_name(st.fault_code)} "
+                                   f"(code {st.fault_code})", now_s)
+            if state is not DriveState.ACTIVE:
+                return self._fault("DRIVE_STATE", f"drive left ACTIVE, now {state.name} "
+                                   f"(fault code {_fault_name(st.fault_code)})", now_s)
+        elif phase is Phase.DISARMING:
+            if state in (DriveState.DISABLED, DriveState.INIT):
+                self._enter(Phase.DONE, now_s)
+            elif state is DriveState.FAULT:
+                self.warnings.append(f"drive reported FAULT {_fault_name(st.fault_code)} while disabling")
+                self._enter(Phase.DONE, now_s)
+        return []
+
+    def _on_sample(self, pos, press, arrival_s: float, now_s: float) -> list[tuple[int, bytes]]:
+        idx = pos.sample_index
+        if self._last_index is not None:
+            delta = (idx - self._last_index) % SAMPLE_MODULO
+            if delta == 0 or delta > SAMPLE_MODULO // 2:
+                self.counters["stale_samples"] += 1
+                if (self.lockstep and self._last_command is not None and self.phase is not Phase.CONNECTING
+                        and now_s - (self._last_command_s or now_s) >= 0.75 * self.limits.lockstep_resend_s):
+                    self.counters["resent_commands"] += 1
+                    self._last_command_s = now_s
+                    return [self.e2e.encode(self._last_command)]
+                return []
+            if self.lockstep and self._last_command is None:
+                return self._fault("MODE_MISMATCH", "the drive advanced without a command: it is not in lock "
+                                   "step (start `ehs-hil target --mode lockstep`, or run with --mode realtime)", now_s)
+            if delta > 1:
+                if self.lockstep and self.phase is Phase.RUNNING:
+                    return self._fault("SEQUENCE", f"lock-step SampleIndex jumped from {self._last_index} to {idx}", now_s)
+                self.counters["lost_samples"] += delta - 1
+        self._last_index = idx
+        self._last_sample_s = arrival_s
+        self._rejected_since.clear()
+        self._samples_seen += 1
+        if not self.lockstep and len(self._arrivals_check) <= MODE_CHECK_SAMPLES:
+            self._arrivals_check.append(arrival_s)
+            if len(self._arrivals_check) == MODE_CHECK_SAMPLES + 1:
+                # the mean rate: a drive catching up after a stall sends a burst, but its
+                # absolute clock keeps the mean at one period
+                a = self._arrivals_check
+                mean = (a[-1] - a[0]) / MODE_CHECK_SAMPLES
+                if not 0.6 * self.period_s < mean < 1.6 * self.period_s:
+                    return self._fault("MODE_MISMATCH", f"the drive sends a sample every {mean * 1e3:.3f} ms, "
+                                       f"not every {self.period_s * 1e3:g} ms: use the same --mode and --period-s "
+                                       f"on both sides", now_s)
+        phase = self.phase
+        if phase is Phase.CONNECTING:
+            return []
+        if phase is not Phase.DISARMING and abs(pos.position_m) > self._x_limit:
+            return self._fault("POSITION_LIMIT", f"position {pos.position_m * 1e3:+.3f} mm is beyond the soft "
+                               f"limit +-{self._x_limit * 1e3:.1f} mm", now_s)
+        if phase is Phase.ARMING:
+            if not self._active_seen:
+                word = self._arm_word(now_s)
+                if isinstance(word, list):  # faulted: the null command
+                    return word
+                self._last_command_s = now_s
+                return [self._command(word, 0.0)]
+            self._enter(Phase.RUNNING, now_s)
+            self.controller.reset(pos.position_m)
+            self._start_m = pos.position_m
+            self.t0_sample_index = idx
+            log.info("RUNNING from sample %d at %.9f m", idx, pos.position_m)
+        if self.phase is Phase.RUNNING:
+            return self._run_sample(pos, press, arrival_s, now_s)
+        # DISARMING
+        self._last_command_s = now_s
+        return [self._command(_DISABLE, 0.0)]
+
+    def _arm_word(self, now_s: float) -> int | list[tuple[int, bytes]]:
+        st = self.drive_status
+        state = st.drive_state
+        n = self._samples_seen
+        if state is DriveState.FAULT:
+            name = _fault_name(st.fault_code)
+            if not self.limits.fault_reset:
+                return self._fault("DRIVE_FAULT", f"drive is in FAULT {name} (code {st.fault_code}); run "
+                                   f"without --no-fault-reset to reset it", now_s)
+            if self._last_word & ControlBit.FAULT_RESET:
+                return _DISABLE  # let the bit fall so the next reset is a rising edge
+            if n - self._last_reset_sample > ARM_RETRY_SAMPLES:
+                if self._fault_resets >= MAX_FAULT_RESETS:
+                    return self._fault("DRIVE_FAULT", f"drive stays in FAULT {name} after "
+                                       f"{self._fault_resets} fault resets", now_s)
+                self._fault_resets += 1
+                self.counters["fault_resets"] = self._fault_resets
+                self._last_reset_sample = n
+                log.info("drive in FAULT %s: fault reset %d", name, self._fault_resets)
+                return _RESET
+            return _DISABLE
+        target = {DriveState.INIT: _DISABLE, DriveState.DISABLED: _HOLD, DriveState.HOLD: _ACTIVE}.get(state, _DISABLE)
+        if target != self._arm_target:
+            self._arm_target = target
+            self._arm_since = n
+        elif target in _LOWER and n - self._arm_since > ARM_RETRY_SAMPLES:
+            self._arm_since = n  # edge lost: drop one level for one frame, then rise again
+            return _LOWER[target]
+        return target
+
+    def _run_sample(self, pos, press, arrival_s: float, now_s: float) -> list[tuple[int, bytes]]:
+        k = self._k
+        t = k * self.period_s
+        x = pos.position_m
+        setpoint = self._start_m + self.scenario.setpoint(t)
+        out = self.controller.update(Measurement(x, press.p1_pa, press.p2_pa, press.ps_pa), setpoint)
+        u = out.command_v
+        if not math.isfinite(u):
+            self._k += 1
+            return self._fault("CONTROLLER", f"controller gave a non-finite command {u!r}", now_s)
+        if u > self._usat or u < -self._usat:
+            u = self._usat if u > 0 else -self._usat
+            self.counters["saturated_commands"] += 1
+        elif out.saturated:
+            self.counters["saturated_commands"] += 1
+        du = u - self._u_prev
+        if du > self._du_max or du < -self._du_max:
+            u = self._u_prev + (self._du_max if du > 0 else -self._du_max)
+            self.counters["rate_limited_commands"] += 1
+        self._u_prev = u
+        frames = [self._command(_ACTIVE, u)]
+        self._last_command_s = now_s
+        self._awaiting_send = arrival_s
+        self._arrivals.append(arrival_s)
+        rows = self._rows
+        nan = math.nan
+        for name, value in (
+            ("time_s", t), ("setpoint_m", setpoint), ("reference_m", out.reference_m), ("position_m", x),
+            ("measured_position_m", x), ("velocity_m_per_s", nan),
+            ("velocity_estimate_m_per_s", out.velocity_estimate_m_per_s), ("command_v", u),
+            ("p1_pa", press.p1_pa), ("p2_pa", press.p2_pa), ("hydraulic_force_n", out.hydraulic_force_n),
+            ("friction_force_n", nan), ("friction_estimate_n", out.friction_estimate_n), ("z_m", nan),
+            ("z0_hat_m", out.z0_hat_m), ("z1_hat_m", out.z1_hat_m), ("sigma0_hat", out.sigma0_hat),
+            ("sigma1_hat", out.sigma1_hat), ("beta_hat", out.beta_hat), ("sample_index", pos.sample_index),
+            ("latency_s", nan),
+        ):
+            rows[name].append(value)
+        if k % self.limits.diag_every == 0:
+            i12 = k % 4096
+            frames += [
+                self.e2e.encode(ControllerDiagTracking(out.tracking_error_m, out.friction_estimate_n, i12)),
+                self.e2e.encode(ControllerDiagObserver(out.z0_hat_m, out.z1_hat_m, i12)),
+                self.e2e.encode(ControllerDiagAdaptation(out.sigma0_hat, out.sigma1_hat, out.beta_hat)),
+                self.e2e.encode(ControllerDiagTiming(self._last_period_us, self._last_latency_us, self._missed)),
+            ]
+        self._k = k + 1
+        if self._k >= self.n_samples:
+            self._enter(Phase.DISARMING, now_s)
+        return frames
+
+    # -- results ------------------------------------------------------------------
+
+    def trace(self) -> dict[str, np.ndarray]:
+        return {name: np.asarray(values, dtype=float) for name, values in self._rows.items()}
+
+    def timing(self) -> dict[str, Any]:
+        return timing_summary(self.period_s, self._arrivals, self._sends, self._latencies, self._missed, self.mode)
+
+    def metrics(self) -> dict[str, Any]:
+        """scenario_metrics over the samples run so far ({} with fewer than 10)."""
+        tr = self.trace()
+        if tr["time_s"].size < 10:
+            return {}
+        start = self._start_m
+        try:
+            return scenario_metrics(self.scenario, tr["time_s"], tr["position_m"] - start,
+                                    tr["setpoint_m"] - start, tr["command_v"])
+        except ValueError:
+            return {}
+
+    def result(self) -> dict[str, Any]:
+        """Everything a run reports (metrics, timing, E2E, counters, outcome); no trace."""
+        status = "completed" if self.completed else ("stopped" if self.stop_signal else "fault")
+        return {
+            "status": status,
+            "exit_status": self.exit_status,
+            "fault": None if self.fault is None else {
+                "kind": self.fault.kind, "detail": self.fault.detail, "phase": self.fault.phase.value,
+                "t_s": self.fault.t_s, "message": self.fault.message},
+            "stop_signal": self.stop_signal,
+            "warnings": list(self.warnings),
+            "mode": self.mode,
+            "period_s": self.period_s,
+            "controller": self.controller_kind,
+            "scenario": self.scenario.describe(),
+            "samples_run": self._k,
+            "samples_planned": self.n_samples,
+            "t0_sample_index": self.t0_sample_index,
+            "start_position_m": self._start_m,
+            "drive_fault_at_connect": self.drive_fault_at_connect,
+            "metrics": self.metrics(),
+            "timing": self.timing(),
+            "e2e": {"violations": dict(self.e2e.violations), "lost_frames": self.e2e.lost_frames,
+                    "ignored_frames": self.e2e.ignored},
+            "counters": dict(self.counters),
+        }
+
+
+def _fault_name(code: int) -> str:
+    try:
+        return FaultCode(code).name
+    except ValueError:
+        return f"UNKNOWN_{code}"

@@ -1,0 +1,378 @@
+"""The virtual servo-valve drive on the bus: a pure core and a thin real-time shell.
+
+Core, `DriveNode` (no I/O, no clock: time comes in as `now_s`):
+
+    node = DriveNode(params, period_s=1e-3, mode="realtime")
+    out = node.on_frame(arbitration_id, data, now_s)   # -> [(arbitration_id, data), ...]
+    out = node.on_tick(now_s)                            # -> frames to send
+
+It owns the plant (`CylinderPlant`), the CiA 408-style state machine
+(`DriveStateMachine`) and the drive's E2E session. Frames out of one call are in send
+order; a DriveStatus always goes before the sensor frames of the same cycle, so it tells
+the controller the state in which the command for those sensors will be applied.
+
+Real time (`mode="realtime"`): the shell calls `on_tick` every period. A tick runs the
+command-timeout supervision (`command_timeout_s`, default 5 ms), advances the plant one
+period with the valve setpoint held since the last valid command (zero-order hold; null
+unless ACTIVE), samples the sensors and sends PositionFeedback then PressureFeedback.
+`on_frame` only updates the held command. The plant integrates the period that ends at the
+tick, so a command computed from sample k and received before tick k+1 acts over exactly
+the interval that follows sample k, as in `ehs_hil.simulation.simulate`.
+
+Lock step (`mode="lockstep"`): every valid DriveCommand advances the plant exactly one
+period with the setpoint the state machine derives from it, then the new sample is sent.
+Nothing moves without commands, so a run is deterministic whatever the load. Before the
+first command, and whenever no command came for `resend_interval_s` (wall time, 50 ms),
+`on_tick` re-sends the current status and sensors (same SampleIndex) so a late controller
+can connect and a lost frame is recovered. Supervision uses wall time here
+(`command_timeout_s`, default 0.5 s), since virtual time stands still without commands.
+
+Both modes: SampleIndex = number of plant steps so far, mod 65536. DriveStatus every
+`status_every` (10) cycles, and on every state change, at most one spontaneous frame per
+`status_min_gap` (10) cycles (the DBC's GenMsgDelayTime); a change inside the gap is sent
+when the gap ends, so the last state is never lost. Command frames that fail E2E are
+counted by kind (`e2e.violations`) and never applied; `max_invalid_frames` (3) in a row
+put the drive in FAULT (E2E_CRC, E2E_COUNTER or INVALID_FRAMES).
+
+Shell, `run_target(args)` (`ehs-hil target`): opens the bus with a kernel receive filter
+for DriveCommand, runs the core on a fixed-rate clock (absolute deadlines on
+`time.perf_counter`, sleep in `recv` until ~200 us before the deadline, then spin), and
+on SIGINT/SIGTERM or `--duration-s` nulls the valve, sends a DISABLED status and exits 0.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import signal
+import sys
+import time
+from typing import Any
+
+from ehs_hil.params import SystemParams
+from ehs_hil.protocol import (
+    Codec,
+    DriveState,
+    DriveStatus,
+    E2ESession,
+    E2EStatus,
+    FaultCode,
+    PositionFeedback,
+    PressureFeedback,
+    status_word,
+)
+
+from .drive import DriveStateMachine
+from .plant import DEFAULT_INTERNAL_DT_S, CylinderPlant
+
+__all__ = ["MODES", "DEFAULT_COMMAND_TIMEOUT_S", "DriveNode", "run_target"]
+
+log = logging.getLogger(__name__)
+
+MODES = ("realtime", "lockstep")
+DEFAULT_COMMAND_TIMEOUT_S = {"realtime": 5e-3, "lockstep": 0.5}
+DEFAULT_RESEND_INTERVAL_S = 0.05  # lock step: 20 Hz while waiting for a command
+SAMPLE_INDEX_MODULO = 65536
+SPIN_S = 200e-6  # real-time shell: spin for the last 200 us before a deadline
+MAX_CATCH_UP_PERIODS = 5  # real-time shell: later than this, skip ticks and count an overrun
+
+_E2E_FAULT = {
+    E2EStatus.WRONG_CRC: FaultCode.E2E_CRC,
+    E2EStatus.REPEATED: FaultCode.E2E_COUNTER,
+    E2EStatus.WRONG_SEQUENCE: FaultCode.E2E_COUNTER,
+}
+
+Frame = tuple[int, bytes]
+
+
+class DriveNode:
+    """Pure core of the virtual drive (module docstring)."""
+
+    def __init__(
+        self,
+        params: SystemParams | None = None,
+        period_s: float = 1e-3,
+        mode: str = "realtime",
+        codec: Codec | None = None,
+        command_timeout_s: float | None = None,
+        *,
+        max_invalid_frames: int = 3,
+        status_every: int = 10,
+        status_min_gap: int = 10,
+        resend_interval_s: float = DEFAULT_RESEND_INTERVAL_S,
+        internal_dt_s: float | None = None,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, not {mode!r}")
+        if not (period_s > 0 and math.isfinite(period_s)):
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        self.params = params or SystemParams()
+        self.period_s = float(period_s)
+        self.mode = mode
+        self.lockstep = mode == "lockstep"
+        self.command_timeout_s = float(command_timeout_s or DEFAULT_COMMAND_TIMEOUT_S[mode])
+        self.plant = CylinderPlant(self.params, internal_dt_s or DEFAULT_INTERNAL_DT_S)
+        self.machine = DriveStateMachine(self.command_timeout_s, max_invalid_frames)
+        self.e2e = E2ESession.drive(codec or Codec())
+        self.status_every = int(status_every)
+        self.status_min_gap = int(status_min_gap)
+        self.resend_interval_s = float(resend_interval_s)
+        self.cycle = 0  # plant steps so far
+        self.commands_applied = 0
+        self.commands_rejected = 0
+        self.resends = 0
+        self.stopped = False
+        self._sample = self.plant.sample()
+        self._last_state = self.machine.state
+        self._status_pending = True  # announce ourselves
+        self._last_spontaneous = -(10**9)
+        self._last_tick_s: float | None = None
+        self._last_send_s: float | None = None
+        self._command_id = self.e2e.codec.frame_id("DriveCommand")
+
+    # -- inputs -------------------------------------------------------------------
+
+    def on_frame(self, arbitration_id: int, data: bytes, now_s: float) -> list[Frame]:
+        if self.stopped or arbitration_id != self._command_id:
+            if not self.stopped:
+                self.e2e.decode(arbitration_id, data)  # counts unknown IDs, ignores the rest
+            return []
+        decoded = self.e2e.decode(arbitration_id, data)
+        if decoded.record is None:
+            self.commands_rejected += 1
+            self.machine.on_command_invalid(_E2E_FAULT.get(decoded.status, FaultCode.INVALID_FRAMES))
+            self._note_state()
+            return self._status(spontaneous_only=True)
+        cmd = decoded.record
+        self.machine.on_command(cmd.control_word, cmd.valve_command_v)
+        self.commands_applied += 1
+        self._note_state()
+        if not self.lockstep:
+            return self._status(spontaneous_only=True)
+        # lock step: exactly one period per valid command
+        self._last_send_s = now_s
+        self._last_tick_s = now_s
+        return self._advance()
+
+    def on_tick(self, now_s: float) -> list[Frame]:
+        if self.stopped:
+            return []
+        if not self.lockstep:
+            self.machine.tick(self.period_s)
+            self._note_state()
+            return self._advance()
+        elapsed = 0.0 if self._last_tick_s is None else max(0.0, now_s - self._last_tick_s)
+        self._last_tick_s = now_s
+        self.machine.tick(elapsed)
+        self._note_state()
+        if self._last_send_s is None or now_s - self._last_send_s >= self.resend_interval_s:
+            if self._last_send_s is not None and self.commands_applied > 0:
+                self.resends += 1
+            self._last_send_s = now_s
+            return self._status(force=True) + self._sensor_frames()
+        return self._status(spontaneous_only=True)
+
+    def stop(self) -> list[Frame]:
+        """Power down: valve null, report DISABLED, ignore everything afterwards."""
+        if self.stopped:
+            return []
+        self.stopped = True
+        record = DriveStatus(status_word(DriveState.DISABLED), int(FaultCode.NONE), DriveState.DISABLED,
+                             0.0, min(15, self.machine.rejected_frames))
+        return [self.e2e.encode(record)]
+
+    # -- state --------------------------------------------------------------------
+
+    @property
+    def state(self) -> DriveState:
+        return DriveState.DISABLED if self.stopped else self.machine.state
+
+    @property
+    def valve_setpoint_v(self) -> float:
+        return 0.0 if self.stopped else self.machine.valve_setpoint_v
+
+    @property
+    def sample_index(self) -> int:
+        return self.cycle % SAMPLE_INDEX_MODULO
+
+    def status_record(self) -> DriveStatus:
+        m = self.machine
+        return DriveStatus(m.status_word, int(m.fault_code), m.state, m.valve_setpoint_v, min(15, m.rejected_frames))
+
+    # -- internals ----------------------------------------------------------------
+
+    def _note_state(self) -> None:
+        state = self.machine.state
+        if state is not self._last_state:
+            self._last_state = state
+            self._status_pending = True
+
+    def _advance(self) -> list[Frame]:
+        self.plant.step(self.machine.valve_setpoint_v, self.period_s)
+        self.cycle += 1
+        self._sample = self.plant.sample()
+        cyclic = self.cycle % self.status_every == 0
+        return self._status(force=cyclic) + self._sensor_frames()
+
+    def _status(self, force: bool = False, spontaneous_only: bool = False) -> list[Frame]:
+        """[DriveStatus] when forced (cyclic, re-send) or a change is pending outside the gap."""
+        if not force:
+            if not self._status_pending or self.cycle - self._last_spontaneous < self.status_min_gap:
+                return []
+            self._last_spontaneous = self.cycle
+        self._status_pending = False
+        return [self.e2e.encode(self.status_record())]
+
+    def _sensor_frames(self) -> list[Frame]:
+        s = self._sample
+        return [
+            self.e2e.encode(PositionFeedback(s.position_m, self.cycle % SAMPLE_INDEX_MODULO)),
+            self.e2e.encode(PressureFeedback(s.p1_pa, s.p2_pa, s.ps_pa)),
+        ]
+
+
+# ---------------------------------------------------------------------------------------
+# Shell
+# ---------------------------------------------------------------------------------------
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def __call__(self, signum, _frame) -> None:
+        self.signum = signum
+
+
+def _percentile(values: list[float], q: float) -> float:
+    if not values:
+        return math.nan
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(round(q / 100.0 * (len(ordered) - 1))))]
+
+
+def run_target(args: Any) -> int:
+    """`ehs-hil target`: the virtual drive until SIGINT/SIGTERM or --duration-s."""
+    import can
+
+    from ehs_hil.params import load_params
+    from ehs_hil.recording import FrameRecorder
+    from ehs_hil.transport import bus_kwargs_from_args, open_bus, receive_filters
+
+    params = load_params(args.params)
+    codec = Codec()
+    mode = args.mode
+    node = DriveNode(params, args.period_s, mode, codec, args.command_timeout_s)
+    gc.collect()
+    gc.freeze()  # keep collector pauses short in the loop
+    bus = open_bus(**bus_kwargs_from_args(args), can_filters=receive_filters(["DriveCommand"], codec))
+    recorder = FrameRecorder(args.log) if args.log else None
+    if recorder is not None:
+        sys.setswitchinterval(2e-4)  # the writer thread must not hold the GIL for 5 ms
+    from ehs_hil.cli.run import set_realtime_priority
+
+    warning = set_realtime_priority(getattr(args, "rt_priority", 0))
+    if warning:
+        print(f"ehs-hil target: warning: {warning}", file=sys.stderr)
+    spin_s = getattr(args, "spin_us", SPIN_S * 1e6) * 1e-6
+    stop = _Stop()
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    print(f"ehs-hil target: virtual drive on {bus.channel_info}, mode {mode}, period "
+          f"{args.period_s * 1e3:g} ms, command timeout {node.command_timeout_s * 1e3:g} ms"
+          + (f", log {args.log}" if args.log else ""), file=sys.stderr, flush=True)
+    stats = {"send_errors": 0, "overruns": 0, "lateness_s": []}
+
+    def send(frames: list[Frame]) -> None:
+        for arbitration_id, data in frames:
+            msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False,
+                              timestamp=time.time(), is_rx=False)
+            try:
+                bus.send(msg)
+            except can.CanError as exc:
+                stats["send_errors"] += 1
+                if stats["send_errors"] == 1:
+                    log.warning("send failed: %s", exc)
+                continue
+            if recorder is not None:
+                recorder.record(msg)
+
+    def handle(msg) -> None:
+        if recorder is not None:
+            recorder.record(msg)
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        send(node.on_frame(msg.arbitration_id, msg.data, time.time()))
+
+    end = time.perf_counter() + args.duration_s if args.duration_s else math.inf
+    try:
+        if mode == "realtime":
+            _realtime_loop(node, bus, send, handle, stop, end, stats, spin_s)
+        else:
+            _lockstep_loop(node, bus, send, handle, stop, end)
+    except can.CanError as exc:
+        print(f"ehs-hil target: bus error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        try:
+            send(node.stop())
+        except Exception:  # the bus may be gone
+            pass
+        if recorder is not None:
+            recorder.close()
+        bus.shutdown()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        late = stats["lateness_s"]
+        summary = (f"ehs-hil target: stopped ({signal.Signals(stop.signum).name if stop.signum else 'duration'}) "
+                   f"after {node.cycle} cycles; state {node.machine.state.name}"
+                   + (f" fault {node.machine.fault_code.name}" if node.machine.fault_code else "")
+                   + f"; commands {node.commands_applied} applied, {node.commands_rejected} rejected")
+        if late:
+            summary += (f"; tick lateness p50 {_percentile(late, 50) * 1e6:.0f} us, p99 "
+                        f"{_percentile(late, 99) * 1e6:.0f} us, max {max(late) * 1e6:.0f} us, "
+                        f"overruns {stats['overruns']}")
+        if recorder is not None:
+            summary += f"; log {recorder.written} frames"
+        print(summary, file=sys.stderr, flush=True)
+    return 0
+
+
+def _realtime_loop(node, bus, send, handle, stop, end, stats, spin_s=SPIN_S) -> None:
+    period = node.period_s
+    clock = time.perf_counter
+    deadline = clock() + period
+    late = stats["lateness_s"]
+    while stop.signum is None:
+        now = clock()
+        remaining = deadline - now
+        if remaining > spin_s:
+            msg = bus.recv(timeout=remaining - spin_s)
+            if msg is not None:
+                handle(msg)
+            continue
+        while clock() < deadline:  # short spin, still serving frames
+            msg = bus.recv(timeout=0.0)
+            if msg is not None:
+                handle(msg)
+        now = clock()
+        if now >= end:
+            return
+        lateness = now - deadline
+        if len(late) < 2_000_000:
+            late.append(lateness)
+        send(node.on_tick(time.time()))
+        deadline += period
+        if clock() - deadline > MAX_CATCH_UP_PERIODS * period:
+            stats["overruns"] += 1
+            deadline = clock() + period
+
+
+def _lockstep_loop(node, bus, send, handle, stop, end) -> None:
+    clock = time.perf_counter
+    poll = min(0.01, node.resend_interval_s / 5)
+    while stop.signum is None and clock() < end:
+        msg = bus.recv(timeout=poll)
+        if msg is not None:
+            handle(msg)
+        send(node.on_tick(time.time()))
