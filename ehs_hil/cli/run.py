@@ -1,0 +1,332 @@
+"""`ehs-hil run`: the controller process. Connects to a drive over CAN, arms it, runs a
+scenario, disarms it, writes the result (same format as `ehs-hil simulate`).
+
+    ehs-hil run --scenario step --controller compensated --json out/run.json --plot out/run.png
+    ehs-hil run --scenario ramp --controller pid -i socketcan -c vcan0 --mode lockstep
+
+The loop is `ehs_hil.session.ControllerSession` (pure) driven by this shell: read
+(`bus.recv`, with a timeout that ends at the next supervision deadline, at most one
+period), update (`session.on_frame` / `on_tick`), write (`bus.send`, the command right
+after the PressureFeedback that completes a sample). Exit 0 when the scenario completed;
+1 with `ehs-hil run: FAULT ...` on a fault; 130 / 143 on SIGINT / SIGTERM, after the null
+command and DISABLE went out; 2 for a usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import logging
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from ..controller import CONTROLLER_KINDS
+from ..transport import add_bus_arguments
+from .main import CliError
+
+log = logging.getLogger(__name__)
+
+# frame timestamps further than this from time.time() are not on our clock (some
+# hardware interfaces count from power-up): use the time of recv instead
+_TIMESTAMP_SANITY_S = 1.0
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.count = 0
+
+    def __call__(self, signum, _frame) -> None:
+        self.signum = signum
+        self.count += 1
+
+
+def set_realtime_priority(priority: int) -> str | None:
+    """SCHED_FIFO at `priority` for this process (best effort); a warning text if refused."""
+    if not priority:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (AttributeError, OSError, ValueError) as exc:
+        return f"cannot set SCHED_FIFO priority {priority} ({exc}); running with normal priority"
+    return None
+
+
+def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: float = 0.0) -> dict[str, Any]:
+    """Drive `session` over `bus` until it finishes; returns shell statistics.
+
+    `spin_s` > 0 (real time): from `spin_s` before the next sample is due, poll the bus
+    instead of sleeping in select, which saves the wake-up latency (tens of us on a VM)
+    at the cost of CPU. Shared by `ehs-hil run`, the tests and tools/bench_bridge.py.
+    """
+    import can
+
+    stop = stop or _Stop()
+    stats = {"send_errors": 0, "frames_sent": 0, "frames_received": 0}
+    command_id = session.command_id
+    period = session.period_s
+    idle_timeout = period if not session.lockstep else 0.02
+    clock = time.time
+
+    def send(frames) -> None:
+        for arbitration_id, data in frames:
+            msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False,
+                              timestamp=clock(), is_rx=False)
+            try:
+                bus.send(msg)
+            except can.CanError as exc:
+                stats["send_errors"] += 1
+                if stats["send_errors"] == 1:
+                    log.warning("send failed: %s", exc)
+                continue
+            if arbitration_id == command_id:
+                session.command_sent(clock())
+            stats["frames_sent"] += 1
+            if recorder is not None:
+                recorder.record(msg)
+
+    # Frames queued while this process was starting are old news (their arrival times
+    # would read as a stalled drive): start from an empty queue.
+    while bus.recv(timeout=0.0) is not None:
+        stats["frames_received"] += 1
+    handled = 0
+    while not session.finished:
+        if stop.count > handled:
+            handled = stop.count
+            name = signal.Signals(stop.signum).name
+            send(session.stop(name, clock()))
+            if handled >= 2:  # second signal: do not wait for the drive's confirmation
+                break
+        timeout = idle_timeout
+        deadline = session.next_deadline_s()
+        now = clock()
+        if deadline is not None:
+            timeout = min(timeout, max(0.0, deadline - now) + 20e-6)
+        if spin_s > 0.0:
+            expected = session.expected_sample_s()
+            if expected is not None:
+                if now >= expected - spin_s:
+                    if now < expected + period:  # spin window; a sample later than that is no reason to burn CPU
+                        timeout = 0.0
+                else:
+                    timeout = min(timeout, expected - spin_s - now)
+        msg = bus.recv(timeout=timeout)
+        if msg is not None:
+            stats["frames_received"] += 1
+            if recorder is not None:
+                recorder.record(msg)
+            if not (msg.is_error_frame or msg.is_remote_frame):
+                now = clock()
+                arrival = msg.timestamp if abs(msg.timestamp - now) < _TIMESTAMP_SANITY_S else now
+                send(session.on_frame(msg.arbitration_id, msg.data, arrival))
+        send(session.on_tick(clock()))
+    return stats
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if args.controller not in CONTROLLER_KINDS:
+        raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+    for opt in ("period_s", "connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles"):
+        value = getattr(args, opt)
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise CliError(f"--{opt.replace('_', '-')} must be > 0, got {value!r}")
+    if args.period_s > 0.1:
+        raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
+    for opt, path in (("--json", args.json), ("--plot", args.plot)):
+        if path and Path(path).is_dir():
+            raise CliError(f"{opt} {path} is a directory; give a file name")
+    if args.json and not args.json.endswith(".json"):
+        raise CliError(f"--json {args.json}: the file name must end in .json (the trace goes next to it as .trace.csv)")
+
+
+def timing_line(timing: dict) -> str:
+    lat, jit = timing["latency_us"], timing["loop_period_jitter_us"]
+
+    def us(v):
+        return "n/a" if v is None or not math.isfinite(v) else f"{v:.0f} us"
+
+    return (f"timing ({timing['mode']}): latency p50 {us(lat['p50'])}, p99 {us(lat['p99'])}, max {us(lat['max'])}; "
+            f"loop period jitter p99 {us(jit['p99'])}, max {us(jit['max'])}; "
+            f"missed deadlines {timing['missed_deadlines']} of {timing['samples']}")
+
+
+def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=None, plot_path=None,
+                spin_s: float = 0.0, handle_signals: bool = True, params_file=None):
+    """Open the bus, drive `session` to its end, write the result files; returns the Result.
+
+    The Result (kind "run") carries the session's outcome in `extra` (status, fault,
+    timing, e2e, counters, bus). Raises TransportError / RecorderError before anything was
+    sent. A bus that fails mid-run ends the session as FAULT BUS_ERROR.
+    """
+    from ..recording import FrameRecorder
+    from ..session import Phase, SessionFault
+    from ..transport import describe_bus, open_bus, receive_filters
+
+    gc.collect()
+    gc.freeze()  # before the bus opens: a collection here would leave a backlog of stale frames
+    bus = open_bus(**bus_kwargs, can_filters=receive_filters(
+        ("PositionFeedback", "PressureFeedback", "DriveStatus"), session.e2e.codec))
+    bus_text = getattr(bus, "channel_info", "") or describe_bus(bus)
+    try:
+        recorder = FrameRecorder(log_path) if log_path else None
+    except Exception:
+        bus.shutdown()
+        raise
+    if recorder is not None:
+        sys.setswitchinterval(2e-4)  # the writer thread must not hold the GIL for 5 ms
+    stop = _Stop()
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)} if handle_signals else {}
+    log.info("controller on %s, mode %s, %s / %s", bus_text, session.mode, session.scenario.name,
+             session.controller_kind)
+    shell: dict[str, Any] = {}
+    try:
+        shell = run_session(session, bus, recorder, stop, spin_s=spin_s)
+    except Exception as exc:  # the bus went away: still try the null command
+        import can
+
+        frames = session.stop("SIGTERM", time.time()) if not session.finished else []
+        try:
+            for arbitration_id, data in frames:
+                bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        except Exception:
+            pass
+        session.stop_signal = None
+        session.fault = SessionFault("BUS_ERROR", f"bus error: {exc}", session.phase, session.scenario_time_s)
+        session.phase = Phase.FAULT
+    finally:
+        if recorder is not None:
+            recorder.close()
+        bus.shutdown()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    result = session.result()
+    result["bus"] = bus_text
+    result["shell"] = shell
+    if recorder is not None:
+        result["log"] = {"file": str(log_path), **recorder.counters}
+    result["params_file"] = params_file
+    return _save(result, session, params, json_path, plot_path)
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    from ..params import load_params
+    from ..protocol import Codec
+    from ..recording import RecorderError
+    from ..scenarios import by_name
+    from ..session import ControllerSession, SessionLimits
+    from ..transport import TransportError, bus_kwargs_from_args
+
+    _check_args(args)
+    params = load_params(args.params)
+    scenario = by_name(args.scenario, args.duration_s)
+    limits = SessionLimits(
+        connect_timeout_s=args.connect_timeout_s,
+        fault_reset=not args.no_fault_reset,
+        rate_limit_v_per_s=args.rate_limit_v_per_s,
+        sensor_timeout_cycles=args.sensor_timeout_cycles,
+    )
+    session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, Codec(), limits)
+    warning = set_realtime_priority(args.rt_priority)
+    if warning:
+        print(f"ehs-hil run: warning: {warning}", file=sys.stderr)
+    try:
+        saved = execute_run(session, params, bus_kwargs_from_args(args), log_path=args.log, json_path=args.json,
+                            plot_path=args.plot, spin_s=args.spin_us * 1e-6, params_file=args.params)
+    except (TransportError, RecorderError) as exc:
+        raise CliError(str(exc)) from None
+    bus_text = saved.extra.get("bus", "")
+    if session.fault is not None and session.stop_signal is None:
+        print(f"ehs-hil run: {session.fault.message}", file=sys.stderr)
+    elif session.stop_signal is not None:
+        confirmed = session.drive_status is not None and session.drive_status.drive_state.name in ("DISABLED", "INIT")
+        print(f"ehs-hil run: stopped by {session.stop_signal}: null command and DISABLE sent"
+              + (" (drive confirmed DISABLED)" if confirmed else ""), file=sys.stderr)
+    elif not args.quiet:
+        from .simulate import summary_lines
+
+        lines = summary_lines(saved)
+        lines[0] += f", {args.mode} over {bus_text}"
+        for line in lines:
+            print(line)
+        print(timing_line(saved.extra["timing"]))
+        for text in session.warnings:
+            print(f"warning: {text}")
+        if args.json:
+            print(f"wrote {args.json}")
+        if args.plot:
+            print(f"wrote {args.plot}")
+    return session.exit_status
+
+
+def _save(result: dict, session, params, json_path=None, plot_path=None):
+    """The Result (kind "run"); writes JSON + trace CSV and the plot when asked."""
+    from ..results import Result, library_versions, save_result, utc_now_iso
+
+    extra = {k: v for k, v in result.items() if k not in ("metrics", "scenario", "controller", "period_s")}
+    res = Result(kind="run", scenario=session.scenario.describe(), controller=session.controller_kind,
+                 period_s=session.period_s, metrics=result["metrics"], params=params.to_dict(),
+                 trace=session.trace(), versions=library_versions(), created_utc=utc_now_iso(), extra=extra)
+    if json_path:
+        save_result(res, json_path)
+    if plot_path and res.trace["time_s"].size >= 2:
+        from ..plotting import PlottingUnavailable, plot_run
+
+        try:
+            plot_run(res, plot_path)
+        except PlottingUnavailable as exc:
+            print(f"ehs-hil run: no plot: {exc}", file=sys.stderr)
+    return res
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="run a scenario against a drive over CAN (arm, run, disarm) and report metrics and timing",
+        description=(
+            "The controller process: connect to a drive (`ehs-hil target` or a real one) over CAN, "
+            "walk it DISABLED -> HOLD -> ACTIVE, run the scenario, bring it back to DISABLED, and "
+            "report the metrics of `ehs-hil simulate` plus loop timing. Supervises its inputs: "
+            "missing, invalid or stale sensor frames give a null command and a FAULT within three "
+            "cycles. Exit 0 when the scenario completed, 1 on a fault (one line on stderr), "
+            "130/143 on SIGINT/SIGTERM after the null command and DISABLE went out."
+        ),
+    )
+    p.add_argument("--scenario", required=True, metavar="step|ramp|FILE.csv",
+                   help="step: 1 mm, 0.5 s; ramp: 0.01 mm/s for 10 s; FILE.csv: columns time_s,position_m")
+    p.add_argument("--controller", required=True, metavar="|".join(CONTROLLER_KINDS),
+                   help="compensated (the paper's adaptive LuGre compensator), uncompensated, or pid")
+    add_bus_arguments(p)
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                   help="timing mode (default realtime); the drive must use the same")
+    p.add_argument("--period-s", type=float, default=1e-3, metavar="S",
+                   help="control period (default 0.001 = 1 kHz); the drive must use the same")
+    p.add_argument("--params", metavar="FILE.toml", help="controller parameter file (TOML), as for simulate")
+    p.add_argument("--duration-s", type=float, default=None, metavar="S", help="override the scenario's duration")
+    p.add_argument("--json", metavar="OUT.json", help="write the result JSON (+ OUT.trace.csv), also on a fault")
+    p.add_argument("--plot", metavar="OUT.png", help="plot the run (needs matplotlib)")
+    p.add_argument("--log", metavar="FILE", help="record every frame sent and received (.log .asc .blf .csv .trc)")
+    p.add_argument("--connect-timeout-s", type=float, default=5.0, metavar="S",
+                   help="give up when no DriveStatus arrives within S seconds (default 5)")
+    p.add_argument("--rate-limit-v-per-s", type=float, default=2e4, metavar="V_PER_S",
+                   help="valve command rate limit (default 2e4 V/s; the nominal step needs 3.1e3)")
+    p.add_argument("--sensor-timeout-cycles", type=int, default=3, metavar="N",
+                   help="real time: FAULT SENSOR_TIMEOUT after N periods without a valid sensor sample (default 3)")
+    p.add_argument("--no-fault-reset", action="store_true",
+                   help="refuse to start when the drive is in FAULT instead of sending a fault reset")
+    add_realtime_arguments(p)
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    p.set_defaults(func=_cmd)
+
+
+def add_realtime_arguments(p: argparse.ArgumentParser, spin_default_us: float = 0.0) -> None:
+    """--rt-priority and --spin-us, shared with `ehs-hil target`."""
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run with SCHED_FIFO priority N (1-99; needs root or CAP_SYS_NICE; default 0 = normal)")
+    p.add_argument("--spin-us", type=float, default=spin_default_us, metavar="US",
+                   help=f"real time: poll instead of sleeping for the last US microseconds before a frame "
+                        f"is due (default {spin_default_us:g})")

@@ -1,0 +1,66 @@
+"""`ehs-hil target`: the virtual servo-valve drive as a process on the bus.
+
+    ehs-hil target                                  # real time, udp_multicast on loopback
+    ehs-hil target -i socketcan -c vcan0 --mode lockstep --log out/drive.blf
+
+The drive itself is sim_target.node (pure DriveNode + the run_target shell); this module
+only declares the command line. docs/bridge.md describes modes, timing and safe states.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from ..transport import add_bus_arguments
+from .main import CliError
+from .run import add_realtime_arguments
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    from sim_target.node import run_target  # composition point: the CLI wires sim_target in
+
+    from ..recording import RecorderError
+    from ..transport import TransportError
+
+    if not (math.isfinite(args.period_s) and 0 < args.period_s <= 0.1):
+        raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
+    if args.command_timeout_s is not None and not (math.isfinite(args.command_timeout_s) and args.command_timeout_s > 0):
+        raise CliError(f"--command-timeout-s must be > 0, got {args.command_timeout_s!r}")
+    if not (math.isfinite(args.spin_us) and 0 <= args.spin_us * 1e-6 < args.period_s):
+        raise CliError(f"--spin-us must be in [0, period), got {args.spin_us!r}")
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
+        raise CliError(f"--duration-s must be > 0, got {args.duration_s!r}")
+    try:
+        return run_target(args)
+    except (TransportError, RecorderError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "target",
+        help="run the virtual servo-valve drive (plant + CiA 408-style state machine) on the bus",
+        description=(
+            "Run the virtual drive until SIGINT/SIGTERM: the nonlinear cylinder plant behind a "
+            "CiA 408-style state machine (INIT, DISABLED, HOLD, ACTIVE, FAULT). It applies valve "
+            "commands only in ACTIVE, holds the valve at null otherwise, and faults "
+            "(COMMAND_TIMEOUT) when valid commands stop. realtime: own fixed-cycle clock, "
+            "zero-order hold, sensors every period. lockstep: exactly one period per valid "
+            "command frame (deterministic). On exit: valve null, DISABLED status, exit 0."
+        ),
+    )
+    add_bus_arguments(p)
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                   help="timing mode (default realtime); the controller must use the same")
+    p.add_argument("--period-s", type=float, default=1e-3, metavar="S",
+                   help="control period in seconds (default 0.001 = 1 kHz); the controller must use the same")
+    p.add_argument("--params", metavar="FILE.toml", help="plant parameter file (TOML), as for simulate")
+    p.add_argument("--log", metavar="FILE", help="record every frame sent and received (.log .asc .blf .csv .trc)")
+    p.add_argument("--command-timeout-s", type=float, default=None, metavar="S",
+                   help="FAULT COMMAND_TIMEOUT after this long without a valid command (default 0.005 in "
+                        "realtime, 0.5 s of wall time in lockstep)")
+    p.add_argument("--duration-s", type=float, default=None, metavar="S",
+                   help="stop after S seconds of wall time (for tests)")
+    add_realtime_arguments(p, spin_default_us=200.0)
+    p.set_defaults(func=_cmd)
