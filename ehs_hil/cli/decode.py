@@ -1,0 +1,186 @@
+"""`ehs-hil decode`: a CAN log (any python-can format) to time-stamped physical signals.
+
+    ehs-hil decode run.blf                               # summary only
+    ehs-hil decode run.blf -o run.csv                    # one row per frame, every signal
+    ehs-hil decode run.log -o run.csv --resample-s 0.001 # one row per ms, zero-order hold
+    ehs-hil decode run.asc -o run.csv --split            # run.<Message>.csv, one per message
+    ehs-hil decode run.blf -o run.parquet                # Parquet (needs pyarrow)
+
+Exit status: 0; 1 when the log could not be read to its end (the readable part is
+written and a warning names where it stopped); 2 for a missing or unreadable log, a DBC
+that lacks what ehs-hil needs, or bad options. docs/logs.md describes the columns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+from ..logdecode import DecodedLog, LogError, Table, decode_log, frame_rows, message_rows, resampled_rows
+from .main import CliError
+
+OUTPUT_SUFFIXES = (".csv", ".parquet")
+_PARQUET_BATCH = 65536
+
+
+def parse_messages(values: list[str] | None) -> list[str] | None:
+    """--messages A,B --messages C -> [A, B, C] (None: all)."""
+    if not values:
+        return None
+    names = [n.strip() for v in values for n in v.split(",") if n.strip()]
+    return names or None
+
+
+def write_table(table: Table, out: Path) -> int:
+    """Write a table as CSV or Parquet (by suffix); returns the number of rows."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix.lower() == ".parquet":
+        return _write_parquet(table, out)
+    n = 0
+    with out.open("w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(table.header)
+        for row in table.rows:  # None -> empty cell; floats as repr (round-trip)
+            w.writerow(row)
+            n += 1
+    return n
+
+
+def require_pyarrow():
+    try:
+        import pyarrow  # noqa: F401
+        import pyarrow.parquet  # noqa: F401
+    except ImportError:
+        raise CliError("Parquet output needs pyarrow: pip install pyarrow (or write .csv)") from None
+    return pyarrow
+
+
+def _write_parquet(table: Table, out: Path) -> int:
+    pa = require_pyarrow()
+    import pyarrow.parquet as pq
+
+    types = {"float": pa.float64(), "int": pa.int64(), "str": pa.string()}
+    schema = pa.schema([(name, types[kind]) for name, kind in zip(table.header, table.kinds)])
+    n = 0
+    with pq.ParquetWriter(str(out), schema) as writer:
+        batch: list[list] = []
+        for row in table.rows:
+            batch.append(row)
+            if len(batch) >= _PARQUET_BATCH:
+                writer.write_table(_to_arrow(pa, schema, batch))
+                n += len(batch)
+                batch = []
+        if batch or n == 0:
+            writer.write_table(_to_arrow(pa, schema, batch))
+            n += len(batch)
+    return n
+
+
+def _to_arrow(pa, schema, rows: list[list]):
+    columns = list(zip(*rows)) if rows else [[] for _ in schema]
+    return pa.Table.from_arrays([pa.array(list(c), type=f.type) for c, f in zip(columns, schema)], schema=schema)
+
+
+def split_path(out: Path, message: str) -> Path:
+    """run.csv -> run.DriveCommand.csv"""
+    return out.with_name(f"{out.stem}.{message}{out.suffix}")
+
+
+def summary_text(decoded: DecodedLog) -> str:
+    s = decoded.summary()
+    head = f"{decoded.path} ({s['format_name'] or '?'}): {s['frames']} frames over {s['duration_s']:.3f} s"
+    if s["start_utc"]:
+        head += f" from {s['start_utc']}"
+    head += ", rx/tx recorded" if s["direction_recorded"] else ", no rx/tx in this format"
+    lines = [head]
+    rows = [("message", "frames", "rate/s", "E2E violations")]
+    for name, m in s["messages"].items():
+        bad = ", ".join(f"{k} {v}" for k, v in m["violations"].items()) or "none"
+        if m["lost_frames"]:
+            bad += f" ({m['lost_frames']} lost)"
+        rate = f"{m['rate_hz']:.1f}" if m["rate_hz"] is not None else "-"
+        rows.append((name, str(m["frames"]), rate, bad))
+    w = [max(len(r[i]) for r in rows) for i in range(4)]
+    for r in rows:
+        lines.append(f"  {r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]}")
+    v = s["violations"]
+    lines.append("E2E violations: " + (", ".join(f"{k} {n}" for k, n in v.items()) + f" (total {sum(v.values())})"
+                                       if v else "none"))
+    if s["unknown_ids"]:
+        lines.append("unknown IDs: " + ", ".join(f"{k} ({n} frames)" for k, n in sorted(s["unknown_ids"].items())))
+    if s["error_frames"] or s["remote_frames"]:
+        lines.append(f"error frames: {s['error_frames']}, remote frames: {s['remote_frames']}")
+    return "\n".join(lines)
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    messages = parse_messages(args.messages)
+    out = Path(args.out) if args.out else None
+    if out is not None and out.suffix.lower() not in OUTPUT_SUFFIXES:
+        raise CliError(f"-o {out}: use a .csv or .parquet file name")
+    if args.resample_s is not None and not args.resample_s > 0:
+        raise CliError(f"--resample-s must be > 0, got {args.resample_s:g}")
+    if args.split and args.resample_s is not None:
+        raise CliError("--split writes the frames of each message; it does not combine with --resample-s")
+    if (args.split or args.resample_s is not None) and out is None:
+        raise CliError("--split and --resample-s need an output file (-o OUT.csv)")
+    if out is not None and out.suffix.lower() == ".parquet":
+        require_pyarrow()  # fail before the decoding work
+    try:
+        decoded = decode_log(args.log, args.dbc, messages=messages)
+    except LogError as exc:
+        raise CliError(str(exc)) from None
+    written = []
+    if out is not None:
+        if args.split:
+            for name, m in decoded.messages.items():
+                if len(m):
+                    p = split_path(out, name)
+                    written.append((p, write_table(message_rows(decoded, name), p), "frames of " + name))
+        elif args.resample_s is not None:
+            table = resampled_rows(decoded, args.resample_s)
+            written.append((out, write_table(table, out), f"one row per {args.resample_s:g} s, zero-order hold"))
+        else:
+            written.append((out, write_table(frame_rows(decoded), out), "one row per frame"))
+    if args.json:
+        doc = decoded.summary()
+        doc["written"] = [{"file": str(p), "rows": n} for p, n, _ in written]
+        print(json.dumps(doc, indent=2))
+    elif not args.quiet:
+        print(summary_text(decoded))
+        for p, n, what in written:
+            print(f"wrote {p}: {n} rows ({what})")
+    if decoded.problem:
+        print(f"ehs-hil decode: warning: {decoded.path}: {decoded.problem}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "decode",
+        help="decode a CAN log (candump .log, .asc, .blf, .csv, .trc, .mf4) into signals with E2E checks",
+        description=(
+            "Read a CAN log with python-can (format by extension) and decode every frame with the DBC: "
+            "physical values of every signal and, per frame, what an E2E receiver would have judged "
+            "(CRC, alive counter). Prints a summary (frames per message, E2E violations by kind, unknown "
+            "IDs, duration). With -o, writes one row per frame (all messages in one table, a column per "
+            "signal named Message.Signal), or with --resample-s one row per time step (zero-order hold of "
+            "accepted frames), or with --split one dense table per message."
+        ),
+        epilog="Columns and formats: docs/logs.md. Exit status 1: the log was cut (partial data written).",
+    )
+    p.add_argument("log", metavar="LOG", help="log file (.log .asc .blf .csv .trc .mf4, text formats also .gz)")
+    p.add_argument("--dbc", metavar="FILE", help="DBC file (default: dbc/ehs_hil.dbc); must hold the ehs-hil messages")
+    p.add_argument("-o", "--out", metavar="OUT.csv", help="output table: .csv or .parquet (pyarrow)")
+    p.add_argument("--resample-s", type=float, metavar="DT",
+                   help="one row per DT seconds from the first frame (zero-order hold) instead of one per frame")
+    p.add_argument("--messages", action="append", metavar="NAMES",
+                   help="comma-separated message names to decode (default: all); repeatable")
+    p.add_argument("--split", action="store_true", help="one file per message: OUT.<Message>.csv")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but warnings and errors")
+    p.set_defaults(func=_cmd)
