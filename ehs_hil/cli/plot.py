@@ -37,6 +37,17 @@ def timing_path(out_png: Path) -> Path:
     return out_png.with_name(f"{out_png.stem}.timing{out_png.suffix or '.png'}")
 
 
+def _hist(ax, values, color: str, label: str, step: bool) -> None:
+    """Histogram as fractions, so 100 Hz diagnostics and 1 kHz log values compare."""
+    import numpy as np
+
+    weights = np.full(len(values), 1.0 / len(values))
+    if step:
+        ax.hist(values, bins=50, weights=weights, histtype="step", lw=1.5, color=color, label=f"{label}, n={len(values)}")
+    else:
+        ax.hist(values, bins=50, weights=weights, color=color, alpha=0.5, label=f"{label}, n={len(values)}")
+
+
 def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s: float | None = None) -> Path:
     """Loop period and latency over time and as histograms; returns the PNG path."""
     import numpy as np
@@ -62,9 +73,9 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
             ax_p.plot(t[sel_p], lp[sel_p], ".", ms=3, color="tab:blue", label="loop period (ControllerDiagTiming)")
             ax_l.plot(t[sel_l], la[sel_l], ".", ms=3, color="tab:blue", label="latency (ControllerDiagTiming)")
             if np.any(sel_p):
-                ax_ph.hist(lp[sel_p], bins=50, color="tab:blue", alpha=0.8, label="loop period (diag)")
+                _hist(ax_ph, lp[sel_p], "tab:blue", "loop period (diag)", step=True)
             if np.any(sel_l):
-                ax_lh.hist(la[sel_l], bins=50, color="tab:blue", alpha=0.8, label="latency (diag)")
+                _hist(ax_lh, la[sel_l], "tab:blue", "latency (diag)", step=True)
             missed = [c["MissedDeadlines"][i] for i in rows]
             if missed:
                 notes.append(f"missed deadlines: {int(missed[-1])}")
@@ -74,12 +85,13 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
         ok = np.isfinite(lat)
         if np.any(ok):
             ax_l.plot(tl[ok], lat[ok], lw=0.6, color="tab:orange", alpha=0.7, label="latency from log timestamps")
-            ax_lh.hist(lat[ok], bins=50, color="tab:orange", alpha=0.5, label="from log timestamps")
+            _hist(ax_lh, lat[ok], "tab:orange", "from log timestamps", step=False)
             notes.append(f"log latency p50 {np.percentile(lat[ok], 50):.0f} µs, p99 {np.percentile(lat[ok], 99):.0f} µs, "
                          f"max {lat[ok].max():.0f} µs")
         interval = np.diff(tl) * 1e6
         if interval.size:
             ax_p.plot(tl[1:], interval, lw=0.6, color="tab:gray", alpha=0.7, label="sample interval from log timestamps")
+            _hist(ax_ph, interval, "tab:gray", "sample interval from log", step=False)
     ax_p.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"period {period_us:g} µs")
     ax_l.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"deadline {period_us:g} µs")
     for ax in (ax_p, ax_l):
@@ -90,7 +102,7 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
     ax_ph.set_xlabel("loop period [µs]")
     ax_lh.set_xlabel("latency [µs]")
     for ax in (ax_ph, ax_lh):
-        ax.set_ylabel("count")
+        ax.set_ylabel("fraction of samples")
         ax.grid(True, alpha=0.3)
     for ax in axes.flat:
         if ax.has_data():
