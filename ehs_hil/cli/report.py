@@ -322,11 +322,16 @@ def _cmd(args: argparse.Namespace) -> int:
                                        ("--period-s", args.period_s is not None)) if given]
         if sim_opts:
             raise CliError(f"{', '.join(sim_opts)} only apply when report runs the simulations itself (no RESULT files)")
+        from ..logdecode import LogError, is_log_file, result_from_log
+
         results = []
         for path in args.results:
             try:
-                results.append(read_result(path))
-            except ResultError as exc:
+                if is_log_file(path):
+                    results.append(result_from_log(path, args.scenario, args.controller, dbc=args.dbc))
+                else:
+                    results.append(read_result(path))
+            except (ResultError, LogError) as exc:
                 raise CliError(str(exc)) from None
     else:
         period_s = check_period(args.period_s if args.period_s is not None else 1e-3)
@@ -354,12 +359,20 @@ def register(subparsers) -> None:
             "Compare runs with the claims of Cheng & Wang 2011 (Figures 1-4). Without RESULT files, "
             "simulate the step and the ramp with the uncompensated, compensated and PID controllers "
             "first and save them into --out. With RESULT files (from `ehs-hil simulate --json` or a "
-            "CAN run), use those; scenario and controller come from each file's metadata. Writes "
+            "CAN run) or CAN logs (`--log` of `ehs-hil run`, candump, can.logger, .asc/.blf), use those; scenario and controller come from each file's metadata. Writes "
             "paper_figures.png, one PNG per run, report.md and report.json, and prints the table."
         ),
         epilog="Metric definitions: docs/metrics.md (or `ehs-hil simulate --help`).",
     )
-    p.add_argument("results", nargs="*", metavar="RESULT.json", help="result files (default: run the simulations)")
+    p.add_argument(
+        "results",
+        nargs="*",
+        metavar="RESULT.json|LOG",
+        help="result files or CAN logs (.log .asc .blf .csv .trc; default: run the simulations)",
+    )
+    p.add_argument("--scenario", default=None, help="for logs without a sidecar JSON: step, ramp or FILE.csv")
+    p.add_argument("--controller", default=None, help="for logs without a sidecar JSON: compensated, uncompensated or pid")
+    p.add_argument("--dbc", default=None, metavar="FILE", help="DBC for decoding logs (default: the project's)")
     p.add_argument("--out", default=DEFAULT_OUT_DIR, metavar="DIR", help=f"output directory (default {DEFAULT_OUT_DIR})")
     add_common_options(p)
     # None = not given, so giving it together with RESULT files can be refused.
