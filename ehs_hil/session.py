@@ -169,12 +169,15 @@ def timing_summary(period_s: float, arrivals: list[float], sends: list[float], l
         else:
             out[f"{name}_jitter_us"] = {"p99": _pct(dev, 99), "max": float(dev.max()) if dev.size else math.nan}
     out["latency_us"] = {
-        "p50": _pct(lat, 50), "p99": _pct(lat, 99),
+        "p50": _pct(lat, 50), "p99": _pct(lat, 99), "p999": _pct(lat, 99.9),
         "max": float(lat.max()) if lat.size else math.nan,
         "mean": float(lat.mean()) if lat.size else math.nan,
     }
     out["missed_deadlines"] = int(missed)
     out["deadline_us"] = period_s * 1e6
+    # how often the default real-time supervision (3 periods) would have tripped
+    gaps = np.diff(a) if a.size > 1 else np.zeros(0)
+    out["sample_gaps_over_3_periods"] = int(np.count_nonzero(gaps > 3 * period_s)) if mode == "realtime" else 0
     return out
 
 

@@ -272,7 +272,7 @@ def run_target(args: Any) -> int:
         sys.setswitchinterval(2e-4)  # the writer thread must not hold the GIL for 5 ms
     from ehs_hil.cli.run import set_realtime_priority
 
-    warning = set_realtime_priority(getattr(args, "rt_priority", 0))
+    warning = set_realtime_priority(getattr(args, "rt_priority", 0), getattr(args, "cpu", None))
     if warning:
         print(f"ehs-hil target: warning: {warning}", file=sys.stderr)
     spin_s = getattr(args, "spin_us", SPIN_S * 1e6) * 1e-6

@@ -120,7 +120,7 @@ def _cmd(args: argparse.Namespace) -> int:
     params = load_params(args.params)
     codec = Codec()
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
-    warning = set_realtime_priority(args.rt_priority)
+    warning = set_realtime_priority(args.rt_priority, args.cpu)
     if warning:
         print(f"ehs-hil demo: warning: {warning}", file=sys.stderr)
     extra = rt + (["--params", args.params] if args.params else [])

@@ -46,15 +46,20 @@ class _Stop:
         self.count += 1
 
 
-def set_realtime_priority(priority: int) -> str | None:
-    """SCHED_FIFO at `priority` for this process (best effort); a warning text if refused."""
-    if not priority:
-        return None
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-    except (AttributeError, OSError, ValueError) as exc:
-        return f"cannot set SCHED_FIFO priority {priority} ({exc}); running with normal priority"
-    return None
+def set_realtime_priority(priority: int, cpu: int | None = None) -> str | None:
+    """SCHED_FIFO at `priority` and/or pin to `cpu` (best effort); a warning text if refused."""
+    problems = []
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {int(cpu)})
+        except (AttributeError, OSError, ValueError) as exc:
+            problems.append(f"cannot pin to CPU {cpu} ({exc})")
+    if priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        except (AttributeError, OSError, ValueError) as exc:
+            problems.append(f"cannot set SCHED_FIFO priority {priority} ({exc}); running with normal priority")
+    return "; ".join(problems) or None
 
 
 def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: float = 0.0) -> dict[str, Any]:
@@ -231,7 +236,7 @@ def _cmd(args: argparse.Namespace) -> int:
         sensor_timeout_cycles=args.sensor_timeout_cycles,
     )
     session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, Codec(), limits)
-    warning = set_realtime_priority(args.rt_priority)
+    warning = set_realtime_priority(args.rt_priority, args.cpu)
     if warning:
         print(f"ehs-hil run: warning: {warning}", file=sys.stderr)
     try:
@@ -324,9 +329,10 @@ def register(subparsers) -> None:
 
 
 def add_realtime_arguments(p: argparse.ArgumentParser, spin_default_us: float = 0.0) -> None:
-    """--rt-priority and --spin-us, shared with `ehs-hil target`."""
+    """--rt-priority, --cpu and --spin-us, shared with `ehs-hil target` and `demo`."""
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="run with SCHED_FIFO priority N (1-99; needs root or CAP_SYS_NICE; default 0 = normal)")
+    p.add_argument("--cpu", type=int, default=None, metavar="N", help="pin this process to CPU N")
     p.add_argument("--spin-us", type=float, default=spin_default_us, metavar="US",
                    help=f"real time: poll instead of sleeping for the last US microseconds before a frame "
                         f"is due (default {spin_default_us:g})")
