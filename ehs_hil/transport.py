@@ -30,6 +30,7 @@ import argparse
 import errno
 import logging
 import os
+import select
 import socket
 import struct
 from pathlib import Path
@@ -48,6 +49,7 @@ __all__ = [
     "resolve_bus_config",
     "open_bus",
     "receive_filters",
+    "recv_pending",
     "add_bus_arguments",
     "bus_kwargs_from_args",
     "describe_bus",
@@ -292,6 +294,27 @@ def _open_error(name: str, channel: Any, exc: BaseException) -> str:
     if name == "udp_multicast":
         return f"cannot open {where}: {detail}; try another group/port (-c GROUP, port= in --bus-config)"
     return f"cannot open {where}: {detail} (is its driver/library installed? choose another interface with -i)"
+
+
+def recv_pending(bus: can.BusABC):
+    """Every frame already waiting, without blocking.
+
+    `bus.recv(0)` alone is not enough with python-can's software filters (udp_multicast,
+    virtual): a waiting frame that the filters drop (e.g. our own frame looped back) ends
+    that call with None although more frames are queued behind it. So the socket is
+    asked again (select on `bus.fileno()`, where the interface has one).
+    """
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError):
+        fd = -1
+    while True:
+        msg = bus.recv(timeout=0.0)
+        if msg is not None:
+            yield msg
+            continue
+        if fd is None or fd < 0 or not select.select([fd], [], [], 0.0)[0]:
+            return
 
 
 def receive_filters(names: Iterable[str], codec) -> list[dict]:

@@ -36,7 +36,8 @@ put the drive in FAULT (E2E_CRC, E2E_COUNTER or INVALID_FRAMES).
 
 Shell, `run_target(args)` (`ehs-hil target`): opens the bus with a kernel receive filter
 for DriveCommand, runs the core on a fixed-rate clock (absolute deadlines on
-`time.perf_counter`, sleep in `recv` until ~200 us before the deadline, then spin), and
+`time.perf_counter`, sleep in `recv` until ~200 us before the deadline, then spin; no spin
+on a single CPU), and
 on SIGINT/SIGTERM or `--duration-s` nulls the valve, sends a DISABLED status and exits 0.
 """
 
@@ -45,6 +46,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import signal
 import sys
 import time
@@ -74,8 +76,9 @@ MODES = ("realtime", "lockstep")
 DEFAULT_COMMAND_TIMEOUT_S = {"realtime": 5e-3, "lockstep": 0.5}
 DEFAULT_RESEND_INTERVAL_S = 0.05  # lock step: 20 Hz while waiting for a command
 SAMPLE_INDEX_MODULO = 65536
-SPIN_S = 200e-6  # real-time shell: spin for the last 200 us before a deadline
-MAX_CATCH_UP_PERIODS = 5  # real-time shell: later than this, skip ticks and count an overrun
+# real-time shell: spin for the last 200 us before a deadline (not on one CPU, where the
+# spinning drive would only delay the controller)
+SPIN_S = 200e-6 if (os.cpu_count() or 1) >= 2 else 0.0
 
 _E2E_FAULT = {
     E2EStatus.WRONG_CRC: FaultCode.E2E_CRC,
@@ -281,7 +284,7 @@ def run_target(args: Any) -> int:
     print(f"ehs-hil target: virtual drive on {bus.channel_info}, mode {mode}, period "
           f"{args.period_s * 1e3:g} ms, command timeout {node.command_timeout_s * 1e3:g} ms"
           + (f", log {args.log}" if args.log else ""), file=sys.stderr, flush=True)
-    stats = {"send_errors": 0, "overruns": 0, "lateness_s": []}
+    stats = {"send_errors": 0, "overruns": 0, "skipped_ticks": 0, "lateness_s": []}
 
     def send(frames: list[Frame]) -> None:
         for arbitration_id, data in frames:
@@ -331,7 +334,7 @@ def run_target(args: Any) -> int:
         if late:
             summary += (f"; tick lateness p50 {_percentile(late, 50) * 1e6:.0f} us, p99 "
                         f"{_percentile(late, 99) * 1e6:.0f} us, max {max(late) * 1e6:.0f} us, "
-                        f"overruns {stats['overruns']}")
+                        f"overruns {stats['overruns']} ({stats['skipped_ticks']} ticks skipped)")
         if recorder is not None:
             summary += f"; log {recorder.written} frames"
         print(summary, file=sys.stderr, flush=True)
@@ -339,13 +342,19 @@ def run_target(args: Any) -> int:
 
 
 def _realtime_loop(node, bus, send, handle, stop, end, stats, spin_s=SPIN_S) -> None:
+    """Fixed-rate ticks on absolute deadlines (no drift). Received frames are always
+    handled before a tick. A tick later than one period skips the ticks it missed (counted
+    as overruns): the plant's time then stands still during the stall, as a real drive's
+    would never stall, instead of a burst of ticks that would starve the command
+    supervision of the controller's answers."""
+    from ehs_hil.transport import recv_pending
+
     period = node.period_s
     clock = time.perf_counter
     deadline = clock() + period
     late = stats["lateness_s"]
     while stop.signum is None:
-        now = clock()
-        remaining = deadline - now
+        remaining = deadline - clock()
         if remaining > spin_s:
             msg = bus.recv(timeout=remaining - spin_s)
             if msg is not None:
@@ -355,17 +364,21 @@ def _realtime_loop(node, bus, send, handle, stop, end, stats, spin_s=SPIN_S) -> 
             msg = bus.recv(timeout=0.0)
             if msg is not None:
                 handle(msg)
+        for msg in recv_pending(bus):  # every command that is waiting, before the tick
+            handle(msg)
         now = clock()
         if now >= end:
             return
-        lateness = now - deadline
         if len(late) < 2_000_000:
-            late.append(lateness)
+            late.append(now - deadline)
         send(node.on_tick(time.time()))
         deadline += period
-        if clock() - deadline > MAX_CATCH_UP_PERIODS * period:
+        behind = clock() - deadline
+        if behind > 0.0:
+            skipped = int(behind // period) + 1
             stats["overruns"] += 1
-            deadline = clock() + period
+            stats["skipped_ticks"] += skipped
+            deadline += skipped * period
 
 
 def _lockstep_loop(node, bus, send, handle, stop, end) -> None:

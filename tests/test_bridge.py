@@ -404,7 +404,7 @@ def test_lockstep_over_udp_multicast_reproduces_simulate(tmp_path, scenario, kin
 
 def test_killing_the_controller_faults_the_drive_with_a_null_valve(tmp_path):
     group = unique_group()
-    target, log = start_target(["-c", group], tmp_path)
+    target, log = start_target(["-c", group, "--log", str(tmp_path / "drive.trc")], tmp_path)
     observer = Observer(channel=group)
     run = start_run(["-c", group], tmp_path, "--scenario", "ramp", "--controller", "compensated",
                     "--sensor-timeout-cycles", "50")
@@ -435,6 +435,10 @@ def test_killing_the_controller_faults_the_drive_with_a_null_valve(tmp_path):
     # afterwards the valve stays null
     later = observer.of("DriveStatus")[observer.of("DriveStatus").index((t_fault, status)):]
     assert all(r.valve_actual_v == 0.0 for _, r in later)
+    # the drive's log (closed on SIGTERM) has the FAULT status it sent
+    logged = [CODEC.decode(m.arbitration_id, m.data).record for m in can.LogReader(str(tmp_path / "drive.trc"))
+              if m.arbitration_id == ID["DriveStatus"]]
+    assert any(r.drive_state is DriveState.FAULT and r.fault_code == FaultCode.COMMAND_TIMEOUT for r in logged)
 
 
 def test_killing_the_drive_stops_run_with_a_clear_message(tmp_path):
@@ -444,7 +448,8 @@ def test_killing_the_drive_stops_run_with_a_clear_message(tmp_path):
         group = unique_group()
         target, _ = start_target(["-c", group], tmp_path, name=f"target{attempt}")
         observer = Observer(channel=group)
-        run = start_run(["-c", group], tmp_path, "--scenario", "ramp", "--controller", "compensated")
+        run = start_run(["-c", group], tmp_path, "--scenario", "ramp", "--controller", "compensated",
+                        "--log", str(tmp_path / "run.log"))
         try:
             observer.poll(20.0, until=drive_active)
             observer.poll(0.1)
@@ -469,6 +474,11 @@ def test_killing_the_drive_stops_run_with_a_clear_message(tmp_path):
                     r"\([0-9.]+ ms\) at t=[0-9.]+ s$", line), err
     print(f"run exited {took:.2f} s after the drive was killed: {line}")
     assert took < 3.0  # fault within 3 cycles; the rest is writing the result and exiting
+    # the controller's log is complete up to its last frame: the null command of the fault
+    sent = [m for m in can.LogReader(str(tmp_path / "run.log")) if m.arbitration_id == ID["DriveCommand"]]
+    last = CODEC.decode(sent[-1].arbitration_id, sent[-1].data).record
+    assert (last.control_word, last.valve_command_v) == (DISABLE, 0.0)
+    assert len(sent) > 100
 
 
 def test_sigint_on_run_sends_null_and_disable_and_exits_130(tmp_path):
@@ -477,7 +487,8 @@ def test_sigint_on_run_sends_null_and_disable_and_exits_130(tmp_path):
     observer = Observer(channel=group)
     # relaxed supervision: a scheduler hiccup must not end the run before the signal
     run = start_run(["-c", group], tmp_path, "--scenario", "ramp", "--controller", "compensated",
-                    "--sensor-timeout-cycles", "50", "--json", str(tmp_path / "run.json"))
+                    "--sensor-timeout-cycles", "50", "--json", str(tmp_path / "run.json"),
+                    "--log", str(tmp_path / "run.csv"))
     try:
         observer.poll(20.0, until=drive_active)
         observer.poll(0.1)
@@ -500,6 +511,36 @@ def test_sigint_on_run_sends_null_and_disable_and_exits_130(tmp_path):
 
     res = read_result(tmp_path / "run.json")
     assert res.kind == "run" and res.extra["status"] == "stopped" and res.extra["exit_status"] == 130
+    logged = [CODEC.decode(m.arbitration_id, m.data).record for m in can.LogReader(str(tmp_path / "run.csv"))
+              if m.arbitration_id == ID["DriveCommand"]]
+    assert logged[-1] == DriveCommand(DISABLE, 0.0)
+    assert res.extra["log"]["dropped"] == 0 and res.extra["log"]["written"] == res.extra["log"]["sent"] + \
+        res.extra["log"]["received"]
+
+
+def test_logs_hold_every_frame_sent_and_received(tmp_path):
+    """Normal exit of run, SIGTERM of the target: both logs closed and complete."""
+    group = unique_group()
+    target, log = start_target(["-c", group, "--mode", "lockstep", "--log", str(tmp_path / "drive.asc")], tmp_path)
+    run = start_run(["-c", group], tmp_path, "--mode", "lockstep", "--scenario", "step", "--duration-s", "0.1",
+                    "--controller", "pid", "--log", str(tmp_path / "run.blf"), "-q")
+    try:
+        assert run.wait(30) == 0, run.stderr.read()
+    finally:
+        stop_process(run)
+        assert stop_process(target) == 0, log.read_text()
+    ctl = list(can.LogReader(str(tmp_path / "run.blf")))
+    drv = list(can.LogReader(str(tmp_path / "drive.asc")))
+
+    def count(msgs, name, rx):
+        return sum(1 for m in msgs if m.arbitration_id == ID[name] and m.is_rx == rx)
+
+    commands = count(ctl, "DriveCommand", False)
+    assert commands > 101  # arming, 101 samples, disarming
+    assert count(drv, "DriveCommand", True) == commands  # the drive logged every command it got
+    # every sensor frame the drive sent after the controller connected reached the controller's log
+    assert count(ctl, "PositionFeedback", True) >= commands
+    assert count(drv, "PositionFeedback", False) >= count(ctl, "PositionFeedback", True)
 
 
 def test_realtime_1khz_step_over_udp_multicast(tmp_path):

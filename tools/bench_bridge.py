@@ -12,8 +12,8 @@ arrival to the DriveCommand's send (p50, p99, max), loop period jitter, missed d
 (command later than one period after the sample); from the target its tick lateness.
 Configurations: `plain` (normal priority; the drive spins the last 200 us before a tick),
 `rt` (both SCHED_FIFO priority 50, drive pinned to CPU 0 and controller to CPU 1, the
-controller also spins 150 us before a sample is due; needs root or CAP_SYS_NICE,
-otherwise skipped with a note). A rate "keeps its
+controller also spins 150 us before a sample is due; on one CPU only the priority;
+needs root or CAP_SYS_NICE, otherwise skipped with a note). A rate "keeps its
 deadlines" when the run completes without a fault, its p99 latency is below the period and
 at most 0.5 % of the commands miss it. "machine_noise" is a bare periodic sleep loop
 (plain and SCHED_FIFO) for scale: how late this machine wakes any process.
@@ -54,6 +54,8 @@ CONFIGS = {
 if (os.cpu_count() or 1) >= 2:  # rt: drive and controller on CPUs of their own
     CONFIGS["rt"]["target"] += ["--cpu", "0"]
     CONFIGS["rt"]["run"] += ["--cpu", "1"]
+else:  # one CPU (the UML guest): a spinning process only delays the other
+    CONFIGS["rt"]["run"] = ["--rt-priority", "50"]
 # Supervision while measuring: relaxed (50 periods, 100 ms), so a scheduler stall does not
 # end the run and the full timing distribution is measured; `sample_gaps_over_3_periods`
 # counts how often the default 3-period rule would have tripped. --strict: the defaults.

@@ -14,8 +14,13 @@ One target process per run, not one reset between runs: every run must start wit
 plant at rest at mid stroke, as `ehs-hil simulate` does, and a drive has no command that
 moves the piston back (a CiA 408 drive cannot teleport its axis); a fresh process gives
 exactly that state, so lock step reproduces the in-process simulation. It costs about
-0.6 s of start-up per run, overlapped with the previous run (the next target starts on
-its own multicast group while the current run is still going).
+0.6 s of start-up per run; in lock step that is overlapped with the previous run (the
+next target starts on its own multicast group while the current run is still going), in
+real time not (a starting process would steal CPU from the running loop).
+
+In real time a run that a scheduler stall ends with SENSOR_TIMEOUT or the drive's
+COMMAND_TIMEOUT is repeated (at most twice, and said so): on a shared VM either process is
+sometimes not scheduled for several milliseconds (docs/bridge.md, "Measured").
 
 On the default bus each run gets its own multicast group (239.255.X.Y, random per demo),
 so parallel demos and tests on one machine never cross-talk. With -i/-c (e.g. vcan0) the
@@ -39,6 +44,10 @@ SCENARIOS = ("step", "ramp")
 CONTROLLERS = ("uncompensated", "compensated", "pid")
 DEFAULT_OUT = "out/demo"
 TARGET_READY_TIMEOUT_S = 20.0
+# Real time on a shared machine: a multi-millisecond stall of either process trips the
+# 3-period / 5 ms supervision (as it should); such a run is repeated, at most twice.
+REALTIME_RETRIES = 2
+TIMING_FAULTS = ("SENSOR_TIMEOUT", "DRIVE_FAULT")
 
 
 def _unique_groups(n: int, rng: random.Random) -> list[str]:
@@ -99,6 +108,10 @@ def _cmd(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if not (0 < args.period_s <= 0.1):
         raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
+    if args.sensor_timeout_cycles < 1:
+        raise CliError(f"--sensor-timeout-cycles must be >= 1, got {args.sensor_timeout_cycles}")
+    if args.command_timeout_s is not None and not args.command_timeout_s > 0:
+        raise CliError(f"--command-timeout-s must be > 0, got {args.command_timeout_s!r}")
     bus_kwargs = bus_kwargs_from_args(args)
     try:
         config = resolve_bus_config(**bus_kwargs)
@@ -124,7 +137,12 @@ def _cmd(args: argparse.Namespace) -> int:
     if warning:
         print(f"ehs-hil demo: warning: {warning}", file=sys.stderr)
     extra = rt + (["--params", args.params] if args.params else [])
-    overlap = unique  # a shared bus (vcan0) cannot host two drives at once
+    if args.command_timeout_s is not None:
+        extra += ["--command-timeout-s", repr(args.command_timeout_s)]
+    # Start the next target while the current run goes, but only in lock step: a shared bus
+    # (vcan0) cannot host two drives, and in real time a process starting up (0.6 s of CPU)
+    # would steal the CPU the drive and the controller need.
+    overlap = unique and args.mode == "lockstep"
     t_start = time.monotonic()
     print(f"ehs-hil demo: {len(runs)} runs, {args.mode}, period {args.period_s * 1e3:g} ms, "
           f"bus {config['interface']}" + (" (one multicast group per run)" if unique else f" {config.get('channel')}"),
@@ -141,20 +159,29 @@ def _cmd(args: argparse.Namespace) -> int:
                 pending = _Target(target_args(i + 1), args.mode, args.period_s,
                                   out / f"target_{nxt[0]}_{nxt[1]}.log", extra)
             scenario = by_name(scen)
-            session = ControllerSession(params, ctl, scenario, args.period_s, args.mode, codec, SessionLimits())
             run_bus = dict(bus_kwargs)
             if groups[i]:
                 run_bus["channel"] = groups[i]
             t0 = time.monotonic()
-            try:
-                res = execute_run(session, params, run_bus, json_path=out / f"{scen}_{ctl}.json",
-                                  log_path=(out / f"{scen}_{ctl}.blf") if args.log else None,
-                                  spin_s=args.spin_us * 1e-6, params_file=args.params)
-            finally:
-                target.stop()
+            for attempt in range(1 + (REALTIME_RETRIES if args.mode == "realtime" else 0)):
+                if attempt:
+                    print(f"  {scen:<5} {ctl:<14} retry  ({session.fault.message}: a scheduler stall?)", flush=True)
+                    target = _Target(target_args(i), args.mode, args.period_s,
+                                     out / f"target_{scen}_{ctl}_retry{attempt}.log", extra)
+                    target.wait_ready()
+                session = ControllerSession(params, ctl, scenario, args.period_s, args.mode, codec,
+                                            SessionLimits(sensor_timeout_cycles=args.sensor_timeout_cycles))
+                try:
+                    res = execute_run(session, params, run_bus, json_path=out / f"{scen}_{ctl}.json",
+                                      log_path=(out / f"{scen}_{ctl}.blf") if args.log else None,
+                                      spin_s=args.spin_us * 1e-6, params_file=args.params)
+                finally:
+                    target.stop()
+                if session.stop_signal is not None:
+                    raise KeyboardInterrupt
+                if session.completed or session.fault is None or session.fault.kind not in TIMING_FAULTS:
+                    break
             took = time.monotonic() - t0
-            if session.stop_signal is not None:
-                raise KeyboardInterrupt
             if session.completed:
                 results.append(res)
                 print(f"  {scen:<5} {ctl:<14} ok     {took:5.1f} s   {timing_line(res.extra['timing'])}", flush=True)
@@ -215,5 +242,9 @@ def register(subparsers) -> None:
     p.add_argument("--params", metavar="FILE.toml", help="parameter file for drive and controller")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
     p.add_argument("--log", action="store_true", help="also record every frame of each run (DIR/<run>.blf)")
+    p.add_argument("--sensor-timeout-cycles", type=int, default=3, metavar="N",
+                   help="controller supervision in real time (default 3 periods; raise it on a noisy machine)")
+    p.add_argument("--command-timeout-s", type=float, default=None, metavar="S",
+                   help="drive supervision (default 0.005 s in real time, 0.5 s in lock step)")
     add_realtime_arguments(p)
     p.set_defaults(func=_cmd)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import itertools
 import logging
 import math
 import os
@@ -71,6 +72,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
     """
     import can
 
+    from ..transport import recv_pending
+
     stop = stop or _Stop()
     stats = {"send_errors": 0, "frames_sent": 0, "frames_received": 0}
     command_id = session.command_id
@@ -97,7 +100,7 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
 
     # Frames queued while this process was starting are old news (their arrival times
     # would read as a stalled drive): start from an empty queue.
-    while bus.recv(timeout=0.0) is not None:
+    for _ in recv_pending(bus):
         stats["frames_received"] += 1
     handled = 0
     while not session.finished:
@@ -121,14 +124,20 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
                 else:
                     timeout = min(timeout, expected - spin_s - now)
         msg = bus.recv(timeout=timeout)
+        # Frames first, supervision after: after a stall of this process, the frames waiting
+        # in the socket carry their arrival times; judging the drive before reading them
+        # would blame it for our own delay (which counts as missed deadlines instead).
         if msg is not None:
-            stats["frames_received"] += 1
-            if recorder is not None:
-                recorder.record(msg)
-            if not (msg.is_error_frame or msg.is_remote_frame):
-                now = clock()
-                arrival = msg.timestamp if abs(msg.timestamp - now) < _TIMESTAMP_SANITY_S else now
-                send(session.on_frame(msg.arbitration_id, msg.data, arrival))
+            for msg in itertools.chain((msg,), recv_pending(bus)):
+                stats["frames_received"] += 1
+                if recorder is not None:
+                    recorder.record(msg)
+                if not (msg.is_error_frame or msg.is_remote_frame):
+                    now = clock()
+                    arrival = msg.timestamp if abs(msg.timestamp - now) < _TIMESTAMP_SANITY_S else now
+                    send(session.on_frame(msg.arbitration_id, msg.data, arrival))
+                if session.finished:
+                    break
         send(session.on_tick(clock()))
     return stats
 

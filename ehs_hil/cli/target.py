@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 
 from ..transport import add_bus_arguments
 from .main import CliError
@@ -62,5 +63,6 @@ def register(subparsers) -> None:
                         "realtime, 0.5 s of wall time in lockstep)")
     p.add_argument("--duration-s", type=float, default=None, metavar="S",
                    help="stop after S seconds of wall time (for tests)")
-    add_realtime_arguments(p, spin_default_us=200.0)
+    # spinning only pays where the controller has a CPU of its own
+    add_realtime_arguments(p, spin_default_us=200.0 if (os.cpu_count() or 1) >= 2 else 0.0)
     p.set_defaults(func=_cmd)
