@@ -32,6 +32,8 @@ from .main import CliError
 
 log = logging.getLogger(__name__)
 
+WIRE_QUANTISATION = {"position_m": 1e-9, "p1_p2_pa": 125.0, "ps_pa": 500.0, "valve_command_v": 1e-8}
+
 # frame timestamps further than this from time.time() are not on our clock (some
 # hardware interfaces count from power-up): use the time of recv instead
 _TIMESTAMP_SANITY_S = 1.0
@@ -164,9 +166,11 @@ def timing_line(timing: dict) -> str:
     def us(v):
         return "n/a" if v is None or not math.isfinite(v) else f"{v:.0f} us"
 
-    return (f"timing ({timing['mode']}): latency p50 {us(lat['p50'])}, p99 {us(lat['p99'])}, max {us(lat['max'])}; "
-            f"loop period jitter p99 {us(jit['p99'])}, max {us(jit['max'])}; "
-            f"missed deadlines {timing['missed_deadlines']} of {timing['samples']}")
+    head = f"timing ({timing['mode']}): latency p50 {us(lat['p50'])}, p99 {us(lat['p99'])}, max {us(lat['max'])}; "
+    if timing["mode"] == "lockstep":  # no clock, no deadline: the period is the round trip
+        return head + f"round trip {us(timing['loop_period_us']['mean'])} per cycle"
+    return head + (f"loop period jitter p99 {us(jit['p99'])}, max {us(jit['max'])}; "
+                   f"missed deadlines {timing['missed_deadlines']} of {timing['samples']}")
 
 
 def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=None, plot_path=None,
@@ -282,8 +286,14 @@ def _save(result: dict, session, params, json_path=None, plot_path=None):
     from ..results import Result, library_versions, save_result, utc_now_iso
 
     extra = {k: v for k, v in result.items() if k not in ("metrics", "scenario", "controller", "period_s")}
+    # what the controller saw: at least the wire's resolution (docs/protocol.md)
+    extra["wire_quantisation"] = dict(WIRE_QUANTISATION)
+    doc_params = params.to_dict()
+    sensors = doc_params.get("sensors", {})
+    sensors["position_quantum_m"] = max(sensors.get("position_quantum_m") or 0.0, WIRE_QUANTISATION["position_m"])
+    sensors["pressure_quantum_pa"] = max(sensors.get("pressure_quantum_pa") or 0.0, WIRE_QUANTISATION["p1_p2_pa"])
     res = Result(kind="run", scenario=session.scenario.describe(), controller=session.controller_kind,
-                 period_s=session.period_s, metrics=result["metrics"], params=params.to_dict(),
+                 period_s=session.period_s, metrics=result["metrics"], params=doc_params,
                  trace=session.trace(), versions=library_versions(), created_utc=utc_now_iso(), extra=extra)
     if json_path:
         save_result(res, json_path)
