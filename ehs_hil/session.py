@@ -397,7 +397,7 @@ class ControllerSession:
 
     def _fault(self, kind: str, detail: str, now_s: float | None = None) -> list[tuple[int, bytes]]:
         self.fault = SessionFault(kind, detail, self.phase, self.scenario_time_s if self._k else None)
-        log.warning("%s", self.fault.message)
+        log.info("%s", self.fault.message)  # the shell prints it (one line)
         self._enter(Phase.FAULT, now_s)
         return [self._command(_DISABLE, 0.0)]
 
