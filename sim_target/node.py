@@ -12,12 +12,16 @@ order; a DriveStatus always goes before the sensor frames of the same cycle, so 
 the controller the state in which the command for those sensors will be applied.
 
 Real time (`mode="realtime"`): the shell calls `on_tick` every period. A tick runs the
-command-timeout supervision (`command_timeout_s`, default 5 ms), advances the plant one
-period with the valve setpoint held since the last valid command (zero-order hold; null
-unless ACTIVE), samples the sensors and sends PositionFeedback then PressureFeedback.
-`on_frame` only updates the held command. The plant integrates the period that ends at the
-tick, so a command computed from sample k and received before tick k+1 acts over exactly
-the interval that follows sample k, as in `ehs_hil.simulation.simulate`.
+command-timeout supervision (`command_timeout_s`, default 5 ms), finishes integrating the
+period that ends at the tick, samples the sensors and sends PositionFeedback then
+PressureFeedback. A command acts from the moment it arrives, as on a real drive: `on_frame`
+first integrates the plant up to the arrival time (its offset into the current period) with
+the setpoint held so far (zero-order hold; null unless ACTIVE), then hands the command to
+the state machine. The plant advances exactly one period per tick, so the transport
+latency (sample to command arrival) acts as a real delay inside each period; the
+controller can compensate it (`controller.command_delay_s`, `ehs-hil run
+--command-delay-s`). A command arriving after the next tick acts from its arrival in that
+next period.
 
 Lock step (`mode="lockstep"`): every valid DriveCommand advances the plant exactly one
 period with the setpoint the state machine derives from it, then the new sample is sent.
@@ -132,6 +136,9 @@ class DriveNode:
         self._last_spontaneous = -(10**9)
         self._last_tick_s: float | None = None
         self._last_send_s: float | None = None
+        # real time: wall time of the last sample instant and plant time integrated since
+        self._period_start_s: float | None = None
+        self._integrated_s = 0.0
         self._command_id = self.e2e.codec.frame_id("DriveCommand")
 
     # -- inputs -------------------------------------------------------------------
@@ -141,6 +148,8 @@ class DriveNode:
             if not self.stopped:
                 self.e2e.decode(arbitration_id, data)  # counts unknown IDs, ignores the rest
             return []
+        if not self.lockstep:
+            self._integrate_until(now_s)
         decoded = self.e2e.decode(arbitration_id, data)
         if decoded.record is None:
             self.commands_rejected += 1
@@ -164,7 +173,9 @@ class DriveNode:
         if not self.lockstep:
             self.machine.tick(self.period_s)
             self._note_state()
-            return self._advance()
+            out = self._advance()
+            self._period_start_s = now_s
+            return out
         elapsed = 0.0 if self._last_tick_s is None else max(0.0, now_s - self._last_tick_s)
         self._last_tick_s = now_s
         self.machine.tick(elapsed)
@@ -211,8 +222,22 @@ class DriveNode:
             self._last_state = state
             self._status_pending = True
 
+    def _integrate_until(self, now_s: float) -> None:
+        """Real time: advance the plant to `now_s` (within the current period) with the
+        setpoint held so far, so that what arrives now acts from now on."""
+        if self._period_start_s is None:
+            return
+        target = min(max(now_s - self._period_start_s, 0.0), self.period_s)
+        dt = target - self._integrated_s
+        if dt > 0.0:
+            self.plant.step(self.machine.valve_setpoint_v, dt)
+            self._integrated_s = target
+
     def _advance(self) -> list[Frame]:
-        self.plant.step(self.machine.valve_setpoint_v, self.period_s)
+        rest = self.period_s - self._integrated_s
+        if rest > 0.0:
+            self.plant.step(self.machine.valve_setpoint_v, rest)
+        self._integrated_s = 0.0
         self.cycle += 1
         self._sample = self.plant.sample()
         cyclic = self.cycle % self.status_every == 0

@@ -100,7 +100,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..scenarios import by_name
     from ..session import ControllerSession, SessionLimits
     from .report import build_report, render_text
-    from .run import execute_run, set_realtime_priority, timing_line
+    from .run import controller_params_for_mode, execute_run, set_realtime_priority, timing_line
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -130,7 +130,7 @@ def _cmd(args: argparse.Namespace) -> int:
     def target_args(i: int) -> list[str]:
         return fixed + (["-c", groups[i]] if groups[i] else [])
 
-    params = load_params(args.params)
+    params = controller_params_for_mode(load_params(args.params), args.mode, args.period_s, args.command_delay_s)
     codec = Codec()
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
     warning = set_realtime_priority(args.rt_priority, args.cpu)
@@ -221,7 +221,7 @@ def _cmd(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from .run import add_realtime_arguments
+    from .run import add_command_delay_argument, add_realtime_arguments
 
     p = subparsers.add_parser(
         "demo",
@@ -247,4 +247,5 @@ def register(subparsers) -> None:
     p.add_argument("--command-timeout-s", type=float, default=None, metavar="S",
                    help="drive supervision (default 0.005 s in real time, 0.5 s in lock step)")
     add_realtime_arguments(p)
+    add_command_delay_argument(p)
     p.set_defaults(func=_cmd)

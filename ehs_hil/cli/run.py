@@ -240,7 +240,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..transport import TransportError, bus_kwargs_from_args
 
     _check_args(args)
-    params = load_params(args.params)
+    params = controller_params_for_mode(load_params(args.params), args.mode, args.period_s, args.command_delay_s)
     scenario = by_name(args.scenario, args.duration_s)
     limits = SessionLimits(
         connect_timeout_s=args.connect_timeout_s,
@@ -336,6 +336,7 @@ def register(subparsers) -> None:
     p.add_argument("--log", metavar="FILE", help="record every frame sent and received (.log .asc .blf .csv .trc)")
     p.add_argument("--connect-timeout-s", type=float, default=5.0, metavar="S",
                    help="give up when no DriveStatus arrives within S seconds (default 5)")
+    add_command_delay_argument(p)
     p.add_argument("--rate-limit-v-per-s", type=float, default=2e4, metavar="V_PER_S",
                    help="valve command rate limit (default 2e4 V/s; the nominal step needs 3.1e3)")
     p.add_argument("--sensor-timeout-cycles", type=int, default=3, metavar="N",
@@ -345,6 +346,41 @@ def register(subparsers) -> None:
     add_realtime_arguments(p)
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=_cmd)
+
+
+# Real time: the drive applies a command when it arrives, a typical 0.2-0.3 ms after the
+# sample on udp_multicast and vcan0 (docs/bridge.md), so by default the controller corrects
+# for 0.25 ms (capped at 40 % of the period). tools/robustness.py: model 0.3 ms against a
+# true 0.4 ms, or 0.4 ms against 0.2 ms, still meets the step bounds.
+DEFAULT_REALTIME_COMMAND_DELAY_S = 2.5e-4
+
+
+def controller_params_for_mode(params, mode: str, period_s: float, command_delay_s: float | None):
+    """The controller's parameters for this run: `controller.command_delay_s` from the
+    option, else (real time, file leaves it 0) the default transport delay, else as is."""
+    if command_delay_s is not None:
+        delay = command_delay_s
+    elif mode == "realtime" and params.controller.command_delay_s == 0.0:
+        delay = min(DEFAULT_REALTIME_COMMAND_DELAY_S, 0.4 * period_s)
+    else:
+        return params
+    if not 0.0 <= delay < period_s:
+        raise CliError(f"--command-delay-s must be in [0, period) = [0, {period_s:g}) s, got {delay!r}")
+    return params.replace(controller__command_delay_s=delay)
+
+
+def add_command_delay_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--command-delay-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help=(
+            "transport delay from sample to command arrival at the drive, corrected by the controller "
+            f"(default: {DEFAULT_REALTIME_COMMAND_DELAY_S * 1e3:g} ms in real time, capped at 40 %% of the period; "
+            "0 in lock step, where the drive waits for the command)"
+        ),
+    )
 
 
 def add_realtime_arguments(p: argparse.ArgumentParser, spin_default_us: float = 0.0) -> None:
