@@ -140,6 +140,17 @@ class _Base:
         self._valve.reset()
         self.last_output = None
 
+    def set_command_delay(self, delay_s: float) -> None:
+        """Change the transport delay the valve command is corrected for (real time: the
+        shell's running estimate). The modelled spool and last command carry over."""
+        old = self._valve
+        self._valve = _ValveTiming(self.params.valve.spool_time_constant_s, delay_s, self.period_s)
+        self._valve.u0, self._valve.sp0 = old.u0, old.sp0
+
+    @property
+    def command_delay_s(self) -> float:
+        return self._valve._d
+
     def _through_valve(self, opening_v: float) -> tuple[float, bool]:
         """Command that gives `opening_v` on average over the next period; saturated."""
         v = self._valve

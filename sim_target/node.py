@@ -68,6 +68,7 @@ from ehs_hil.protocol import (
     PressureFeedback,
     status_word,
 )
+from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
 
 from .drive import DriveStateMachine
 from .plant import DEFAULT_INTERNAL_DT_S, CylinderPlant
@@ -139,6 +140,10 @@ class DriveNode:
         # real time: wall time of the last sample instant and plant time integrated since
         self._period_start_s: float | None = None
         self._integrated_s = 0.0
+        # real time: arrival of the first valid command after the last sample (reported in
+        # PositionFeedback.CommandDelay so the controller can correct for it)
+        self._first_command_offset_s: float | None = None
+        self._reported_delay_s = 0.0 if self.lockstep else COMMAND_DELAY_MAX_S
         self._command_id = self.e2e.codec.frame_id("DriveCommand")
 
     # -- inputs -------------------------------------------------------------------
@@ -157,6 +162,8 @@ class DriveNode:
             self._note_state()
             return self._status(spontaneous_only=True)
         cmd = decoded.record
+        if not self.lockstep and self._first_command_offset_s is None and self._period_start_s is not None:
+            self._first_command_offset_s = max(0.0, now_s - self._period_start_s)
         self.machine.on_command(cmd.control_word, cmd.valve_command_v)
         self.commands_applied += 1
         self._note_state()
@@ -173,6 +180,9 @@ class DriveNode:
         if not self.lockstep:
             self.machine.tick(self.period_s)
             self._note_state()
+            offset = self._first_command_offset_s
+            self._reported_delay_s = COMMAND_DELAY_MAX_S if offset is None else min(offset, COMMAND_DELAY_MAX_S)
+            self._first_command_offset_s = None
             out = self._advance()
             self._period_start_s = now_s
             return out
@@ -255,7 +265,7 @@ class DriveNode:
     def _sensor_frames(self) -> list[Frame]:
         s = self._sample
         return [
-            self.e2e.encode(PositionFeedback(s.position_m, self.cycle % SAMPLE_INDEX_MODULO)),
+            self.e2e.encode(PositionFeedback(s.position_m, self.cycle % SAMPLE_INDEX_MODULO, self._reported_delay_s)),
             self.e2e.encode(PressureFeedback(s.p1_pa, s.p2_pa, s.ps_pa)),
         ]
 
@@ -285,7 +295,7 @@ def run_target(args: Any) -> int:
     import can
 
     from ehs_hil.params import load_params
-    from ehs_hil.recording import FrameRecorder
+    from ehs_hil.recording import FrameRecorder, sidecar_base
     from ehs_hil.transport import bus_kwargs_from_args, open_bus, receive_filters
 
     params = load_params(args.params)
@@ -295,7 +305,10 @@ def run_target(args: Any) -> int:
     gc.collect()
     gc.freeze()  # keep collector pauses short in the loop
     bus = open_bus(**bus_kwargs_from_args(args), can_filters=receive_filters(["DriveCommand"], codec))
-    recorder = FrameRecorder(args.log) if args.log else None
+    recorder = FrameRecorder(args.log, max_bytes=getattr(args, "log_max_bytes", 0), sidecar=sidecar_base(
+        "target", mode=mode, period_s=args.period_s, params=params.to_dict(), params_file=args.params,
+        command_timeout_s=node.command_timeout_s, bus=bus.channel_info,
+        bus_config={k: v for k, v in bus_kwargs_from_args(args).items() if v is not None})) if args.log else None
     if recorder is not None:
         sys.setswitchinterval(2e-4)  # the writer thread must not hold the GIL for 5 ms
     from ehs_hil.cli.run import set_realtime_priority
@@ -347,7 +360,14 @@ def run_target(args: Any) -> int:
         except Exception:  # the bus may be gone
             pass
         if recorder is not None:
-            recorder.close()
+            m = node.machine
+            recorder.close(final={"exit": {
+                "stopped_by": signal.Signals(stop.signum).name if stop.signum else (
+                    "duration" if time.perf_counter() >= end else "bus error"),
+                "cycles": node.cycle, "state": m.state.name, "fault_code": m.fault_code.name,
+                "commands_applied": node.commands_applied, "commands_rejected": node.commands_rejected,
+                "resends": node.resends, "e2e_violations": dict(node.e2e.violations)},
+                "shell": {k: v for k, v in stats.items() if k != "lateness_s"}})
         bus.shutdown()
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -112,13 +112,17 @@ def stop_process(proc: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 10
 
 def run_controller(bus_kwargs: dict, scenario, kind: str, mode: str, limits: SessionLimits | None = None,
                    spin_s: float = 0.0) -> ControllerSession:
-    """The controller in this process over a real bus (what `ehs-hil run` does)."""
-    session = ControllerSession(SystemParams(), kind, scenario, T, mode, CODEC, limits)
+    """The controller in this process over a real bus (what `ehs-hil run` does, with its
+    default transport-delay correction in real time)."""
+    from ehs_hil.cli.run import controller_params_for_mode
+
+    params, auto_delay = controller_params_for_mode(SystemParams(), mode, T, None)
+    session = ControllerSession(params, kind, scenario, T, mode, CODEC, limits)
     bus = open_bus(**bus_kwargs, can_filters=[
         {"can_id": ID[n], "can_mask": 0x7FF, "extended": False}
         for n in ("PositionFeedback", "PressureFeedback", "DriveStatus")])
     try:
-        run_session(session, bus, spin_s=spin_s)
+        run_session(session, bus, spin_s=spin_s, auto_delay=auto_delay)
     finally:
         bus.shutdown()
     return session
@@ -543,29 +547,47 @@ def test_logs_hold_every_frame_sent_and_received(tmp_path):
     assert count(drv, "PositionFeedback", False) >= count(ctl, "PositionFeedback", True)
 
 
-def test_realtime_1khz_step_over_udp_multicast(tmp_path):
-    """Real time on a shared machine: assert the control result, report the timing.
-
-    Supervision is relaxed here (20 cycles, 50 ms) so that a scheduler hiccup of a few
+def realtime_step(bus_kwargs: dict, target_args: list[str], tmp_path, attempts: int = 3) -> ControllerSession:
+    """A 1 kHz real-time compensated step; retried (up to `attempts`) while a run faults or
+    misses a deadline, i.e. while the shared machine did not give it clean timing. The
+    control bounds are then asserted on the first clean run, or on the last one if none was.
+    Supervision is relaxed (20 cycles, 50 ms) so that a scheduler hiccup of a few
     milliseconds cannot turn this control test into a supervision test; the 3-cycle rule
-    is tested above. One retry if a hiccup still faults the run.
-    """
-    for attempt in range(2):
-        group = unique_group()
-        target, log = start_target(["-c", group, "--command-timeout-s", "0.05"], tmp_path, name=f"target{attempt}")
+    is tested above."""
+    for attempt in range(attempts):
+        target, _ = start_target([*target_args(), "--command-timeout-s", "0.05"], tmp_path, name=f"target{attempt}")
         try:
-            session = run_controller({"channel": group}, scenarios.step(), "compensated", "realtime",
-                                     SessionLimits(sensor_timeout_cycles=20))
+            session = run_controller(bus_kwargs() if callable(bus_kwargs) else bus_kwargs, scenarios.step(),
+                                     "compensated", "realtime", SessionLimits(sensor_timeout_cycles=20))
         finally:
             stop_process(target)
-        if session.completed:
+        timing = session.timing() if session.completed else None
+        if session.completed and timing["missed_deadlines"] == 0:
             break
-        print(f"attempt {attempt}: {session.fault.message if session.fault else 'incomplete'}")
-    assert session.completed, session.fault and session.fault.message
+        print(f"attempt {attempt}: " + (f"{timing['missed_deadlines']} missed deadlines" if timing
+                                         else (session.fault.message if session.fault else "incomplete")))
+    return session
+
+
+def print_realtime(label: str, session: ControllerSession) -> dict:
     m, timing = session.metrics(), session.timing()
-    print(f"realtime 1 kHz step: settling {m['settling_time_s']:.3f} s, overshoot {m['overshoot_pct']:.2f} %; "
+    print(f"{label} realtime 1 kHz step: settling {m['settling_time_s']:.3f} s, overshoot {m['overshoot_pct']:.2f} %; "
           f"latency p50 {timing['latency_us']['p50']:.0f} us p99 {timing['latency_us']['p99']:.0f} us "
           f"max {timing['latency_us']['max']:.0f} us, jitter p99 {timing['loop_period_jitter_us']['p99']:.0f} us, "
           f"missed {timing['missed_deadlines']} of {timing['samples']}")
+    return m
+
+
+def test_realtime_1khz_step_over_udp_multicast(tmp_path):
+    """Real time on a shared machine: assert the control result, report the timing."""
+    groups = []
+
+    def target_args():
+        groups.append(unique_group())
+        return ["-c", groups[-1]]
+
+    session = realtime_step(lambda: {"channel": groups[-1]}, target_args, tmp_path)
+    assert session.completed, session.fault and session.fault.message
+    m = print_realtime("udp_multicast", session)
     assert m["settling_time_s"] <= 0.04
     assert m["overshoot_pct"] <= 8.0

@@ -20,7 +20,8 @@ from ehs_hil import scenarios
 from ehs_hil.session import SessionLimits
 from ehs_hil.transport import open_bus, receive_filters
 
-from test_bridge import CODEC, compare_with_simulate, run_controller, start_target, stop_process, unique_group
+from test_bridge import (CODEC, compare_with_simulate, print_realtime, realtime_step, run_controller, start_target,
+                         stop_process, unique_group)
 
 pytestmark = pytest.mark.vcan
 
@@ -66,22 +67,10 @@ def test_lockstep_over_vcan0_reproduces_simulate(tmp_path, scenario, kind):
 
 def test_realtime_1khz_step_over_vcan0(tmp_path):
     """As tests/test_bridge.py: assert the control result, report the timing (relaxed
-    supervision, one retry, because the guest shares one host CPU)."""
-    for attempt in range(2):
-        target, _ = start_target([*VCAN, "--command-timeout-s", "0.05"], tmp_path, name=f"target{attempt}")
-        try:
-            session = run_controller(VCAN_KWARGS, scenarios.step(), "compensated", "realtime",
-                                     SessionLimits(sensor_timeout_cycles=20))
-        finally:
-            stop_process(target)
-        if session.completed:
-            break
-        print(f"attempt {attempt}: {session.fault.message if session.fault else 'incomplete'}")
+    supervision, retries while the guest, which shares one host CPU, misses deadlines)."""
+    session = realtime_step(VCAN_KWARGS, lambda: list(VCAN), tmp_path)
     assert session.completed, session.fault and session.fault.message
-    m, timing = session.metrics(), session.timing()
-    print(f"vcan0 realtime 1 kHz step: settling {m['settling_time_s']:.3f} s, overshoot {m['overshoot_pct']:.2f} %; "
-          f"latency p50 {timing['latency_us']['p50']:.0f} us p99 {timing['latency_us']['p99']:.0f} us "
-          f"max {timing['latency_us']['max']:.0f} us, missed {timing['missed_deadlines']} of {timing['samples']}")
+    m = print_realtime("vcan0", session)
     assert m["settling_time_s"] <= 0.04
     assert m["overshoot_pct"] <= 8.0
 

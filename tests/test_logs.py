@@ -333,13 +333,14 @@ def test_resampling_is_a_zero_order_hold_of_accepted_frames():
     msgs.append(can.Message(timestamp=T0 + 0.0030, arbitration_id=aid, data=data, is_extended_id=False))
     log = decode_frames(msgs, codec)
     table = resampled_rows(log, 1e-3, ["PositionFeedback", "PressureFeedback"])
-    assert table.header == ["time_s", "PositionFeedback.SampleIndex", "PositionFeedback.Position",
+    assert table.header == ["time_s", "PositionFeedback.CommandDelay", "PositionFeedback.SampleIndex", "PositionFeedback.Position",
                             "PressureFeedback.P1", "PressureFeedback.P2", "PressureFeedback.PS"]
     rows = list(table.rows)
+    col = table.header.index
     assert [r[0] for r in rows] == [0.0, 0.001, 0.002, 0.003, 0.004, 0.005]
-    assert [r[2] for r in rows] == [1e-3, 1e-3, 1e-3, 2e-3, 2e-3, 2e-3]
-    assert [r[1] for r in rows] == [0, 0, 0, 1, 1, 1]
-    assert [r[3] for r in rows] == [None, None, None, 1e6, 1e6, 1e6]
+    assert [r[col("PositionFeedback.Position")] for r in rows] == [1e-3, 1e-3, 1e-3, 2e-3, 2e-3, 2e-3]
+    assert [r[col("PositionFeedback.SampleIndex")] for r in rows] == [0, 0, 0, 1, 1, 1]
+    assert [r[col("PressureFeedback.P1")] for r in rows] == [None, None, None, 1e6, 1e6, 1e6]
     with pytest.raises(LogError):
         resampled_rows(log, 0.0)
     header, kinds, _ = message_rows(log, "PositionFeedback")

@@ -48,3 +48,32 @@ def test_a_late_command_acts_only_in_the_next_period():
     assert node.plant.state.position_m == before  # nothing moved yet at the instant of arrival
     node.on_tick(now + 2 * T)
     assert node.plant.state.position_m > before
+
+
+def test_drive_reports_when_the_command_arrived():
+    from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
+
+    node, ctl, now = _armed_node()
+    codec = Codec()
+    node.on_frame(*ctl.encode(DriveCommand(control_word(Command.ENABLE_ACTIVE), 0.0)), now + 0.35 * T)
+    frames = node.on_tick(now + T)
+    pos = [codec.decode(i, d).record for i, d in frames if i == codec.frame_id("PositionFeedback")][0]
+    assert pos.command_delay_s == pytest.approx(0.35 * T, abs=32e-6)  # 64 us steps
+    frames = node.on_tick(now + 2 * T)  # no command in this period: "late or none"
+    pos = [codec.decode(i, d).record for i, d in frames if i == codec.frame_id("PositionFeedback")][0]
+    assert pos.command_delay_s == pytest.approx(COMMAND_DELAY_MAX_S)
+
+
+def test_delay_estimator_takes_the_median_and_ignores_late_reports():
+    from ehs_hil.cli.run import TransportDelayEstimator
+    from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
+
+    est = TransportDelayEstimator(T, window=50, every=10)
+    out = [est.observe(d) for d in ([3.2e-4] * 6 + [COMMAND_DELAY_MAX_S] * 3 + [3.84e-4])]
+    assert out[:-1] == [None] * 9 and out[-1] == pytest.approx(3.2e-4)
+    assert est.late_reports == 3
+    for _ in range(10):
+        est.observe(9e-4)  # capped at 60 % of the period
+    for _ in range(40):
+        est.observe(9e-4)
+    assert est.estimate_s == pytest.approx(0.6 * T)

@@ -96,6 +96,7 @@ _SPECS: tuple[_MessageSpec, ...] = (
     _MessageSpec("PositionFeedback", PositionFeedback, (
         _S("position_m", "Position", 32, True, max_scale=1e-8),
         _S("sample_index", "SampleIndex", 16, False),
+        _S("command_delay_s", "CommandDelay", 4, False),
     )),
     _MessageSpec("PressureFeedback", PressureFeedback, (
         _S("p1_pa", "P1", 18, False),

@@ -61,10 +61,19 @@ class DriveCommand:
 
 @dataclass(frozen=True, slots=True)
 class PositionFeedback:
-    """Drive -> Controller, every cycle. `sample_index`: drive cycle index modulo 65536."""
+    """Drive -> Controller, every cycle. `sample_index`: drive cycle index modulo 65536.
+
+    `command_delay_s` (real time): how long after its sample instant the last command
+    arrived at the drive, in 64 us steps; COMMAND_DELAY_MAX_S means that late or later (or
+    no command); 0 in lock step. The controller corrects its valve command for this delay.
+    """
 
     position_m: float
     sample_index: int
+    command_delay_s: float = 0.0
+
+
+COMMAND_DELAY_MAX_S = 15 * 6.4e-5  # the 4-bit CommandDelay signal's top value
 
 
 @dataclass(frozen=True, slots=True)
