@@ -41,6 +41,10 @@ CASES = {
     "delay 0.2 ms, not modelled": ({}, {}, dict(command_delay_s=2e-4)),
     "delay 0.4 ms, not modelled": ({}, {}, dict(command_delay_s=4e-4)),
     "delay 0.4 ms, modelled": ({}, dict(controller__command_delay_s=4e-4), dict(command_delay_s=4e-4)),
+    "delay 0.45 ms, modelled 0.25 ms": ({}, dict(controller__command_delay_s=2.5e-4), dict(command_delay_s=4.5e-4)),
+    "delay 0.4 ms, modelled 0.3 ms": ({}, dict(controller__command_delay_s=3e-4), dict(command_delay_s=4e-4)),
+    "delay 0.2 ms, modelled 0.4 ms": ({}, dict(controller__command_delay_s=4e-4), dict(command_delay_s=2e-4)),
+    "delay 0.3 ms, modelled 0.45 ms": ({}, dict(controller__command_delay_s=4.5e-4), dict(command_delay_s=3e-4)),
     "2 kHz loop": ({}, {}, dict(period_s=5e-4)),
     "2 kHz loop, delay 0.3 ms": ({}, {}, dict(period_s=5e-4, command_delay_s=3e-4)),
 }
