@@ -64,6 +64,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -90,7 +91,8 @@ from .protocol import (
 from .scenarios import Scenario
 from .simulation import TRACE_FIELDS
 
-__all__ = ["Phase", "SessionLimits", "SessionFault", "ControllerSession", "EXTRA_TRACE_FIELDS", "timing_summary"]
+__all__ = ["Phase", "SessionLimits", "SessionFault", "ControllerSession", "EXTRA_TRACE_FIELDS", "timing_summary",
+           "StreamStats"]
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +123,11 @@ class Phase(enum.Enum):
 class SessionLimits:
     position_limit_fraction: float = 0.9  # soft limit: fraction of the half stroke
     rate_limit_v_per_s: float = 2e4
-    sensor_timeout_cycles: int = 3  # real time
+    sensor_timeout_cycles: int = 3  # real time, cycles of PositionFeedback (GenMsgCycleTime)
+    status_timeout_cycles: int = 3  # real time, cycles of DriveStatus (GenMsgCycleTime 10 ms)
+    max_invalid_frames: int = 3  # consecutive frames of one message failing E2E -> FAULT
+    max_delta_counter: int = 2  # counter jump still accepted (2: one frame lost)
+    trace_limit: int | None = None  # keep only the last N trace samples; timing streamed (soak)
     lockstep_timeout_s: float = 0.5  # lock step, wall time
     lockstep_resend_s: float = 0.05  # the drive's re-send interval while waiting
     connect_timeout_s: float = 5.0
@@ -204,12 +210,23 @@ class ControllerSession:
         self.mode = mode
         self.lockstep = mode == "lockstep"
         self.limits = limits or SessionLimits()
-        self.e2e = E2ESession.controller(codec or Codec())
+        lim = self.limits
+        if lim.max_invalid_frames < 1 or lim.sensor_timeout_cycles <= 0 or lim.status_timeout_cycles <= 0:
+            raise ValueError("max_invalid_frames and the timeout cycles must be >= 1")
+        self.e2e = E2ESession.controller(codec or Codec(), max_delta_counter=lim.max_delta_counter)
         codec = self.e2e.codec
         self._pos_id = codec.frame_id("PositionFeedback")
         self._press_id = codec.frame_id("PressureFeedback")
         self._status_id = codec.frame_id("DriveStatus")
         self.command_id = codec.frame_id("DriveCommand")
+        # Receive timeouts from the DBC's cycle times (GenMsgCycleTime), which describe the
+        # 1 ms design: at another loop period every frame's cycle scales with it.
+        base = codec.cycle_time_s("DriveCommand") or 1e-3
+        scale = self.period_s / base
+        self.sensor_cycle_s = (codec.cycle_time_s("PositionFeedback") or base) * scale
+        self.status_cycle_s = (codec.cycle_time_s("DriveStatus") or 10 * base) * scale
+        self.sensor_timeout_s = lim.sensor_timeout_cycles * self.sensor_cycle_s
+        self.status_timeout_s = lim.status_timeout_cycles * self.status_cycle_s
         self.n_samples = int(round(scenario.duration_s / self.period_s)) + 1
         self._usat = self.params.valve.saturation_v
         self._du_max = self.limits.rate_limit_v_per_s * self.period_s
@@ -227,6 +244,8 @@ class ControllerSession:
         self._last_index: int | None = None
         self._last_sample_s: float | None = None
         self._rejected_since: dict[str, int] = {}
+        self._invalid_run: dict[int, int] = {}  # consecutive E2E failures per received message
+        self._last_status_s: float | None = None  # arrival of the last accepted DriveStatus
         self._samples_seen = 0
         self._arrivals_check: list[float] = []
         self._last_word = _DISABLE
@@ -243,16 +262,16 @@ class ControllerSession:
         self.t0_sample_index: int | None = None
         self._u_prev = 0.0
         self._awaiting_send: float | None = None
-        self._rows: dict[str, list[float]] = {name: [] for name in TRACE_FIELDS + EXTRA_TRACE_FIELDS}
+        limit = lim.trace_limit
+        self._rows: dict[str, Any] = {name: ([] if limit is None else deque(maxlen=int(limit)))
+                                      for name in TRACE_FIELDS + EXTRA_TRACE_FIELDS}
         # counters and timing
         self.counters = {
             "stale_samples": 0, "lost_samples": 0, "unpaired_frames": 0, "resent_commands": 0,
             "saturated_commands": 0, "rate_limited_commands": 0, "status_frames": 0,
-            "fault_resets": 0,
+            "fault_resets": 0, "rejected_frames": 0, "max_invalid_run": 0,
         }
-        self._arrivals: list[float] = []
-        self._sends: list[float] = []
-        self._latencies: list[float] = []
+        self._timing = _TimingRecorder(self.period_s, streaming=limit is not None)
         self._missed = 0
         self._last_period_us = 0.0
         self._last_latency_us = 0.0
@@ -290,25 +309,26 @@ class ControllerSession:
         decoded = self.e2e.decode(arbitration_id, data)
         if arbitration_id == self._pos_id:
             if decoded.record is None:
-                self._note_rejected(decoded)
-                return []
+                return self._note_rejected(decoded, arbitration_id, arrival_s)
+            self._invalid_run[arbitration_id] = 0
             if self._pending_pos is not None:
                 self.counters["unpaired_frames"] += 1
             self._pending_pos = (decoded.record, arrival_s)
             return []
         if arbitration_id == self._press_id:
             pending, self._pending_pos = self._pending_pos, None
-            if decoded.record is None:
-                self._note_rejected(decoded)  # the sample is not received
-                return []
+            if decoded.record is None:  # the sample is not received
+                return self._note_rejected(decoded, arbitration_id, arrival_s)
+            self._invalid_run[arbitration_id] = 0
             if pending is None:
                 self.counters["unpaired_frames"] += 1
                 return []
             return self._on_sample(pending[0], decoded.record, pending[1], arrival_s)
         if arbitration_id == self._status_id:
             if decoded.record is None:
-                self._note_rejected(decoded)
-                return []
+                return self._note_rejected(decoded, arbitration_id, arrival_s)
+            self._invalid_run[arbitration_id] = 0
+            self._last_status_s = arrival_s
             return self._on_status(decoded.record, arrival_s)
         return []
 
@@ -331,10 +351,18 @@ class ControllerSession:
             if elapsed > lim.lockstep_timeout_s:
                 return self._fault("SENSOR_TIMEOUT", f"no {self._missing_frame()} for {elapsed:.2f} s "
                                    f"(lock step, timeout {lim.lockstep_timeout_s:g} s){self._rejected_text()}")
-        elif elapsed > lim.sensor_timeout_cycles * self.period_s:
-            cycles = int(elapsed / self.period_s)
+        elif elapsed > self.sensor_timeout_s:
+            cycles = int(elapsed / self.sensor_cycle_s)
             return self._fault("SENSOR_TIMEOUT", f"no {self._missing_frame()} for {cycles} cycles "
                                f"({elapsed * 1e3:.1f} ms){self._rejected_text()}")
+        if phase in (Phase.ARMING, Phase.RUNNING) and self._last_status_s is not None:
+            quiet = now_s - self._last_status_s
+            limit = lim.lockstep_timeout_s if self.lockstep else self.status_timeout_s
+            if quiet > limit:
+                return self._fault("STATUS_TIMEOUT", f"no DriveStatus for {quiet * 1e3:.1f} ms (timeout "
+                                   f"{limit * 1e3:g} ms: {lim.status_timeout_cycles if not self.lockstep else 'lock step'}"
+                                   f"{' cycles of ' + format(self.status_cycle_s * 1e3, 'g') + ' ms' if not self.lockstep else ''})"
+                                   f"{self._rejected_text()}")
         if phase is Phase.ARMING and now_s - self._phase_s > lim.arm_timeout_s:
             state = self.drive_status.drive_state.name if self.drive_status else "unknown"
             return self._fault("ARM_TIMEOUT", f"drive did not reach ACTIVE within {lim.arm_timeout_s:g} s (state {state})")
@@ -350,8 +378,15 @@ class ControllerSession:
         ref = self._last_sample_s if self._last_sample_s is not None else self._phase_s
         if ref is None:
             return None
-        limit = self.limits.lockstep_timeout_s if self.lockstep else self.limits.sensor_timeout_cycles * self.period_s
-        return ref + limit
+        if self.lockstep:
+            deadline = ref + self.limits.lockstep_timeout_s
+            if self._last_status_s is not None and self.phase in (Phase.ARMING, Phase.RUNNING):
+                deadline = min(deadline, self._last_status_s + self.limits.lockstep_timeout_s)
+            return deadline
+        deadline = ref + self.sensor_timeout_s
+        if self._last_status_s is not None and self.phase in (Phase.ARMING, Phase.RUNNING):
+            deadline = min(deadline, self._last_status_s + self.status_timeout_s)
+        return deadline
 
     def expected_sample_s(self) -> float | None:
         """Real time: when the next sensor sample is due (last arrival + one period)."""
@@ -365,10 +400,9 @@ class ControllerSession:
         if arrival is None:
             return
         latency = sent_s - arrival
-        if self._sends:
-            self._last_period_us = (sent_s - self._sends[-1]) * 1e6
-        self._sends.append(sent_s)
-        self._latencies.append(latency)
+        if self._timing.last_send is not None:
+            self._last_period_us = (sent_s - self._timing.last_send) * 1e6
+        self._timing.sent(sent_s, latency)
         self._last_latency_us = latency * 1e6
         if latency > self.period_s:
             self._missed += 1
@@ -407,9 +441,23 @@ class ControllerSession:
         self._last_command = cmd
         return self.e2e.encode(cmd)
 
-    def _note_rejected(self, decoded) -> None:
-        kind = decoded.status.name if decoded.status is not None else "MALFORMED"
+    def _note_rejected(self, decoded, arbitration_id: int, now_s: float) -> list[tuple[int, bytes]]:
+        """A frame of a received message failed its checks: counted, not received; the
+        `max_invalid_frames`-th in a row of one message is a FAULT named after the cause."""
+        status = decoded.status
+        kind = "MALFORMED" if status is None or status.accepted else status.name
         self._rejected_since[kind] = self._rejected_since.get(kind, 0) + 1
+        self.counters["rejected_frames"] += 1
+        run = self._invalid_run.get(arbitration_id, 0) + 1
+        self._invalid_run[arbitration_id] = run
+        if run > self.counters["max_invalid_run"]:
+            self.counters["max_invalid_run"] = run
+        if run >= self.limits.max_invalid_frames and self.phase is not Phase.CONNECTING:
+            name = decoded.name or f"0x{arbitration_id:X}"
+            return self._fault(_E2E_FAULT_KIND.get(kind, "INVALID_FRAMES"),
+                               f"{run} {name} frames in a row failed their checks (last {kind})"
+                               f"{self._rejected_text()}", now_s)
+        return []
 
     def _rejected_text(self) -> str:
         if not self._rejected_since:
@@ -560,7 +608,7 @@ class ControllerSession:
         frames = [self._command(_ACTIVE, u)]
         self._last_command_s = now_s
         self._awaiting_send = arrival_s
-        self._arrivals.append(arrival_s)
+        self._timing.arrival(arrival_s)
         rows = self._rows
         nan = math.nan
         for name, value in (
@@ -593,12 +641,13 @@ class ControllerSession:
         return {name: np.asarray(values, dtype=float) for name, values in self._rows.items()}
 
     def timing(self) -> dict[str, Any]:
-        return timing_summary(self.period_s, self._arrivals, self._sends, self._latencies, self._missed, self.mode)
+        return self._timing.summary(self._missed, self.mode)
 
     def metrics(self) -> dict[str, Any]:
-        """scenario_metrics over the samples run so far ({} with fewer than 10)."""
+        """scenario_metrics over the samples run so far ({} with fewer than 10, or when
+        `trace_limit` dropped the start of the trace)."""
         tr = self.trace()
-        if tr["time_s"].size < 10:
+        if tr["time_s"].size < 10 or tr["time_s"].size < self._k:
             return {}
         start = self._start_m
         try:
@@ -632,7 +681,121 @@ class ControllerSession:
             "e2e": {"violations": dict(self.e2e.violations), "lost_frames": self.e2e.lost_frames,
                     "ignored_frames": self.e2e.ignored},
             "counters": dict(self.counters),
+            "supervision": {
+                "sensor_timeout_s": self.lockstep and self.limits.lockstep_timeout_s or self.sensor_timeout_s,
+                "status_timeout_s": self.lockstep and self.limits.lockstep_timeout_s or self.status_timeout_s,
+                "max_invalid_frames": self.limits.max_invalid_frames,
+                "max_delta_counter": self.limits.max_delta_counter,
+                "trace_limit": self.limits.trace_limit,
+            },
+            "drive_rejected_frames": None if self.drive_status is None else self.drive_status.rejected_frames,
         }
+
+
+_E2E_FAULT_KIND = {"WRONG_CRC": "E2E_CRC", "REPEATED": "E2E_COUNTER", "WRONG_SEQUENCE": "E2E_COUNTER",
+                   "WRONG_LENGTH": "INVALID_FRAMES", "MALFORMED": "INVALID_FRAMES"}
+
+
+class StreamStats:
+    """Running count, mean, std, min, max, and a histogram in 1-us bins for percentiles."""
+
+    BINS = 1 << 16  # 65.5 ms; larger values land in the last bin (the max stays exact)
+
+    __slots__ = ("n", "mean", "m2", "min", "max", "hist", "hmax")
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.mean = self.m2 = 0.0
+        self.min, self.max = math.inf, -math.inf
+        self.hist = np.zeros(self.BINS + 1, dtype=np.int64)
+        self.hmax = -math.inf
+
+    def add(self, value: float, hist_value: float) -> None:
+        self.n += 1
+        delta = value - self.mean
+        self.mean += delta / self.n
+        self.m2 += delta * (value - self.mean)
+        if value < self.min:
+            self.min = value
+        if value > self.max:
+            self.max = value
+        if hist_value > self.hmax:
+            self.hmax = hist_value
+        i = int(hist_value) if hist_value > 0 else 0
+        self.hist[i if i < self.BINS else self.BINS] += 1
+
+    def stats(self) -> dict[str, float]:
+        if not self.n:
+            return {"mean": math.nan, "std": math.nan, "min": math.nan, "max": math.nan}
+        return {"mean": self.mean, "std": math.sqrt(self.m2 / self.n), "min": self.min, "max": self.max}
+
+    def percentile(self, q: float) -> float:
+        if not self.n:
+            return math.nan
+        cum = np.cumsum(self.hist)
+        i = int(np.searchsorted(cum, q / 100.0 * self.n))
+        return min(i + 0.5, self.hmax) if i < self.BINS else self.hmax
+
+
+class _TimingRecorder:
+    """Sample arrivals, command sends and latencies for the timing summary: every value
+    (default, exact percentiles), or with `streaming` running sums and 1-us histograms, so
+    memory stays flat however long the run (SessionLimits.trace_limit, soak runs)."""
+
+    def __init__(self, period_s: float, streaming: bool = False) -> None:
+        self.period_s = period_s
+        self.streaming = streaming
+        self.arrivals: list[float] = []
+        self.sends: list[float] = []
+        self.latencies: list[float] = []
+        self.last_arrival: float | None = None
+        self.last_send: float | None = None
+        self.n_arrivals = 0
+        self.gaps_over_3 = 0
+        if streaming:
+            self._arr, self._snd, self._lat = StreamStats(), StreamStats(), StreamStats()
+
+    def arrival(self, a: float) -> None:
+        if self.streaming:
+            if self.last_arrival is not None:
+                d = (a - self.last_arrival) * 1e6
+                self._arr.add(d, abs(d - self.period_s * 1e6))
+                if a - self.last_arrival > 3 * self.period_s:
+                    self.gaps_over_3 += 1
+        else:
+            self.arrivals.append(a)
+        self.last_arrival = a
+        self.n_arrivals += 1
+
+    def sent(self, s: float, latency: float) -> None:
+        if self.streaming:
+            if self.last_send is not None:
+                d = (s - self.last_send) * 1e6
+                self._snd.add(d, abs(d - self.period_s * 1e6))
+            self._lat.add(latency * 1e6, latency * 1e6)
+        else:
+            self.sends.append(s)
+            self.latencies.append(latency)
+        self.last_send = s
+
+    def summary(self, missed: int, mode: str) -> dict[str, Any]:
+        if not self.streaming:
+            return timing_summary(self.period_s, self.arrivals, self.sends, self.latencies, missed, mode)
+        out: dict[str, Any] = {"mode": mode, "period_us": self.period_s * 1e6, "samples": self.n_arrivals,
+                               "streamed": True}
+        for name, st in (("sample_period", self._arr), ("loop_period", self._snd)):
+            out[f"{name}_us"] = st.stats()
+            if mode == "lockstep":
+                out[f"{name}_jitter_us"] = {"p99": math.nan, "max": math.nan}
+            else:
+                out[f"{name}_jitter_us"] = {"p99": st.percentile(99), "max": st.hmax if st.n else math.nan}
+        lat = self._lat
+        out["latency_us"] = {"p50": lat.percentile(50), "p99": lat.percentile(99), "p999": lat.percentile(99.9),
+                             "max": lat.max if lat.n else math.nan, "mean": lat.mean if lat.n else math.nan}
+        out["missed_deadlines"] = int(missed)
+        out["deadline_us"] = self.period_s * 1e6
+        out["sample_gaps_over_3_periods"] = self.gaps_over_3 if mode == "realtime" else 0
+        return out
 
 
 def _fault_name(code: int) -> str:

@@ -380,7 +380,9 @@ def test_controller_rejects_bad_sensor_frames_and_faults_within_three_cycles():
         session.on_tick(now + 0.5 * T)
         if session.finished:
             break
-    assert session.fault is not None and session.fault.kind == "SENSOR_TIMEOUT"
+    # the third PositionFeedback in a row with a bad CRC (max_invalid_frames), before the
+    # 3-cycle sensor timeout would trip
+    assert session.fault is not None and session.fault.kind == "E2E_CRC"
     assert "WRONG_CRC" in session.fault.detail
     assert now - corrupt_from <= 3 * T + 1e-9
     assert session.e2e.violations["WRONG_CRC"] >= 3
