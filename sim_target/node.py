@@ -12,7 +12,8 @@ order; a DriveStatus always goes before the sensor frames of the same cycle, so 
 the controller the state in which the command for those sensors will be applied.
 
 Real time (`mode="realtime"`): the shell calls `on_tick` every period. A tick runs the
-command-timeout supervision (`command_timeout_s`, default 5 ms), finishes integrating the
+command-timeout supervision (`command_timeout_s`, default 5 cycles of DriveCommand, whose
+GenMsgCycleTime is the loop period: 5 ms at 1 kHz), finishes integrating the
 period that ends at the tick, samples the sensors and sends PositionFeedback then
 PressureFeedback. A command acts from the moment it arrives, as on a real drive: `on_frame`
 first integrates the plant up to the arrival time (its offset into the current period) with
@@ -36,7 +37,9 @@ Both modes: SampleIndex = number of plant steps so far, mod 65536. DriveStatus e
 `status_min_gap` (10) cycles (the DBC's GenMsgDelayTime); a change inside the gap is sent
 when the gap ends, so the last state is never lost. Command frames that fail E2E are
 counted by kind (`e2e.violations`) and never applied; `max_invalid_frames` (3) in a row
-put the drive in FAULT (E2E_CRC, E2E_COUNTER or INVALID_FRAMES).
+put the drive in FAULT (E2E_CRC, E2E_COUNTER or INVALID_FRAMES). The counter check accepts
+a jump of up to `max_delta_counter` (2: one lost frame). Frames of other IDs (unknown IDs,
+a babbling node) are counted and never touch the state machine or its timeout.
 
 Shell, `run_target(args)` (`ehs-hil target`): opens the bus with a kernel receive filter
 for DriveCommand, runs the core on a fixed-rate clock (absolute deadlines on
@@ -73,12 +76,15 @@ from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
 from .drive import DriveStateMachine
 from .plant import DEFAULT_INTERNAL_DT_S, CylinderPlant
 
-__all__ = ["MODES", "DEFAULT_COMMAND_TIMEOUT_S", "DriveNode", "run_target"]
+__all__ = ["MODES", "DEFAULT_COMMAND_TIMEOUT_S", "DEFAULT_COMMAND_TIMEOUT_CYCLES", "DriveNode", "run_target"]
 
 log = logging.getLogger(__name__)
 
 MODES = ("realtime", "lockstep")
-DEFAULT_COMMAND_TIMEOUT_S = {"realtime": 5e-3, "lockstep": 0.5}
+# Real time: 5 cycles of DriveCommand (its GenMsgCycleTime is the loop period), 5 ms at
+# 1 kHz; lock step: wall time, since virtual time stands still without commands.
+DEFAULT_COMMAND_TIMEOUT_CYCLES = 5
+DEFAULT_COMMAND_TIMEOUT_S = {"realtime": DEFAULT_COMMAND_TIMEOUT_CYCLES * 1e-3, "lockstep": 0.5}  # at 1 kHz
 DEFAULT_RESEND_INTERVAL_S = 0.05  # lock step: 20 Hz while waiting for a command
 SAMPLE_INDEX_MODULO = 65536
 # real-time shell: spin for the last 200 us before a deadline (not on one CPU, where the
@@ -106,6 +112,7 @@ class DriveNode:
         command_timeout_s: float | None = None,
         *,
         max_invalid_frames: int = 3,
+        max_delta_counter: int = 2,
         status_every: int = 10,
         status_min_gap: int = 10,
         resend_interval_s: float = DEFAULT_RESEND_INTERVAL_S,
@@ -119,10 +126,13 @@ class DriveNode:
         self.period_s = float(period_s)
         self.mode = mode
         self.lockstep = mode == "lockstep"
-        self.command_timeout_s = float(command_timeout_s or DEFAULT_COMMAND_TIMEOUT_S[mode])
+        if command_timeout_s is None:
+            command_timeout_s = (DEFAULT_COMMAND_TIMEOUT_S["lockstep"] if self.lockstep
+                                 else DEFAULT_COMMAND_TIMEOUT_CYCLES * self.period_s)
+        self.command_timeout_s = float(command_timeout_s)
         self.plant = CylinderPlant(self.params, internal_dt_s or DEFAULT_INTERNAL_DT_S)
         self.machine = DriveStateMachine(self.command_timeout_s, max_invalid_frames)
-        self.e2e = E2ESession.drive(codec or Codec())
+        self.e2e = E2ESession.drive(codec or Codec(), max_delta_counter=max_delta_counter)
         self.status_every = int(status_every)
         self.status_min_gap = int(status_min_gap)
         self.resend_interval_s = float(resend_interval_s)
@@ -283,13 +293,6 @@ class _Stop:
         self.signum = signum
 
 
-def _percentile(values: list[float], q: float) -> float:
-    if not values:
-        return math.nan
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(round(q / 100.0 * (len(ordered) - 1))))]
-
-
 def run_target(args: Any) -> int:
     """`ehs-hil target`: the virtual drive until SIGINT/SIGTERM or --duration-s."""
     import can
@@ -322,7 +325,10 @@ def run_target(args: Any) -> int:
     print(f"ehs-hil target: virtual drive on {bus.channel_info}, mode {mode}, period "
           f"{args.period_s * 1e3:g} ms, command timeout {node.command_timeout_s * 1e3:g} ms"
           + (f", log {args.log}" if args.log else ""), file=sys.stderr, flush=True)
-    stats = {"send_errors": 0, "overruns": 0, "skipped_ticks": 0, "lateness_s": []}
+    from ehs_hil.session import StreamStats
+
+    # tick lateness in us: running statistics and a 1-us histogram (memory stays flat)
+    stats = {"send_errors": 0, "overruns": 0, "skipped_ticks": 0, "lateness_us": StreamStats()}
 
     def send(frames: list[Frame]) -> None:
         for arbitration_id, data in frames:
@@ -371,19 +377,65 @@ def run_target(args: Any) -> int:
         bus.shutdown()
         for s, handler in previous.items():
             signal.signal(s, handler)
-        late = stats["lateness_s"]
-        summary = (f"ehs-hil target: stopped ({signal.Signals(stop.signum).name if stop.signum else 'duration'}) "
+        late = stats["lateness_us"]
+        stop_name = signal.Signals(stop.signum).name if stop.signum else "duration"
+        summary = (f"ehs-hil target: stopped ({stop_name}) "
                    f"after {node.cycle} cycles; state {node.machine.state.name}"
                    + (f" fault {node.machine.fault_code.name}" if node.machine.fault_code else "")
                    + f"; commands {node.commands_applied} applied, {node.commands_rejected} rejected")
-        if late:
-            summary += (f"; tick lateness p50 {_percentile(late, 50) * 1e6:.0f} us, p99 "
-                        f"{_percentile(late, 99) * 1e6:.0f} us, max {max(late) * 1e6:.0f} us, "
+        if late.n:
+            summary += (f"; tick lateness p50 {late.percentile(50):.0f} us, p99 "
+                        f"{late.percentile(99):.0f} us, max {late.max:.0f} us, "
                         f"overruns {stats['overruns']} ({stats['skipped_ticks']} ticks skipped)")
+        bad = {k: v for k, v in node.e2e.violations.items() if v}
+        if bad:
+            summary += "; E2E " + ", ".join(f"{k} {v}" for k, v in sorted(bad.items()))
+        if getattr(args, "stats_json", None):
+            _write_stats(args.stats_json, node, stats, stop_name)
         if recorder is not None:
             summary += f"; log {recorder.written} frames"
         print(summary, file=sys.stderr, flush=True)
     return 0
+
+
+def drive_stats(node: DriveNode, stats: dict | None = None, stop: str | None = None) -> dict[str, Any]:
+    """What the drive did (JSON-ready): state, fault, commands, E2E counts, tick timing."""
+    m = node.machine
+    out: dict[str, Any] = {
+        "mode": node.mode, "period_s": node.period_s, "command_timeout_s": node.command_timeout_s,
+        "cycles": node.cycle, "state": node.state.name, "fault_code": m.fault_code.name,
+        "commands_applied": node.commands_applied, "commands_rejected": node.commands_rejected,
+        "resends": node.resends, "valve_setpoint_v": node.valve_setpoint_v,
+        "e2e": {"violations": dict(node.e2e.violations), "lost_frames": node.e2e.lost_frames,
+                "ignored_frames": node.e2e.ignored,
+                "statuses": {s.name: n for c in node.e2e.checkers.values() for s, n in c.counters.items()}},
+        "stopped_by": stop,
+    }
+    if stats is not None:
+        late = stats.get("lateness_us")
+        out["send_errors"] = stats.get("send_errors", 0)
+        out["overruns"] = stats.get("overruns", 0)
+        out["skipped_ticks"] = stats.get("skipped_ticks", 0)
+        if late is not None and late.n:
+            out["tick_lateness_us"] = {"p50": late.percentile(50), "p99": late.percentile(99),
+                                       "p999": late.percentile(99.9), "max": late.max, "mean": late.mean,
+                                       "ticks": late.n}
+    return out
+
+
+def _write_stats(path, node: DriveNode, stats: dict, stop: str | None) -> None:
+    """--stats-json: written at exit, atomically (a temporary file renamed), never half."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(drive_stats(node, stats, stop), indent=2, default=str) + "\n")
+        os.replace(tmp, path)
+    except OSError as exc:
+        print(f"ehs-hil target: cannot write {path}: {exc}", file=sys.stderr)
 
 
 def _realtime_loop(node, bus, send, handle, stop, end, stats, spin_s=SPIN_S) -> None:
@@ -397,7 +449,7 @@ def _realtime_loop(node, bus, send, handle, stop, end, stats, spin_s=SPIN_S) -> 
     period = node.period_s
     clock = time.perf_counter
     deadline = clock() + period
-    late = stats["lateness_s"]
+    late = stats["lateness_us"]
     while stop.signum is None:
         remaining = deadline - clock()
         if remaining > spin_s:
@@ -414,8 +466,8 @@ def _realtime_loop(node, bus, send, handle, stop, end, stats, spin_s=SPIN_S) -> 
         now = clock()
         if now >= end:
             return
-        if len(late) < 2_000_000:
-            late.append(now - deadline)
+        lateness_us = (now - deadline) * 1e6
+        late.add(lateness_us, lateness_us)
         send(node.on_tick(time.time()))
         deadline += period
         behind = clock() - deadline
