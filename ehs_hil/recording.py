@@ -1,53 +1,161 @@
-"""Record every frame a node sends and receives, off the control loop.
+"""Record every frame a node sends and receives, off the control loop, and say what the log is.
 
-    with FrameRecorder("run.blf") as rec:      # writer by extension: .log .asc .blf .csv .trc ...
+    with FrameRecorder("run.blf", sidecar={"role": "controller", ...}) as rec:
         rec.record(msg)                        # never blocks: a queue feeds a writer thread
+    rec.close(final={"exit": {...}})           # drains, flushes, closes, completes run.blf.json
 
-python-can picks the writer (`can.Logger(path)`). `record` only enqueues; a daemon thread
-writes. `close()` (idempotent, also on `with` exit) drains the queue, flushes and closes
-the file. When the queue is full (the disk cannot keep up) frames are dropped and counted
-in `dropped`, never stalling the loop.
+python-can picks the writer by extension (`can.Logger(path)`: .log .asc .blf .csv .trc,
+.mf4 with asammdf). With `max_bytes` > 0 python-can's `SizedRotatingLogger` writes
+instead (.log .asc .blf .csv): when the current file reaches `max_bytes` it is closed and
+renamed as python-can names it, `<stem>_<YYYY-MM-DDTHHMMSS>_#<NNN><suffix>` (#000 first),
+and a new `path` is opened, so `path` always holds the newest part. `files` lists the
+parts oldest first (the sidecar too).
+
+`record` only enqueues; a daemon thread writes, and flushes text formats every
+`flush_interval_s` while idle (a SIGKILLed process loses at most that much). `close()`
+(idempotent, also on `with` exit) drains the queue, flushes and closes the file. When the
+queue is full (the disk cannot keep up) frames are dropped and counted in `dropped`,
+never stalling the loop.
+
+Sidecar: with `sidecar` (a dict), `<path>.json` (`run.blf.json`, where
+`ehs_hil.logdecode.read_sidecar` looks) is written when recording starts, with the
+caller's keys plus a `log` section (`complete: false`), and rewritten by `close(final)`
+with `final`'s keys, the frame counters, the files and `complete: true`. Both writes are
+atomic (temporary file + rename), so the sidecar is always valid JSON; one still saying
+`complete: false` belongs to a process that never closed its log (SIGKILL, power loss).
+docs/logs.md lists the keys.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import queue
 import threading
+import time
 from pathlib import Path
+from typing import Any
 
 import can
+from can.io.generic import TextIOMessageWriter
 
-__all__ = ["FrameRecorder", "RecorderError"]
+__all__ = ["FrameRecorder", "RecorderError", "SIDECAR_SCHEMA", "ROTATING_SUFFIXES", "sidecar_base", "write_json_atomic"]
 
 log = logging.getLogger(__name__)
 
 _STOP = object()
+SIDECAR_SCHEMA = "ehs-hil/log-sidecar/1"
+# What python-can's SizedRotatingLogger can rotate (its _supported_formats, minus .txt)
+ROTATING_SUFFIXES = (".asc", ".blf", ".csv", ".log")
+FORMATS_HINT = ".log, .asc, .blf, .csv or .trc (.mf4 with asammdf)"
 
 
 class RecorderError(Exception):
-    """The log file cannot be written (unknown extension, unwritable path)."""
+    """The log file cannot be written (unknown extension, unwritable path, missing extra)."""
+
+
+def _json_default(value: Any):
+    try:
+        import numpy as np
+
+        if isinstance(value, np.generic):
+            return value.item()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(value, (set, frozenset, tuple)):
+        return list(value)
+    if isinstance(value, Path):
+        return str(value)
+    return repr(value)
+
+
+def _strict(value: Any) -> Any:
+    """NaN/inf to None, recursively (strict JSON)."""
+    if isinstance(value, float):
+        return value if value == value and value not in (float("inf"), float("-inf")) else None
+    if isinstance(value, dict):
+        return {str(k): _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    return value
+
+
+def write_json_atomic(path: str | Path, doc: dict) -> None:
+    """Write `doc` as JSON to `path` through a temporary file and a rename."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with tmp.open("w") as fh:
+        json.dump(_strict(doc), fh, indent=1, default=_json_default, allow_nan=False)
+        fh.write("\n")
+    os.replace(tmp, path)
+
+
+def sidecar_base(role: str, **keys: Any) -> dict[str, Any]:
+    """What every sidecar starts with: schema, role, versions, time, command line."""
+    import sys
+
+    from .results import library_versions, utc_now_iso
+
+    doc: dict[str, Any] = {"schema": SIDECAR_SCHEMA, "role": role, "created_utc": utc_now_iso(),
+                           "versions": library_versions(), "argv": list(sys.argv[1:])}
+    doc.update(keys)
+    return doc
+
+
+def _suffix(path: Path) -> str:
+    suffixes = [s.lower() for s in path.suffixes]
+    return "".join(suffixes[-2:]) if suffixes and suffixes[-1] == ".gz" else (suffixes[-1] if suffixes else "")
 
 
 class FrameRecorder:
-    def __init__(self, path: str | Path, max_queue: int = 200_000) -> None:
+    def __init__(self, path: str | Path, max_queue: int = 200_000, *, max_bytes: int = 0,
+                 sidecar: dict[str, Any] | None = None, flush_interval_s: float = 0.5) -> None:
         self.path = Path(path)
+        self.max_bytes = int(max_bytes or 0)
+        self.flush_interval_s = float(flush_interval_s)
+        suffix = _suffix(self.path)
+        if self.max_bytes < 0:
+            raise RecorderError(f"--log-max-bytes must be >= 0, got {max_bytes}")
+        if self.max_bytes and suffix not in ROTATING_SUFFIXES:
+            raise RecorderError(f"cannot rotate {self.path.name}: python-can rotates {', '.join(ROTATING_SUFFIXES)} "
+                                f"logs only (drop --log-max-bytes or use one of those)")
+        self._rotated: list[str] = []
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = can.Logger(str(self.path))
+            if self.max_bytes:
+                self._writer = can.SizedRotatingLogger(str(self.path), max_bytes=self.max_bytes)
+                self._writer.namer = self._name_part
+            else:
+                self._writer = can.Logger(str(self.path))
+        except NotImplementedError as exc:  # .mf4 without asammdf
+            raise RecorderError(f"cannot log to {self.path}: {exc} (pip install 'ehs-hil[mf4]')") from None
         except ValueError as exc:  # python-can: unknown suffix
-            raise RecorderError(f"cannot log to {self.path}: {exc} (use .log, .asc, .blf, .csv or .trc)") from None
+            raise RecorderError(f"cannot log to {self.path}: {exc} (use {FORMATS_HINT})") from None
         except OSError as exc:
             raise RecorderError(f"cannot log to {self.path}: {exc.strerror or exc}") from None
-        self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
+        self.format = suffix
         self.sent = 0
         self.received = 0
         self.written = 0
         self.dropped = 0
         self.write_errors = 0
+        self.complete = False
         self._closed = False
+        self._sidecar: dict[str, Any] | None = None
+        if sidecar is not None:
+            self._sidecar = dict(sidecar)
+            self._sidecar["log"] = self._log_section(started=True)
+            try:
+                write_json_atomic(self.sidecar_path, self._sidecar)
+            except OSError as exc:
+                self._writer.stop()
+                raise RecorderError(f"cannot write {self.sidecar_path}: {exc.strerror or exc}") from None
+        self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
         self._thread = threading.Thread(target=self._run, name=f"FrameRecorder({self.path.name})", daemon=True)
         self._thread.start()
+
+    # -- the loop's side ---------------------------------------------------------------
 
     def record(self, msg: can.Message) -> None:
         """Queue one frame (`msg.is_rx` tells sent from received). Never blocks."""
@@ -63,38 +171,112 @@ class FrameRecorder:
         else:
             self.sent += 1
 
+    @property
+    def frames(self) -> int:
+        """Frames queued so far: the index in the log of the next frame recorded."""
+        return self.sent + self.received
+
+    # -- the writer thread -------------------------------------------------------------
+
+    def _name_part(self, default_name: str) -> str:
+        self._rotated.append(os.path.basename(default_name))
+        return default_name
+
+    def _flush(self) -> None:
+        w = self._writer
+        w = getattr(w, "writer", w)  # the rotating logger's current file
+        if isinstance(w, TextIOMessageWriter):
+            try:
+                w.file.flush()
+            except Exception:  # flushing is best effort; close() reports real errors
+                pass
+
     def _run(self) -> None:
         writer = self._writer
+        get = self._queue.get
+        interval = self.flush_interval_s
+        last_flush = time.monotonic()
+        dirty = False
         while True:
-            msg = self._queue.get()
+            try:
+                msg = get(timeout=interval) if dirty else get()
+            except queue.Empty:
+                msg = None
             if msg is _STOP:
                 return
-            try:
-                writer.on_message_received(msg)
-                self.written += 1
-            except Exception as exc:  # one bad frame must not end the log
-                self.write_errors += 1
-                if self.write_errors == 1:
-                    log.error("log %s: cannot write a frame: %s", self.path, exc)
+            if msg is not None:
+                try:
+                    writer.on_message_received(msg)
+                    self.written += 1
+                    dirty = True
+                except Exception as exc:  # one bad frame must not end the log
+                    self.write_errors += 1
+                    if self.write_errors == 1:
+                        log.error("log %s: cannot write a frame: %s", self.path, exc)
+            if dirty and (msg is None or time.monotonic() - last_flush >= interval):
+                self._flush()
+                last_flush = time.monotonic()
+                dirty = False
 
-    def close(self, timeout_s: float = 10.0) -> None:
-        """Write what is queued, flush and close the file. Safe to call twice."""
+    # -- closing -----------------------------------------------------------------------
+
+    def close(self, timeout_s: float = 10.0, final: dict[str, Any] | None = None) -> None:
+        """Write what is queued, flush and close the file, complete the sidecar with
+        `final`'s keys. Safe to call twice (the second call does nothing)."""
         if self._closed:
             return
         self._closed = True
         self._queue.put(_STOP)
         self._thread.join(timeout_s)
-        if self._thread.is_alive():
+        drained = not self._thread.is_alive()
+        if not drained:
             log.error("log %s: writer did not finish within %.0f s", self.path, timeout_s)
+        closed = True
         try:
             self._writer.stop()
         except Exception as exc:
+            closed = False
             log.error("log %s: cannot close: %s", self.path, exc)
+        self.complete = drained and closed
+        if self._sidecar is not None:
+            doc = self._sidecar
+            if final:
+                doc.update(final)
+            doc["log"] = self._log_section(started=False)
+            try:
+                write_json_atomic(self.sidecar_path, doc)
+            except OSError as exc:
+                log.error("cannot write %s: %s", self.sidecar_path, exc)
+
+    # -- what the log is ---------------------------------------------------------------
+
+    @property
+    def sidecar_path(self) -> Path:
+        return self.path.with_name(self.path.name + ".json")
+
+    @property
+    def files(self) -> list[str]:
+        """The log's files, oldest first (names in the log's folder); one without rotation."""
+        return [*self._rotated, self.path.name]
 
     @property
     def counters(self) -> dict[str, int]:
         return {"sent": self.sent, "received": self.received, "written": self.written,
                 "dropped": self.dropped, "write_errors": self.write_errors}
+
+    def _log_section(self, started: bool) -> dict[str, Any]:
+        from .results import utc_now_iso
+
+        section: dict[str, Any] = {"file": self.path.name, "format": self.format, "writer": "python-can " +
+                                   ("SizedRotatingLogger" if self.max_bytes else "Logger"),
+                                   "max_bytes": self.max_bytes or None, "files": self.files}
+        if started:
+            section.update(complete=False, started_utc=utc_now_iso(), started_unix=time.time(), frames=None)
+        else:
+            section.update(self._sidecar.get("log", {}) if self._sidecar else {})
+            section.update(files=self.files, complete=self.complete, closed_utc=utc_now_iso(),
+                           closed_unix=time.time(), frames=self.counters)
+        return section
 
     def __enter__(self) -> "FrameRecorder":
         return self

@@ -77,7 +77,7 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
     from ..transport import recv_pending
 
     stop = stop or _Stop()
-    stats = {"send_errors": 0, "frames_sent": 0, "frames_received": 0}
+    stats: dict[str, Any] = {"send_errors": 0, "frames_sent": 0, "frames_received": 0, "rx_frames_before_start": 0}
     command_id = session.command_id
     period = session.period_s
     idle_timeout = period if not session.lockstep else 0.02
@@ -101,15 +101,23 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
                 recorder.record(msg)
 
     # Frames queued while this process was starting are old news (their arrival times
-    # would read as a stalled drive): start from an empty queue.
-    for _ in recv_pending(bus):
+    # would read as a stalled drive): start from an empty queue. They did reach us, so
+    # the log has them, first, and its sidecar counts them (replay skips them).
+    for msg in recv_pending(bus):
         stats["frames_received"] += 1
+        stats["rx_frames_before_start"] += 1
+        if recorder is not None:
+            recorder.record(msg)
     handled = 0
     while not session.finished:
         if stop.count > handled:
             handled = stop.count
             name = signal.Signals(stop.signum).name
-            send(session.stop(name, clock()))
+            now = clock()
+            if "stop" not in stats:  # where in the log the stop came: replay applies it there
+                stats["stop"] = {"signal": name, "time_s": now,
+                                 "at_frame": recorder.frames if recorder is not None else None}
+            send(session.stop(name, now))
             if handled >= 2:  # second signal: do not wait for the drive's confirmation
                 break
         timeout = idle_timeout
@@ -173,13 +181,42 @@ def timing_line(timing: dict) -> str:
                    f"missed deadlines {timing['missed_deadlines']} of {timing['samples']}")
 
 
+def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, **more: Any) -> dict[str, Any]:
+    """The start of a controller log's sidecar (`<log>.json`, docs/logs.md): what replay
+    needs to build the same ControllerSession, and where the log came from."""
+    import dataclasses
+
+    from ..recording import sidecar_base
+
+    return sidecar_base(
+        "controller", scenario=session.scenario.describe(), controller=session.controller_kind,
+        period_s=session.period_s, mode=session.mode, params=session.params.to_dict(), params_file=params_file,
+        limits=dataclasses.asdict(session.limits), dbc=str(session.e2e.codec.dbc_path), bus=bus_text,
+        bus_config={k: v for k, v in bus_kwargs.items() if v is not None}, t0_sample_index=None, **more)
+
+
+def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
+    """What `FrameRecorder.close` adds to the sidecar when the run ends (every exit path)."""
+    res = session.result()
+    return {
+        "t0_sample_index": res["t0_sample_index"], "start_position_m": res["start_position_m"],
+        "rx_frames_before_start": shell.get("rx_frames_before_start"), "stop": shell.get("stop"),
+        "exit": {k: res[k] for k in ("status", "exit_status", "fault", "stop_signal", "samples_run",
+                                     "samples_planned", "warnings", "drive_fault_at_connect")},
+        "metrics": res["metrics"], "timing": res["timing"], "e2e": res["e2e"], "counters": res["counters"],
+        "shell": {k: v for k, v in shell.items() if k != "stop"},
+    }
+
+
 def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=None, plot_path=None,
-                spin_s: float = 0.0, handle_signals: bool = True, params_file=None):
+                spin_s: float = 0.0, handle_signals: bool = True, params_file=None,
+                log_max_bytes: int = 0):
     """Open the bus, drive `session` to its end, write the result files; returns the Result.
 
     The Result (kind "run") carries the session's outcome in `extra` (status, fault,
     timing, e2e, counters, bus). Raises TransportError / RecorderError before anything was
-    sent. A bus that fails mid-run ends the session as FAULT BUS_ERROR.
+    sent. A bus that fails mid-run ends the session as FAULT BUS_ERROR. `log_path`: every
+    frame to that log (rotated at `log_max_bytes` > 0) and its sidecar `<log>.json`.
     """
     from ..recording import FrameRecorder
     from ..session import Phase, SessionFault
@@ -191,7 +228,8 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
         ("PositionFeedback", "PressureFeedback", "DriveStatus"), session.e2e.codec))
     bus_text = getattr(bus, "channel_info", "") or describe_bus(bus)
     try:
-        recorder = FrameRecorder(log_path) if log_path else None
+        recorder = FrameRecorder(log_path, max_bytes=log_max_bytes, sidecar=log_sidecar(
+            session, bus_text, bus_kwargs, params_file)) if log_path else None
     except Exception:
         bus.shutdown()
         raise
@@ -218,7 +256,11 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
         session.phase = Phase.FAULT
     finally:
         if recorder is not None:
-            recorder.close()
+            try:
+                final = log_sidecar_final(session, shell)
+            except Exception as exc:  # the log itself must still be closed
+                final = {"exit": {"status": "unknown", "error": f"{type(exc).__name__}: {exc}"}}
+            recorder.close(final=final)
         bus.shutdown()
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -226,7 +268,8 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     result["bus"] = bus_text
     result["shell"] = shell
     if recorder is not None:
-        result["log"] = {"file": str(log_path), **recorder.counters}
+        result["log"] = {"file": str(log_path), **recorder.counters, "files": recorder.files,
+                         "sidecar": str(recorder.sidecar_path), "complete": recorder.complete}
     result["params_file"] = params_file
     return _save(result, session, params, json_path, plot_path)
 
@@ -254,7 +297,8 @@ def _cmd(args: argparse.Namespace) -> int:
         print(f"ehs-hil run: warning: {warning}", file=sys.stderr)
     try:
         saved = execute_run(session, params, bus_kwargs_from_args(args), log_path=args.log, json_path=args.json,
-                            plot_path=args.plot, spin_s=args.spin_us * 1e-6, params_file=args.params)
+                            plot_path=args.plot, spin_s=args.spin_us * 1e-6, params_file=args.params,
+                            log_max_bytes=args.log_max_bytes)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
     bus_text = saved.extra.get("bus", "")
@@ -333,7 +377,7 @@ def register(subparsers) -> None:
     p.add_argument("--duration-s", type=float, default=None, metavar="S", help="override the scenario's duration")
     p.add_argument("--json", metavar="OUT.json", help="write the result JSON (+ OUT.trace.csv), also on a fault")
     p.add_argument("--plot", metavar="OUT.png", help="plot the run (needs matplotlib)")
-    p.add_argument("--log", metavar="FILE", help="record every frame sent and received (.log .asc .blf .csv .trc)")
+    add_log_arguments(p)
     p.add_argument("--connect-timeout-s", type=float, default=5.0, metavar="S",
                    help="give up when no DriveStatus arrives within S seconds (default 5)")
     add_command_delay_argument(p)
@@ -381,6 +425,16 @@ def add_command_delay_argument(p: argparse.ArgumentParser) -> None:
             "0 in lock step, where the drive waits for the command)"
         ),
     )
+
+
+def add_log_arguments(p: argparse.ArgumentParser) -> None:
+    """--log FILE and --log-max-bytes N, shared with `ehs-hil target`."""
+    p.add_argument("--log", metavar="FILE",
+                   help="record every frame sent and received, format by extension (.log .asc .blf .csv .trc; "
+                        ".mf4 with the mf4 extra), and FILE.json saying what the run was (docs/logs.md)")
+    p.add_argument("--log-max-bytes", type=int, default=0, metavar="N",
+                   help="rotate the log at N bytes (python-can's SizedRotatingLogger; .log .asc .blf .csv): full "
+                        "parts are renamed <stem>_<YYYY-MM-DDTHHMMSS>_#000<ext>, #001, ...; FILE is the newest")
 
 
 def add_realtime_arguments(p: argparse.ArgumentParser, spin_default_us: float = 0.0) -> None:

@@ -15,7 +15,7 @@ import os
 
 from ..transport import add_bus_arguments
 from .main import CliError
-from .run import add_realtime_arguments
+from .run import add_log_arguments, add_realtime_arguments
 
 
 def _cmd(args: argparse.Namespace) -> int:
@@ -57,7 +57,7 @@ def register(subparsers) -> None:
     p.add_argument("--period-s", type=float, default=1e-3, metavar="S",
                    help="control period in seconds (default 0.001 = 1 kHz); the controller must use the same")
     p.add_argument("--params", metavar="FILE.toml", help="plant parameter file (TOML), as for simulate")
-    p.add_argument("--log", metavar="FILE", help="record every frame sent and received (.log .asc .blf .csv .trc)")
+    add_log_arguments(p)
     p.add_argument("--command-timeout-s", type=float, default=None, metavar="S",
                    help="FAULT COMMAND_TIMEOUT after this long without a valid command (default 0.005 in "
                         "realtime, 0.5 s of wall time in lockstep)")
