@@ -1,0 +1,234 @@
+"""`ehs-hil replay`: a controller's CAN log fed into a fresh controller, its commands
+compared frame by frame with the recorded ones (a regression check).
+
+    ehs-hil replay run.blf                                  # same code and parameters: bit-exact?
+    ehs-hil replay run.blf --params tuned.toml --json out/replay.json
+    ehs-hil replay canlogger.asc --scenario step --controller compensated --mode lockstep
+
+The session comes from the sidecar `<log>.json` (scenario, controller, period, mode,
+parameters, supervision limits, where the run started and stopped), each part
+overridable; `--params FILE` is applied over the sidecar's parameters. The pure work is
+`ehs_hil.replay`. Exit status: 0 when every deterministic output (DriveCommand,
+ControllerDiagTracking / Observer / Adaptation) is byte-identical, 1 when they diverge
+(the first divergence and the size of the difference are printed), 2 with one line for
+a missing, unreadable or cut log, a log without a sidecar and without the options that
+replace it, or bad options. Replaying onto a bus with the original timing:
+`python -m can.player` (docs/logs.md, "Replay").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..controller import CONTROLLER_KINDS
+from .main import CliError
+
+
+def read_log_frames(path: str | Path) -> list:
+    """Every frame of a log as `replay.LogFrame`, in log order. CliError (one line) when
+    the file is missing, not a log, or cannot be read to its end."""
+    import can
+
+    from ..logdecode import LOG_SUFFIXES, _log_suffix, is_log_file
+    from ..replay import LogFrame
+
+    path = Path(path)
+    if not path.exists():
+        raise CliError(f"log file not found: {path}")
+    if path.is_dir():
+        raise CliError(f"{path} is a directory, not a log file")
+    if not is_log_file(path):
+        raise CliError(f"{path}: unknown log format {path.suffix or '(no extension)'!r}; python-can reads "
+                       f"{', '.join(LOG_SUFFIXES)}")
+    suffix, _gz = _log_suffix(path)
+    attempts = [{"relative_timestamp": False}, {}] if suffix == ".asc" else [{}]
+    for n, kwargs in enumerate(attempts):
+        frames: list = []
+        try:
+            reader = can.LogReader(str(path), **kwargs)
+        except NotImplementedError as exc:  # .mf4 without asammdf
+            raise CliError(f"{path}: {exc}") from None
+        except Exception as exc:
+            raise CliError(f"{path}: not a readable {suffix} log ({type(exc).__name__}: {exc})") from None
+        try:
+            for m in reader:
+                frames.append(LogFrame(m.timestamp, m.arbitration_id, bytes(m.data), bool(m.is_extended_id),
+                                       bool(m.is_error_frame or m.is_remote_frame)))
+        except Exception as exc:
+            if not frames and n + 1 < len(attempts):
+                continue  # an ASC header date python-can cannot parse: relative timestamps
+            raise CliError(f"{path}: cannot be read to its end (stopped after {len(frames)} frames: "
+                           f"{type(exc).__name__}: {exc}); replay needs the whole log") from None
+        finally:
+            try:
+                reader.stop()
+            except Exception:
+                pass
+        break
+    if not frames:
+        raise CliError(f"{path}: no CAN frame in the log")
+    return frames
+
+
+def _delay_hook(setup):
+    """Real time with the shell's transport-delay estimate (sidecar `auto_delay`): redo it
+    on the log's timestamps (the send time there is taken just before `bus.send`, the
+    shell's just after, so this part of a real-time replay is approximate)."""
+    if not setup.auto_delay or setup.mode != "realtime":
+        return None, None
+    try:
+        from .run import TransportDelayEstimator
+    except ImportError:
+        return None, "the run adapted its transport-delay correction, which this version cannot redo"
+    est = TransportDelayEstimator(setup.period_s)
+
+    def hook(session, sent_s, last_pressure_s):
+        set_delay = getattr(session.controller, "set_command_delay", None)
+        if last_pressure_s is None or set_delay is None:
+            return
+        estimate = est.observe(sent_s - last_pressure_s)
+        if estimate is not None:
+            set_delay(estimate)
+
+    return hook, "transport-delay estimate redone from the log's timestamps (approximate)"
+
+
+def run_replay(log_path: str | Path, *, params_file=None, controller=None, scenario=None, mode=None,
+               period_s=None) -> dict[str, Any]:
+    """Read the log and its sidecar, replay, return the report (CliError for bad input)."""
+    from ..logdecode import LogError, read_sidecar
+    from ..params import ParameterError, load_params
+    from ..replay import ReplayError, replay, setup_from_sidecar
+
+    log_path = Path(log_path)
+    frames = read_log_frames(log_path)
+    try:
+        side = read_sidecar(log_path)
+        params = (lambda base: load_params(params_file, base=base)) if params_file else None
+        setup = setup_from_sidecar(side, scenario=scenario, controller=controller, mode=mode, period_s=period_s,
+                                   params=params, base_dir=log_path.parent)
+    except (LogError, ReplayError, ParameterError) as exc:
+        raise CliError(str(exc)) from None
+    hook, hook_note = _delay_hook(setup)
+    report = replay(frames, setup, on_command=hook)
+    report["log"] = str(log_path)
+    report["sidecar"] = None if side is None else str(log_path.with_name(log_path.name + ".json"))
+    report["params_file"] = params_file
+    warnings = []
+    if side is not None and isinstance(side.get("log"), dict) and side["log"].get("complete") is False:
+        warnings.append("the sidecar says this log was never closed (its process was killed): replaying what is there")
+    if side is not None and isinstance(side.get("log"), dict) and (side["log"].get("frames") or {}).get("dropped"):
+        warnings.append(f"the recorder dropped {side['log']['frames']['dropped']} frames: the log is not the whole run")
+    if hook_note:
+        warnings.append(hook_note)
+    report["warnings"] = warnings
+    return report
+
+
+def _v(x) -> str:
+    return "n/a" if x is None else f"{x:+.9f} V"
+
+
+def render(report: dict) -> list[str]:
+    """The lines `ehs-hil replay` prints."""
+    fr = report["frames"]
+    sc = report["scenario"]
+    lines = [f"replay {report['log']}: {report['mode']}, {sc.get('name')} / {report['controller']}, "
+             f"{fr['frames']} frames ({fr['inputs_fed']} inputs fed to a fresh ControllerSession, "
+             f"{fr['skipped_before_start']} skipped before its start)"]
+    changed = [k for k, v in report["sources"].items() if v == "option"]
+    if changed:
+        lines.append(f"overridden: {', '.join(changed)}")
+    for name, m in report["messages"].items():
+        head = f"  {name}: {m['recorded']} recorded, {m['replayed']} replayed"
+        if m["identical"]:
+            text = head + ": identical"
+        else:
+            text = head + f": {m['differing_frames']} of {m['compared']} differ"
+            if m["missing"] or m["extra"]:
+                text += f", {m['missing']} missing, {m['extra']} extra"
+        if name == "DriveCommand" and m["compared"]:
+            text += f"; max |difference| {m['max_abs_diff_v']:.3g} V, RMS {m['rms_diff_v']:.3g} V"
+        if name == "ControllerDiagTiming":
+            lat = m.get("max_abs_latency_diff_us")
+            text += " (timing, not in the verdict" + (f"; latency up to {lat:g} us apart)" if lat else ")")
+        lines.append(text)
+    first = report["first_divergence"]
+    if first is not None:
+        where = f"{first['message']} #{first['index']}"
+        if first.get("sample_index") is not None:
+            where += f", sample index {first['sample_index']}"
+        if first.get("scenario_time_s") is not None:
+            where += f", t = {first['scenario_time_s']:.4f} s"
+        where += f" (log time {first['log_time_s']:.4f} s"
+        where += f", {first['phase']})" if first.get("phase") else ")"
+        lines.append(f"first divergence: {where}")
+        rec, rep = first.get("recorded"), first.get("replayed")
+        if first["message"] == "DriveCommand":
+            r = f"{_v(rec['valve_command_v'])} (word 0x{rec['control_word']:04X})" if rec else "none (log ends)"
+            p = f"{_v(rep['valve_command_v'])} (word 0x{rep['control_word']:04X})" if rep else "none (replay ended)"
+            lines.append(f"  recorded {r}, replayed {p}")
+        else:
+            lines.append(f"  recorded {rec['payload'] if rec else 'none'}, replayed {rep['payload'] if rep else 'none'}")
+    s = report["session"]
+    lines.append(f"replayed session: {s['status']}, {s['samples_run']} of {s['samples_planned']} samples"
+                 + (f", {s['fault']['message']}" if s.get("fault") else ""))
+    for w in report.get("warnings", []):
+        lines.append(f"warning: {w}")
+    if report["mode"] == "realtime":
+        lines.append("note: real time: supervision, delay estimate and timing diagnostics depend on when the shell "
+                     "ran; a divergence at a fault or a stop can be timing (docs/logs.md)")
+    lines.append("verdict: " + ("IDENTICAL (bit-exact)" if report["identical"] else "DIVERGED"))
+    return lines
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    from ..metrics import json_safe
+
+    if args.controller is not None and args.controller not in CONTROLLER_KINDS:
+        raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+    if args.period_s is not None and not (0 < args.period_s <= 0.1):
+        raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
+    if args.json and Path(args.json).is_dir():
+        raise CliError(f"--json {args.json} is a directory; give a file name")
+    report = run_replay(args.log, params_file=args.params, controller=args.controller, scenario=args.scenario,
+                        mode=args.mode, period_s=args.period_s)
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(json_safe(report), indent=1) + "\n")
+    if not args.quiet:
+        for line in render(report):
+            print(line)
+        if args.json:
+            print(f"wrote {args.json}")
+    return 0 if report["identical"] else 1
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "replay",
+        help="feed a controller's CAN log into a fresh controller and compare its commands with the recorded ones",
+        description=(
+            "Regression check from a log: the recorded sensor and status frames, in order and with their "
+            "timestamps, go into a fresh ControllerSession built from the sidecar LOG.json (same scenario, "
+            "controller, period, mode, parameters, unless overridden); every frame it sends is compared "
+            "with the recorded one (payload bytes; DriveCommand also in V). A lock-step log replays "
+            "bit-exactly with the same code and parameters. Exit 0: identical; 1: they diverge (first "
+            "divergence, max and RMS command difference, frames that differ); 2: bad input."
+        ),
+        epilog="Replay onto a bus with the original timing: python -m can.player LOG -i IF -c CH (docs/logs.md).",
+    )
+    p.add_argument("log", metavar="LOG", help="a controller's log (ehs-hil run --log, or can.logger output)")
+    p.add_argument("--params", metavar="FILE.toml", help="parameter file applied over the sidecar's parameters")
+    p.add_argument("--controller", metavar="|".join(CONTROLLER_KINDS), help="another controller than the recorded one")
+    p.add_argument("--scenario", metavar="step|ramp|FILE.csv", help="scenario (needed when the log has no sidecar)")
+    p.add_argument("--mode", choices=("realtime", "lockstep"), help="timing mode (needed without a sidecar)")
+    p.add_argument("--period-s", type=float, metavar="S", help="control period (default: sidecar, else 0.001)")
+    p.add_argument("--json", metavar="OUT.json", help="write the full report as JSON")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing; the exit status says it")
+    p.set_defaults(func=_cmd)
