@@ -126,7 +126,7 @@ class SessionLimits:
     sensor_timeout_cycles: int = 3  # real time, cycles of PositionFeedback (GenMsgCycleTime)
     status_timeout_cycles: int = 3  # real time, cycles of DriveStatus (GenMsgCycleTime 10 ms)
     max_invalid_frames: int = 3  # consecutive frames of one message failing E2E -> FAULT
-    max_delta_counter: int = 2  # counter jump still accepted (2: one frame lost)
+    max_delta_counter: int = 3  # counter jump still accepted: up to max_invalid_frames - 1 lost frames
     trace_limit: int | None = None  # keep only the last N trace samples; timing streamed (soak)
     lockstep_timeout_s: float = 0.5  # lock step, wall time
     lockstep_resend_s: float = 0.05  # the drive's re-send interval while waiting

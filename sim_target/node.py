@@ -38,7 +38,8 @@ Both modes: SampleIndex = number of plant steps so far, mod 65536. DriveStatus e
 when the gap ends, so the last state is never lost. Command frames that fail E2E are
 counted by kind (`e2e.violations`) and never applied; `max_invalid_frames` (3) in a row
 put the drive in FAULT (E2E_CRC, E2E_COUNTER or INVALID_FRAMES). The counter check accepts
-a jump of up to `max_delta_counter` (2: one lost frame). Frames of other IDs (unknown IDs,
+a jump of up to `max_delta_counter` (3: two frames lost, one fewer than the invalid-frame
+limit, so two corrupted frames in a row cost two frames, not the run). Frames of other IDs (unknown IDs,
 a babbling node) are counted and never touch the state machine or its timeout.
 
 Shell, `run_target(args)` (`ehs-hil target`): opens the bus with a kernel receive filter
@@ -112,7 +113,7 @@ class DriveNode:
         command_timeout_s: float | None = None,
         *,
         max_invalid_frames: int = 3,
-        max_delta_counter: int = 2,
+        max_delta_counter: int = 3,
         status_every: int = 10,
         status_min_gap: int = 10,
         resend_interval_s: float = DEFAULT_RESEND_INTERVAL_S,
