@@ -303,7 +303,7 @@ def run_target(args: Any) -> int:
     from ehs_hil.transport import bus_kwargs_from_args, open_bus, receive_filters
 
     params = load_params(args.params)
-    codec = Codec()
+    codec = Codec(getattr(args, "dbc", None))
     mode = args.mode
     node = DriveNode(params, args.period_s, mode, codec, args.command_timeout_s)
     gc.collect()

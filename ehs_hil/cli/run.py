@@ -155,7 +155,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
 def _check_args(args: argparse.Namespace) -> None:
     if args.controller not in CONTROLLER_KINDS:
         raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
-    for opt in ("period_s", "connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles"):
+    for opt in ("period_s", "connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles",
+                "trace_limit"):
         value = getattr(args, opt)
         if value is not None and not (math.isfinite(value) and value > 0):
             raise CliError(f"--{opt.replace('_', '-')} must be > 0, got {value!r}")
@@ -290,8 +291,9 @@ def _cmd(args: argparse.Namespace) -> int:
         fault_reset=not args.no_fault_reset,
         rate_limit_v_per_s=args.rate_limit_v_per_s,
         sensor_timeout_cycles=args.sensor_timeout_cycles,
+        trace_limit=args.trace_limit,
     )
-    session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, Codec(), limits)
+    session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, Codec(args.dbc), limits)
     warning = set_realtime_priority(args.rt_priority, args.cpu)
     if warning:
         print(f"ehs-hil run: warning: {warning}", file=sys.stderr)
@@ -388,6 +390,10 @@ def register(subparsers) -> None:
     p.add_argument("--no-fault-reset", action="store_true",
                    help="refuse to start when the drive is in FAULT instead of sending a fault reset")
     add_realtime_arguments(p)
+    p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc); must hold the ehs-hil messages")
+    p.add_argument("--trace-limit", type=int, default=None, metavar="N",
+                   help="keep only the last N samples of the trace and stream the timing statistics, so memory "
+                        "stays flat in long runs (metrics are then not computed); default: keep everything")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=_cmd)
 

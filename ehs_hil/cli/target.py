@@ -63,6 +63,9 @@ def register(subparsers) -> None:
                         "realtime, 0.5 s of wall time in lockstep)")
     p.add_argument("--duration-s", type=float, default=None, metavar="S",
                    help="stop after S seconds of wall time (for tests)")
+    p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc); must hold the ehs-hil messages")
+    p.add_argument("--stats-json", metavar="FILE",
+                   help="at exit, write what the drive did as JSON (state, fault, commands, E2E counts, tick timing)")
     # spinning only pays where the controller has a CPU of its own
     add_realtime_arguments(p, spin_default_us=200.0 if (os.cpu_count() or 1) >= 2 else 0.0)
     p.set_defaults(func=_cmd)
