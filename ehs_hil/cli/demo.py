@@ -105,7 +105,6 @@ def _cmd(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
     if not (0 < args.period_s <= 0.1):
         raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
     if args.sensor_timeout_cycles < 1:
@@ -131,12 +130,13 @@ def _cmd(args: argparse.Namespace) -> int:
         return fixed + (["-c", groups[i]] if groups[i] else [])
 
     params = controller_params_for_mode(load_params(args.params), args.mode, args.period_s, args.command_delay_s)
-    codec = Codec()
+    codec = Codec(args.dbc)
+    out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
     warning = set_realtime_priority(args.rt_priority, args.cpu)
     if warning:
         print(f"ehs-hil demo: warning: {warning}", file=sys.stderr)
-    extra = rt + (["--params", args.params] if args.params else [])
+    extra = rt + (["--params", args.params] if args.params else []) + (["--dbc", args.dbc] if args.dbc else [])
     if args.command_timeout_s is not None:
         extra += ["--command-timeout-s", repr(args.command_timeout_s)]
     # Start the next target while the current run goes, but only in lock step: a shared bus
@@ -242,6 +242,7 @@ def register(subparsers) -> None:
     p.add_argument("--params", metavar="FILE.toml", help="parameter file for drive and controller")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
     p.add_argument("--log", action="store_true", help="also record every frame of each run (DIR/<run>.blf)")
+    p.add_argument("--dbc", metavar="FILE", help="DBC file for both sides (default dbc/ehs_hil.dbc)")
     p.add_argument("--sensor-timeout-cycles", type=int, default=3, metavar="N",
                    help="controller supervision in real time (default 3 periods; raise it on a noisy machine)")
     p.add_argument("--command-timeout-s", type=float, default=None, metavar="S",
