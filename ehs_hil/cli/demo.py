@@ -37,7 +37,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..transport import DEFAULT_UDP_GROUP, TransportError, add_bus_arguments, bus_kwargs_from_args, resolve_bus_config
+from ..transport import (DEFAULT_UDP_GROUP, TransportError, add_bus_arguments, bus_kwargs_from_args, open_bus,
+                         resolve_bus_config)
 from .main import CliError
 
 SCENARIOS = ("step", "ramp")
@@ -114,6 +115,7 @@ def _cmd(args: argparse.Namespace) -> int:
     bus_kwargs = bus_kwargs_from_args(args)
     try:
         config = resolve_bus_config(**bus_kwargs)
+        open_bus(**bus_kwargs).shutdown()  # a channel that cannot be opened fails here, before any file
     except TransportError as exc:
         raise CliError(str(exc)) from None
     runs = [(s, c) for s in SCENARIOS for c in CONTROLLERS]
