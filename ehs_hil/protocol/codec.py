@@ -278,7 +278,8 @@ class Codec:
         except FileNotFoundError as exc:
             raise ProtocolError(f"DBC file not found: {self.dbc_path}") from exc
         except Exception as exc:  # cantools raises many types for a broken file
-            raise ProtocolError(f"cannot load DBC {self.dbc_path}: {exc}") from exc
+            text = " ".join(str(exc).split())  # one line: cantools' messages span several
+            raise ProtocolError(f"cannot load DBC {self.dbc_path}: {text}") from exc
         self._by_id: dict[int, _Packer] = {}
         self._by_name: dict[str, _Packer] = {}
         self._by_type: dict[type, _Packer] = {}
