@@ -131,7 +131,8 @@ def _cmd(args: argparse.Namespace) -> int:
     def target_args(i: int) -> list[str]:
         return fixed + (["-c", groups[i]] if groups[i] else [])
 
-    params = controller_params_for_mode(load_params(args.params), args.mode, args.period_s, args.command_delay_s)
+    params, auto_delay = controller_params_for_mode(load_params(args.params), args.mode, args.period_s,
+                                                    args.command_delay_s)
     codec = Codec(args.dbc)
     out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
@@ -176,7 +177,8 @@ def _cmd(args: argparse.Namespace) -> int:
                 try:
                     res = execute_run(session, params, run_bus, json_path=out / f"{scen}_{ctl}.json",
                                       log_path=(out / f"{scen}_{ctl}.blf") if args.log else None,
-                                      spin_s=args.spin_us * 1e-6, params_file=args.params)
+                                      spin_s=args.spin_us * 1e-6, params_file=args.params,
+                                      auto_delay=auto_delay)
                 finally:
                     target.stop()
                 if session.stop_signal is not None:

@@ -65,8 +65,53 @@ def set_realtime_priority(priority: int, cpu: int | None = None) -> str | None:
     return "; ".join(problems) or None
 
 
-def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: float = 0.0) -> dict[str, Any]:
+class TransportDelayEstimator:
+    """Real time: running estimate of the delay from a sample to its command's arrival.
+
+    The drive applies a command when it arrives, so that delay sits inside every period
+    and the controller corrects for it (`controller.command_delay_s`). The drive measures
+    it and reports it in each PositionFeedback (`command_delay_s`, 64 us steps; the top
+    value means late or none). Every `every` samples the estimate becomes the median of the
+    last `window` reports that are not "late", capped at `max_fraction` of the period
+    (beyond that the 1 kHz design fails anyway: docs/controller.md). The median ignores
+    the rare late command; a short model is the safer error (tools/robustness.py).
+    """
+
+    def __init__(self, period_s: float, window: int = 200, every: int = 100, max_fraction: float = 0.6) -> None:
+        from ..protocol.messages import COMMAND_DELAY_MAX_S
+
+        self.period_s, self.window, self.every, self.max_fraction = period_s, window, every, max_fraction
+        self._late_s = COMMAND_DELAY_MAX_S
+        self._reports: list[float] = []
+        self._count = 0
+        self.estimate_s: float | None = None
+        self.updates = 0
+        self.late_reports = 0
+
+    def observe(self, reported_delay_s: float) -> float | None:
+        """Add one report; returns a new estimate when one is due, else None."""
+        self._count += 1
+        if reported_delay_s >= self._late_s - 1e-9:
+            self.late_reports += 1
+        else:
+            reports = self._reports
+            reports.append(reported_delay_s)
+            if len(reports) > self.window:
+                del reports[0]
+        if self._count % self.every or not self._reports:
+            return None
+        median = sorted(self._reports)[len(self._reports) // 2]
+        self.estimate_s = min(self.max_fraction * self.period_s, max(0.0, median))
+        self.updates += 1
+        return self.estimate_s
+
+
+def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: float = 0.0,
+                auto_delay: bool = False) -> dict[str, Any]:
     """Drive `session` over `bus` until it finishes; returns shell statistics.
+
+    `auto_delay` (real time): keep the controller's transport-delay correction at the
+    measured value (TransportDelayEstimator); the last estimate is in the statistics.
 
     `spin_s` > 0 (real time): from `spin_s` before the next sample is due, poll the bus
     instead of sleeping in select, which saves the wake-up latency (tens of us on a VM)
@@ -79,7 +124,10 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
     stop = stop or _Stop()
     stats: dict[str, Any] = {"send_errors": 0, "frames_sent": 0, "frames_received": 0, "rx_frames_before_start": 0}
     command_id = session.command_id
+    position_id = session.e2e.codec.frame_id("PositionFeedback")
     period = session.period_s
+    set_delay = getattr(session.controller, "set_command_delay", None)
+    delay = TransportDelayEstimator(period) if auto_delay and not session.lockstep and set_delay else None
     idle_timeout = period if not session.lockstep else 0.02
     clock = time.time
 
@@ -145,10 +193,22 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
                 if not (msg.is_error_frame or msg.is_remote_frame):
                     now = clock()
                     arrival = msg.timestamp if abs(msg.timestamp - now) < _TIMESTAMP_SANITY_S else now
+                    if delay is not None and msg.arbitration_id == position_id:
+                        # the drive's report of the delay (decoded without E2E state: a
+                        # corrupt frame is caught by the session; here it is one report)
+                        feedback = session.e2e.codec.decode(msg.arbitration_id, msg.data).record
+                        if feedback is not None:
+                            estimate = delay.observe(feedback.command_delay_s)
+                            if estimate is not None:
+                                set_delay(estimate)
                     send(session.on_frame(msg.arbitration_id, msg.data, arrival))
                 if session.finished:
                     break
         send(session.on_tick(clock()))
+    if delay is not None:
+        stats["command_delay_estimate_s"] = delay.estimate_s
+        stats["command_delay_updates"] = delay.updates
+        stats["command_delay_late_reports"] = delay.late_reports
     return stats
 
 
@@ -210,7 +270,7 @@ def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
 
 
 def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=None, plot_path=None,
-                spin_s: float = 0.0, handle_signals: bool = True, params_file=None,
+                spin_s: float = 0.0, handle_signals: bool = True, params_file=None, auto_delay: bool = False,
                 log_max_bytes: int = 0):
     """Open the bus, drive `session` to its end, write the result files; returns the Result.
 
@@ -230,7 +290,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     bus_text = getattr(bus, "channel_info", "") or describe_bus(bus)
     try:
         recorder = FrameRecorder(log_path, max_bytes=log_max_bytes, sidecar=log_sidecar(
-            session, bus_text, bus_kwargs, params_file)) if log_path else None
+            session, bus_text, bus_kwargs, params_file, auto_delay=auto_delay and not session.lockstep)) if log_path else None
     except Exception:
         bus.shutdown()
         raise
@@ -242,7 +302,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
              session.controller_kind)
     shell: dict[str, Any] = {}
     try:
-        shell = run_session(session, bus, recorder, stop, spin_s=spin_s)
+        shell = run_session(session, bus, recorder, stop, spin_s=spin_s, auto_delay=auto_delay)
     except Exception as exc:  # the bus went away: still try the null command
         import can
 
@@ -284,7 +344,8 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..transport import TransportError, bus_kwargs_from_args
 
     _check_args(args)
-    params = controller_params_for_mode(load_params(args.params), args.mode, args.period_s, args.command_delay_s)
+    params, auto_delay = controller_params_for_mode(load_params(args.params), args.mode, args.period_s,
+                                                    args.command_delay_s)
     scenario = by_name(args.scenario, args.duration_s)
     limits = SessionLimits(
         connect_timeout_s=args.connect_timeout_s,
@@ -300,7 +361,8 @@ def _cmd(args: argparse.Namespace) -> int:
     try:
         saved = execute_run(session, params, bus_kwargs_from_args(args), log_path=args.log, json_path=args.json,
                             plot_path=args.plot, spin_s=args.spin_us * 1e-6, params_file=args.params,
-                            log_max_bytes=args.log_max_bytes)
+                            log_max_bytes=args.log_max_bytes,
+                            auto_delay=auto_delay)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
     bus_text = saved.extra.get("bus", "")
@@ -398,25 +460,31 @@ def register(subparsers) -> None:
     p.set_defaults(func=_cmd)
 
 
-# Real time: the drive applies a command when it arrives, a typical 0.2-0.3 ms after the
-# sample on udp_multicast and vcan0 (docs/bridge.md), so by default the controller corrects
-# for 0.25 ms (capped at 40 % of the period). tools/robustness.py: model 0.3 ms against a
-# true 0.4 ms, or 0.4 ms against 0.2 ms, still meets the step bounds.
+# Real time: the drive applies a command when it arrives, a typical 0.2-0.5 ms after the
+# sample on udp_multicast and vcan0 (docs/bridge.md), so the controller starts by correcting
+# for 0.25 ms (capped at 40 % of the period) and then follows the drive's reports.
+# tools/robustness.py: models 0.1-0.2 ms too short met the step bounds in every case there;
+# a model too long can fail (0.45 ms against a true 0.3 ms).
 DEFAULT_REALTIME_COMMAND_DELAY_S = 2.5e-4
 
 
 def controller_params_for_mode(params, mode: str, period_s: float, command_delay_s: float | None):
-    """The controller's parameters for this run: `controller.command_delay_s` from the
-    option, else (real time, file leaves it 0) the default transport delay, else as is."""
+    """(params, auto): the controller's parameters for this run and whether the shell
+    should keep `controller.command_delay_s` at its measured value.
+
+    An explicit `--command-delay-s` is used as given (fixed). Otherwise, in real time with
+    a parameter file that leaves it 0, the run starts from the default transport delay and
+    adapts (auto). Lock step: as the file says (0: the drive waits for the command).
+    """
     if command_delay_s is not None:
-        delay = command_delay_s
+        delay, auto = command_delay_s, False
     elif mode == "realtime" and params.controller.command_delay_s == 0.0:
-        delay = min(DEFAULT_REALTIME_COMMAND_DELAY_S, 0.4 * period_s)
+        delay, auto = min(DEFAULT_REALTIME_COMMAND_DELAY_S, 0.4 * period_s), True
     else:
-        return params
+        return params, False
     if not 0.0 <= delay < period_s:
         raise CliError(f"--command-delay-s must be in [0, period) = [0, {period_s:g}) s, got {delay!r}")
-    return params.replace(controller__command_delay_s=delay)
+    return params.replace(controller__command_delay_s=delay), auto
 
 
 def add_command_delay_argument(p: argparse.ArgumentParser) -> None:
@@ -426,9 +494,9 @@ def add_command_delay_argument(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="S",
         help=(
-            "transport delay from sample to command arrival at the drive, corrected by the controller "
-            f"(default: {DEFAULT_REALTIME_COMMAND_DELAY_S * 1e3:g} ms in real time, capped at 40 %% of the period; "
-            "0 in lock step, where the drive waits for the command)"
+            "fixed transport delay from sample to command arrival at the drive, corrected by the controller "
+            f"(default in real time: start at {DEFAULT_REALTIME_COMMAND_DELAY_S * 1e3:g} ms, capped at 40 %% of "
+            "the period, then follow the measured latency; 0 in lock step, where the drive waits for the command)"
         ),
     )
 
