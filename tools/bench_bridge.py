@@ -59,7 +59,8 @@ else:  # one CPU (the UML guest): a spinning process only delays the other
 # Supervision while measuring: relaxed (50 periods, 100 ms), so a scheduler stall does not
 # end the run and the full timing distribution is measured; `sample_gaps_over_3_periods`
 # counts how often the default 3-period rule would have tripped. --strict: the defaults.
-RELAXED = {"target": ["--command-timeout-s", "0.1"], "run": ["--sensor-timeout-cycles", "50"]}
+RELAXED = {"target": ["--command-timeout-s", "0.1"],
+           "run": ["--sensor-timeout-cycles", "50", "--status-timeout-cycles", "10"]}
 
 
 def _env() -> dict:

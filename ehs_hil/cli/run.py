@@ -216,7 +216,7 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.controller not in CONTROLLER_KINDS:
         raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
     for opt in ("period_s", "connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles",
-                "trace_limit"):
+                "status_timeout_cycles", "trace_limit"):
         value = getattr(args, opt)
         if value is not None and not (math.isfinite(value) and value > 0):
             raise CliError(f"--{opt.replace('_', '-')} must be > 0, got {value!r}")
@@ -353,6 +353,7 @@ def _cmd(args: argparse.Namespace) -> int:
         rate_limit_v_per_s=args.rate_limit_v_per_s,
         sensor_timeout_cycles=args.sensor_timeout_cycles,
         trace_limit=args.trace_limit,
+        status_timeout_cycles=args.status_timeout_cycles,
     )
     session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, Codec(args.dbc), limits)
     warning = set_realtime_priority(args.rt_priority, args.cpu)
@@ -449,6 +450,9 @@ def register(subparsers) -> None:
                    help="valve command rate limit (default 2e4 V/s; the nominal step needs 3.1e3)")
     p.add_argument("--sensor-timeout-cycles", type=int, default=3, metavar="N",
                    help="real time: FAULT SENSOR_TIMEOUT after N periods without a valid sensor sample (default 3)")
+    p.add_argument("--status-timeout-cycles", type=int, default=3, metavar="N",
+                   help="real time: FAULT STATUS_TIMEOUT after N DriveStatus cycles (10 periods each) without a valid "
+                        "DriveStatus (default 3)")
     p.add_argument("--no-fault-reset", action="store_true",
                    help="refuse to start when the drive is in FAULT instead of sending a fault reset")
     add_realtime_arguments(p)
