@@ -404,9 +404,10 @@ def drive_stats(node: DriveNode, stats: dict | None = None, stop: str | None = N
     m = node.machine
     out: dict[str, Any] = {
         "mode": node.mode, "period_s": node.period_s, "command_timeout_s": node.command_timeout_s,
-        "cycles": node.cycle, "state": node.state.name, "fault_code": m.fault_code.name,
+        "cycles": node.cycle, "state": m.state.name, "fault_code": m.fault_code.name,
+        "powered_down": node.stopped,  # after stop() the drive reports DISABLED with a null valve
         "commands_applied": node.commands_applied, "commands_rejected": node.commands_rejected,
-        "resends": node.resends, "valve_setpoint_v": node.valve_setpoint_v,
+        "resends": node.resends, "valve_setpoint_v": m.valve_setpoint_v,
         "e2e": {"violations": dict(node.e2e.violations), "lost_frames": node.e2e.lost_frames,
                 "ignored_frames": node.e2e.ignored,
                 "statuses": {s.name: n for c in node.e2e.checkers.values() for s, n in c.counters.items()}},
