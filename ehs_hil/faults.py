@@ -518,14 +518,20 @@ class FaultInjector:
         return self.poll(now_s)
 
     def _flood(self, rt: _Runtime, direction: str, now_s: float) -> None:
+        """Frames at `rate_hz` over the window; a late poll catches up (at most
+        MAX_INJECT_PER_POLL at once), but never beyond the window's end."""
         spec = rt.spec
-        if not self._in_time(spec, now_s):
-            return
         begin = self._t0 + spec.after_s
-        due = int((now_s - begin) * spec.rate_hz) + 1 - rt.emitted
+        if now_s < begin:
+            return
+        end = begin + spec.for_s
+        if now_s < end:
+            total = int((now_s - begin) * spec.rate_hz) + 1
+        else:
+            total = math.ceil(spec.for_s * spec.rate_hz)
+        due = min(total - rt.emitted, MAX_INJECT_PER_POLL)
         if due <= 0:
             return
-        due = min(due, MAX_INJECT_PER_POLL)
         if rt.t_start is None:
             rt.t_start = now_s
         inject_id = DEFAULT_FLOOD_ID if spec.inject_id is None else spec.inject_id
