@@ -32,3 +32,27 @@ def pytest_runtest_setup(item):
     if os.environ.get("EHS_HIL_REQUIRE_VCAN0") == "1":
         pytest.fail(f"{VCAN_CHANNEL} is not usable although tools/with-vcan0 set it up", pytrace=False)
     pytest.skip(VCAN_SKIP_REASON)
+
+
+# --- opt-in suites: long fuzz and soak runs (deselected unless -m names them) -----------
+
+OPT_IN_MARKERS = {
+    "fuzz": "one million fuzzed frames through every receive path (opt in: pytest -m fuzz)",
+    "soak": "bounded long real-time runs with light faults (opt in: pytest -m soak)",
+}
+
+
+def pytest_configure(config):
+    for name, text in OPT_IN_MARKERS.items():
+        config.addinivalue_line("markers", f"{name}: {text}")
+
+
+def pytest_collection_modifyitems(config, items):
+    expr = config.getoption("markexpr", "") or ""
+    keep, drop = [], []
+    for item in items:
+        markers = [m for m in OPT_IN_MARKERS if item.get_closest_marker(m) is not None]
+        (drop if markers and not any(m in expr for m in markers) else keep).append(item)
+    if drop:
+        config.hook.pytest_deselected(items=drop)
+        items[:] = keep
