@@ -271,7 +271,7 @@ def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
 
 def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=None, plot_path=None,
                 spin_s: float = 0.0, handle_signals: bool = True, params_file=None, auto_delay: bool = False,
-                log_max_bytes: int = 0):
+                log_max_bytes: int = 0, faults=None, fault_seed: int = 0):
     """Open the bus, drive `session` to its end, write the result files; returns the Result.
 
     The Result (kind "run") carries the session's outcome in `extra` (status, fault,
@@ -285,8 +285,12 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
 
     gc.collect()
     gc.freeze()  # before the bus opens: a collection here would leave a backlog of stale frames
-    bus = open_bus(**bus_kwargs, can_filters=receive_filters(
-        ("PositionFeedback", "PressureFeedback", "DriveStatus"), session.e2e.codec))
+    filters = receive_filters(("PositionFeedback", "PressureFeedback", "DriveStatus"), session.e2e.codec)
+    bus = open_bus(**bus_kwargs, can_filters=filters)
+    if faults:  # --fault: this process's frames pass a fault schedule (ehs_hil.faults), both directions
+        from ..faults import FaultyBus
+
+        bus = FaultyBus(bus, faults, role="controller", seed=fault_seed, codec=session.e2e.codec, can_filters=filters)
     bus_text = getattr(bus, "channel_info", "") or describe_bus(bus)
     try:
         recorder = FrameRecorder(log_path, max_bytes=log_max_bytes, sidecar=log_sidecar(
@@ -328,6 +332,8 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     result = session.result()
     result["bus"] = bus_text
     result["shell"] = shell
+    if faults:
+        result["faults"] = bus.injector.summary()
     if recorder is not None:
         result["log"] = {"file": str(log_path), **recorder.counters, "files": recorder.files,
                          "sidecar": str(recorder.sidecar_path), "complete": recorder.complete}
@@ -355,7 +361,14 @@ def _cmd(args: argparse.Namespace) -> int:
         trace_limit=args.trace_limit,
         status_timeout_cycles=args.status_timeout_cycles,
     )
-    session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, Codec(args.dbc), limits)
+    codec = Codec(args.dbc)
+    session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, codec, limits)
+    try:
+        from ..faults import FaultError, parse_faults
+
+        faults = parse_faults(args.fault or [], codec)
+    except FaultError as exc:
+        raise CliError(str(exc)) from None
     warning = set_realtime_priority(args.rt_priority, args.cpu)
     if warning:
         print(f"ehs-hil run: warning: {warning}", file=sys.stderr)
@@ -363,7 +376,7 @@ def _cmd(args: argparse.Namespace) -> int:
         saved = execute_run(session, params, bus_kwargs_from_args(args), log_path=args.log, json_path=args.json,
                             plot_path=args.plot, spin_s=args.spin_us * 1e-6, params_file=args.params,
                             log_max_bytes=args.log_max_bytes,
-                            auto_delay=auto_delay)
+                            auto_delay=auto_delay, faults=faults, fault_seed=args.fault_seed)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
     bus_text = saved.extra.get("bus", "")
@@ -457,6 +470,10 @@ def register(subparsers) -> None:
                    help="refuse to start when the drive is in FAULT instead of sending a fault reset")
     add_realtime_arguments(p)
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc); must hold the ehs-hil messages")
+    p.add_argument("--fault", action="append", metavar="SPEC",
+                   help="inject faults into this process's frames, e.g. drop:rate=0.01 or 'light' (repeatable; "
+                        "ehs-hil faultbridge --list); the result's `faults` counts them")
+    p.add_argument("--fault-seed", type=int, default=0, metavar="N", help="seed of --fault (default 0)")
     p.add_argument("--trace-limit", type=int, default=None, metavar="N",
                    help="keep only the last N samples of the trace and stream the timing statistics, so memory "
                         "stays flat in long runs (metrics are then not computed); default: keep everything")
