@@ -48,9 +48,11 @@ Each spec has its own random generator (seeded from the injector's seed and the 
 index), so adding a spec does not change what the others do.
 
 Accounting (`stats`): per direction the frames in / out, dropped, blocked, and the
-delivered frames a receiver must reject, by kind: `crc` (bit flips), `length` (wrong
-DLC), `counter` (frozen counter), `repeated` (duplicates), `stale` (replays),
-`unknown_id`, `flood`. tools/soak.py compares them with the receivers' rejection counts.
+delivered frames a receiver must reject, by kind (`invalid`, and per ID in
+`invalid_by_id`): `crc` (bit flips), `length` (wrong DLC), `counter` (frozen counter),
+`repeated` (duplicates), `stale` (replays), `unknown_id`, `flood`. A bit flip that still
+passes the CRC (possible from 3 bits on) counts as `undetectable`, not as invalid.
+tools/soak.py compares these with the receivers' rejection counts.
 """
 
 from __future__ import annotations
@@ -275,7 +277,7 @@ class _Runtime:
 
 def _empty_stats() -> dict[str, Any]:
     return {"in": 0, "out": 0, "dropped": 0, "blocked": 0, "delayed": 0, "reordered": 0,
-            "injected": 0, "undetectable": 0, "invalid": dict.fromkeys(INVALID_TAGS, 0)}
+            "injected": 0, "undetectable": 0, "invalid": dict.fromkeys(INVALID_TAGS, 0), "invalid_by_id": {}}
 
 
 class FaultInjector:
@@ -509,6 +511,8 @@ class FaultInjector:
             st["out"] += 1
             if tag is not None:
                 st["invalid"][tag] += 1
+                by_id = st["invalid_by_id"].setdefault(f"0x{aid:03X}", {})
+                by_id[tag] = by_id.get(tag, 0) + 1
             out.append((direction, aid, data, t_in) if with_times else (direction, aid, data))
         return out
 
@@ -571,7 +575,9 @@ class FaultInjector:
             "faults": [{"spec": r.spec.describe(), "direction": r.direction, "matched": r.seen, "affected": r.affected,
                         "first_s": None if r.t_start is None or self._t0 is None else r.t_start - self._t0}
                        for r in self._runtimes],
-            "directions": {d: {**{k: v for k, v in s.items() if k != "invalid"}, "invalid": dict(s["invalid"])}
+            "directions": {d: {**{k: v for k, v in s.items() if k not in ("invalid", "invalid_by_id")},
+                               "invalid": dict(s["invalid"]),
+                               "invalid_by_id": {i: dict(t) for i, t in sorted(s["invalid_by_id"].items())}}
                            for d, s in self.stats.items()},
         }
 
