@@ -174,8 +174,8 @@ def main(argv=None) -> int:
     ap.add_argument("--via", choices=("bridge", "wrapper"), default="wrapper",
                     help="faults in the controller's own bus (`ehs-hil run --fault`, default), or in an "
                          "`ehs-hil faultbridge` process between two groups (two more hops of latency)")
-    ap.add_argument("--drive-spin-us", type=float, default=0.0,
-                    help="the drive's spin before each tick (default 0: three busy processes share two CPUs)")
+    ap.add_argument("--drive-spin-us", type=float, default=200.0,
+                    help="the drive's spin before each tick (default 200 us, as ehs-hil target on two CPUs)")
     ap.add_argument("--max-slope-kib-per-min", type=float, default=256.0)
     ap.add_argument("--json", metavar="OUT", help="write the report here too")
     ap.add_argument("--keep", metavar="DIR", help="keep the processes' files (logs, JSON) in DIR")
