@@ -400,6 +400,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
                 st_ctl.mutated += 1
             if rng.random() < junk_rate:
                 deliveries.append(mut.mutate(rng.choice(ids), rng.randbytes(8))[:2])
+                st_ctl.mutated += 1
             for a, d in deliveries:
                 to_drv += pair.deliver_to_controller(a, d)
         pair.session.on_tick(pair.t + 0.3 * period)
@@ -413,6 +414,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
                 st_drv.mutated += 1
             if rng.random() < junk_rate:
                 deliveries.append(mut.mutate(rng.choice(ids), rng.randbytes(8))[:2])
+                st_drv.mutated += 1
             for a, d in deliveries:
                 pair.deliver_to_drive(a, d)
     return {"controller": st_ctl.as_dict(), "drive": st_drv.as_dict(), "pairs": pairs,
@@ -439,6 +441,7 @@ def fuzz_all(frames: int = 1_000_000, seed: int = 0, codec_share: float = 0.3) -
         "accepted_invalid": sum(p["accepted_invalid"] for p in parts.values()),
         "exceptions": sum(p["exceptions"] for p in parts.values()),
         "acted_on": sum(p["acted_on"] for p in parts.values()),
+        "mutated_or_random": sum(p["mutated"] for p in parts.values()),
         "parts": parts,
         "pairs": nodes_report["pairs"],
         "pair_outcomes": nodes_report["pair_outcomes"],

@@ -28,6 +28,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=1_000_000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--codec-share", type=float, default=0.3,
+                    help="share of the frames through the codec alone (60 %% of them mutated); the rest go "
+                         "through the two nodes (10 %% mutated or random, so the pairs reach every phase)")
     ap.add_argument("--logs", type=int, default=0, help="mutated log files through the log decoder")
     ap.add_argument("--json", metavar="OUT", help="also write the report here")
     args = ap.parse_args(argv)
@@ -35,7 +38,7 @@ def main(argv=None) -> int:
     from ehs_hil.fuzz import fuzz_all, fuzz_logs
 
     t0 = time.perf_counter()
-    report = fuzz_all(args.frames, args.seed)
+    report = fuzz_all(args.frames, args.seed, codec_share=args.codec_share)
     if args.logs:
         report["logs"] = fuzz_logs(args.logs, args.seed)
         report["invalid_acted_on"] += report["logs"]["invalid_accepted"]
@@ -47,7 +50,8 @@ def main(argv=None) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(text + "\n")
     bad = report["invalid_acted_on"] or report["exceptions"] or report["accepted_invalid"]
-    print(f"fuzz: {report['frames']} frames, {report['acted_on']} acted on, {report['invalid_acted_on']} invalid "
+    print(f"fuzz: {report['frames']} frames ({report['mutated_or_random']} mutated or random), "
+          f"{report['acted_on']} acted on, {report['invalid_acted_on']} invalid "
           f"acted on, {report['accepted_invalid']} invalid accepted, {report['exceptions']} exceptions "
           f"({report['wall_s']:.0f} s)", file=sys.stderr)
     return 1 if bad else 0
