@@ -27,7 +27,7 @@ inside the spec's window, each with probability `rate` per frame (default 1):
 |---|---|---|
 | drop | the frame is lost; with `burst` N, N frames in a row | rate, burst |
 | silence | every matching frame is lost (drop with rate 1) | |
-| delay | the frame is delivered `delay_s` (+ uniform `jitter_s`) later | delay_s, jitter_s |
+| delay | the frame is delivered `delay_s` (+ uniform `jitter_s`) later; later frames of its ID wait behind it (per-ID order is kept) | delay_s, jitter_s |
 | duplicate | `copies` extra copies right after it | copies |
 | reorder | the frame is held and delivered right after the next matching frame (at most `delay_s`, default 5 ms, later) | delay_s |
 | bitflip | `bits` distinct bits flipped; the CRC-8 catches every 1- and 2-bit error of a frame (198 of the 41664 3-bit patterns pass it: counted as `undetectable`) | bits |
@@ -300,6 +300,7 @@ class FaultInjector:
         self._runtimes = runtimes
         self._history: dict[str, dict[int, deque]] = {d: {} for d in DIRECTIONS}
         self._queue: list[tuple] = []
+        self._fifo: dict[tuple[str, int], float] = {}  # (direction, ID) -> latest release
         self._seq = 0
         self._t_in = 0.0
         self.stats: dict[str, dict[str, Any]] = {d: _empty_stats() for d in DIRECTIONS}
@@ -430,7 +431,14 @@ class FaultInjector:
             st["dropped"] += 1
         history.append(data)
         last = now_s
+        fifo = self._fifo
         for item in items:
+            # frames of one ID keep their order (a node's transmit queue): a delayed frame
+            # holds back the later ones of its ID instead of being overtaken (reorder does that)
+            key = (direction, item[1])
+            if item[0] < fifo.get(key, -math.inf):
+                item[0] = fifo[key]
+            fifo[key] = item[0]
             self._enqueue(direction, *item)
             last = max(last, item[0])
         for rt in release_after:
