@@ -37,7 +37,14 @@ Both modes: SampleIndex = number of plant steps so far, mod 65536. DriveStatus e
 `status_min_gap` (10) cycles (the DBC's GenMsgDelayTime); a change inside the gap is sent
 when the gap ends, so the last state is never lost. Command frames that fail E2E are
 counted by kind (`e2e.violations`) and never applied; `max_invalid_frames` (3) in a row
-put the drive in FAULT (E2E_CRC, E2E_COUNTER or INVALID_FRAMES). The counter check accepts
+put the drive in FAULT (E2E_CRC, E2E_COUNTER or INVALID_FRAMES). Freshness, from the
+command's SampleEcho (the sample it answers): a command more than `max_command_lag`
+periods behind the latest sample (real time 1, lock step 0) is stale and ignored as if
+not received (it does not refresh the command timeout, which then trips as COMMAND_LATE);
+`max_late_commands` (10) commands in a row one period late (each arrived after the next
+tick) are FAULT COMMAND_LATE too. So a delay that every timeout misses, because frames
+still arrive once a period, cannot drive the valve: the loop is built for less than a
+period of delay. The counter check accepts
 a jump of up to `max_delta_counter` (3: two frames lost, one fewer than the invalid-frame
 limit, so two corrupted frames in a row cost two frames, not the run). Frames of other IDs (unknown IDs,
 a babbling node) are counted and never touch the state machine or its timeout.
@@ -68,6 +75,7 @@ from ehs_hil.protocol import (
     E2ESession,
     E2EStatus,
     FaultCode,
+    echo_lag,
     PositionFeedback,
     PressureFeedback,
     status_word,
@@ -114,6 +122,8 @@ class DriveNode:
         *,
         max_invalid_frames: int = 3,
         max_delta_counter: int = 3,
+        max_command_lag: int | None = None,
+        max_late_commands: int = 10,
         status_every: int = 10,
         status_min_gap: int = 10,
         resend_interval_s: float = DEFAULT_RESEND_INTERVAL_S,
@@ -140,6 +150,13 @@ class DriveNode:
         self.cycle = 0  # plant steps so far
         self.commands_applied = 0
         self.commands_rejected = 0
+        self.commands_stale = 0  # ignored: they answer a sample too old (SampleEcho)
+        self.commands_late = 0  # applied one period late (they arrived after the next tick)
+        self.late_run = 0
+        # periods a command may lag its sample: real time 1 (it arrived after the next tick
+        # and acts in that period), lock step 0 (the drive waits for the answer)
+        self.max_command_lag = (0 if self.lockstep else 1) if max_command_lag is None else int(max_command_lag)
+        self.max_late_commands = int(max_late_commands)
         self.resends = 0
         self.stopped = False
         self._sample = self.plant.sample()
@@ -173,6 +190,23 @@ class DriveNode:
             self._note_state()
             return self._status(spontaneous_only=True)
         cmd = decoded.record
+        lag = echo_lag(cmd.sample_echo, self.cycle % SAMPLE_INDEX_MODULO)
+        if lag is not None and lag > self.max_command_lag:
+            # it answers a sample too old: ignored, as if not received (no refresh of the
+            # command timeout, which then trips as COMMAND_LATE); the backlog a stalled
+            # controller sends costs nothing as long as its newest command is in time
+            self.commands_stale += 1
+            self.machine.on_command_stale()
+            return []
+        if lag is not None and lag >= 1:
+            self.late_run += 1
+            self.commands_late += 1
+            if self.late_run >= self.max_late_commands:  # persistently a period late: the loop
+                self.machine.fault(FaultCode.COMMAND_LATE)  # was not designed for that delay
+                self._note_state()
+                return self._status(spontaneous_only=True)
+        elif lag == 0:
+            self.late_run = 0
         if not self.lockstep and self._first_command_offset_s is None and self._period_start_s is not None:
             self._first_command_offset_s = max(0.0, now_s - self._period_start_s)
         self.machine.on_command(cmd.control_word, cmd.valve_command_v)
@@ -383,7 +417,9 @@ def run_target(args: Any) -> int:
         summary = (f"ehs-hil target: stopped ({stop_name}) "
                    f"after {node.cycle} cycles; state {node.machine.state.name}"
                    + (f" fault {node.machine.fault_code.name}" if node.machine.fault_code else "")
-                   + f"; commands {node.commands_applied} applied, {node.commands_rejected} rejected")
+                   + f"; commands {node.commands_applied} applied, {node.commands_rejected} rejected"
+                   + (f", {node.commands_late} a period late" if node.commands_late else "")
+                   + (f", {node.commands_stale} stale (ignored)" if node.commands_stale else ""))
         if late.n:
             summary += (f"; tick lateness p50 {late.percentile(50):.0f} us, p99 "
                         f"{late.percentile(99):.0f} us, max {late.max:.0f} us, "
@@ -407,6 +443,7 @@ def drive_stats(node: DriveNode, stats: dict | None = None, stop: str | None = N
         "cycles": node.cycle, "state": m.state.name, "fault_code": m.fault_code.name,
         "powered_down": node.stopped,  # after stop() the drive reports DISABLED with a null valve
         "commands_applied": node.commands_applied, "commands_rejected": node.commands_rejected,
+        "commands_late": node.commands_late, "commands_stale": node.commands_stale,
         "resends": node.resends, "valve_setpoint_v": m.valve_setpoint_v,
         "e2e": {"violations": dict(node.e2e.violations), "lost_frames": node.e2e.lost_frames,
                 "ignored_frames": node.e2e.ignored,

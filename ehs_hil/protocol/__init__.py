@@ -21,6 +21,9 @@ from .codec import (
 )
 from .e2e import E2EChecker, E2EProtector, E2EStatus, crc8_sae_j1850, e2e_crc
 from .messages import (
+    ECHO_NONE,
+    echo_lag,
+    sample_echo_for,
     ControllerDiagAdaptation,
     ControllerDiagObserver,
     ControllerDiagTiming,
@@ -42,5 +45,5 @@ __all__ = [
     "requested_state", "state_from_status_word", "status_word",
     "DriveCommand", "PositionFeedback", "PressureFeedback", "DriveStatus",
     "ControllerDiagTracking", "ControllerDiagObserver", "ControllerDiagAdaptation",
-    "ControllerDiagTiming", "DriveState", "FaultCode", "Record",
+    "ControllerDiagTiming", "DriveState", "FaultCode", "Record", "ECHO_NONE", "sample_echo_for", "echo_lag",
 ]

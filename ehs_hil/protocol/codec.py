@@ -92,6 +92,7 @@ _SPECS: tuple[_MessageSpec, ...] = (
     _MessageSpec("DriveCommand", DriveCommand, (
         _S("control_word", "ControlWord", 16, False, bits=True),
         _S("valve_command_v", "ValveCommand", 32, True, max_scale=1e-7),
+        _S("sample_echo", "SampleEcho", 4, False),
     )),
     _MessageSpec("PositionFeedback", PositionFeedback, (
         _S("position_m", "Position", 32, True, max_scale=1e-8),

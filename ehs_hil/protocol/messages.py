@@ -11,6 +11,9 @@ import enum
 from dataclasses import dataclass
 
 __all__ = [
+    "ECHO_NONE",
+    "sample_echo_for",
+    "echo_lag",
     "DriveState",
     "FaultCode",
     "DriveCommand",
@@ -49,14 +52,38 @@ class FaultCode(enum.IntEnum):
     INTERNAL = 8
     USER_STOP = 9
     CONTROLLER = 10  # controller-side fault reported to the drive
+    COMMAND_LATE = 11  # commands answering samples too old (DriveCommand.SampleEcho)
 
 
 @dataclass(frozen=True, slots=True)
 class DriveCommand:
-    """Controller -> Drive, every cycle. `control_word`: see cia408.ControlBit."""
+    """Controller -> Drive, every cycle. `control_word`: see cia408.ControlBit.
+
+    `sample_echo`: which sample the command answers, `sample_echo_for(SampleIndex)` (1..15);
+    0 (ECHO_NONE) for a command that answers no sample (the null command of a fault or a
+    stop). The drive rejects an answer to a sample too old (docs/faults.md).
+    """
 
     control_word: int
     valve_command_v: float
+    sample_echo: int = 0
+
+
+ECHO_NONE = 0
+ECHO_MODULO = 15  # echoes 1..15 stand for SampleIndex mod 15
+
+
+def sample_echo_for(sample_index: int) -> int:
+    """DriveCommand.sample_echo of a command answering the sample `sample_index`."""
+    return sample_index % ECHO_MODULO + 1
+
+
+def echo_lag(echo: int, sample_index: int) -> int | None:
+    """Periods between the sample `echo` answers and `sample_index` (the drive's latest),
+    modulo 15; None for ECHO_NONE."""
+    if echo == ECHO_NONE:
+        return None
+    return (sample_index - (echo - 1)) % ECHO_MODULO
 
 
 @dataclass(frozen=True, slots=True)
