@@ -87,6 +87,7 @@ from .protocol import (
     E2ESession,
     FaultCode,
     control_word,
+    sample_echo_for,
 )
 from .scenarios import Scenario
 from .simulation import TRACE_FIELDS
@@ -435,8 +436,10 @@ class ControllerSession:
         self._enter(Phase.FAULT, now_s)
         return [self._command(_DISABLE, 0.0)]
 
-    def _command(self, word: int, valve_v: float) -> tuple[int, bytes]:
-        cmd = DriveCommand(word, valve_v)
+    def _command(self, word: int, valve_v: float, echo: int = 0) -> tuple[int, bytes]:
+        """A DriveCommand; `echo`: sample_echo_for(the sample it answers), 0 for the null
+        command of a fault or a stop (answers no sample, so the drive never rejects it as late)."""
+        cmd = DriveCommand(word, valve_v, echo)
         self._last_word = word
         self._last_command = cmd
         return self.e2e.encode(cmd)
@@ -543,7 +546,7 @@ class ControllerSession:
                 if isinstance(word, list):  # faulted: the null command
                     return word
                 self._last_command_s = now_s
-                return [self._command(word, 0.0)]
+                return [self._command(word, 0.0, sample_echo_for(idx))]
             self._enter(Phase.RUNNING, now_s)
             self.controller.reset(pos.position_m)
             self._start_m = pos.position_m
@@ -553,7 +556,7 @@ class ControllerSession:
             return self._run_sample(pos, press, arrival_s, now_s)
         # DISARMING
         self._last_command_s = now_s
-        return [self._command(_DISABLE, 0.0)]
+        return [self._command(_DISABLE, 0.0, sample_echo_for(idx))]
 
     def _arm_word(self, now_s: float) -> int | list[tuple[int, bytes]]:
         st = self.drive_status
@@ -605,7 +608,7 @@ class ControllerSession:
             u = self._u_prev + (self._du_max if du > 0 else -self._du_max)
             self.counters["rate_limited_commands"] += 1
         self._u_prev = u
-        frames = [self._command(_ACTIVE, u)]
+        frames = [self._command(_ACTIVE, u, sample_echo_for(pos.sample_index))]
         self._last_command_s = now_s
         self._awaiting_send = arrival_s
         self._timing.arrival(arrival_s)
