@@ -48,6 +48,7 @@ class DriveStateMachine:
         self._since_command_s = 0.0
         self._consecutive_invalid = 0
         self._rejected_frames = 0
+        self._stale_since_command = False
 
     # -- inputs -------------------------------------------------------------------
 
@@ -55,6 +56,7 @@ class DriveStateMachine:
         """A command frame that passed E2E."""
         self._since_command_s = 0.0
         self._consecutive_invalid = 0
+        self._stale_since_command = False
         previous, self._previous_word = self._previous_word, control_word
         state = self._state
         if state is DriveState.FAULT:
@@ -86,6 +88,11 @@ class DriveStateMachine:
         if self._consecutive_invalid >= self.max_invalid_frames and self._state is not DriveState.FAULT:
             self.fault(fault_code)
 
+    def on_command_stale(self) -> None:
+        """A valid command frame that answers a sample too old: not a command. It does not
+        refresh the timeout, and a timeout that trips after one names COMMAND_LATE."""
+        self._stale_since_command = True
+
     def tick(self, elapsed_s: float) -> None:
         """Advance supervision time; FAULT COMMAND_TIMEOUT after more than
         `command_timeout_s` without a valid command (supervised once out of INIT)."""
@@ -93,7 +100,7 @@ class DriveStateMachine:
             return
         self._since_command_s += elapsed_s
         if self._since_command_s > self.command_timeout_s:
-            self.fault(FaultCode.COMMAND_TIMEOUT)
+            self.fault(FaultCode.COMMAND_LATE if self._stale_since_command else FaultCode.COMMAND_TIMEOUT)
 
     def fault(self, code: FaultCode) -> None:
         """Enter FAULT. The first fault's code is kept until a reset."""
