@@ -98,15 +98,17 @@ DEFAULT_REORDER_HOLD_S = 5e-3
 MAX_INJECT_PER_POLL = 5000
 
 # Light random faults for soak runs: isolated frames, none of which may end a run.
+# (A stale replay costs the receiver two frames, the replay and the next genuine one, so
+# the rare ones are rarest: a replay next to another bad frame of its ID is three in a row.)
 LIGHT_FAULTS = (
-    "drop:rate=0.001",
-    "bitflip:rate=0.0005",
-    "duplicate:rate=0.0005",
-    "wrong_dlc:rate=0.0002,dlc=7",
-    "stale:rate=0.0002,age=5",
+    "drop:rate=0.0005",
+    "bitflip:rate=0.0002",
+    "duplicate:rate=0.0002",
+    "wrong_dlc:rate=0.0001,dlc=7",
+    "stale:rate=0.00005,age=5",
     "unknown_id:rate=0.0005",
-    "reorder:rate=0.0002",
-    "delay:rate=0.001,delay_s=0.0002",
+    "reorder:rate=0.0001",
+    "delay:rate=0.0005,delay_s=0.0002",
 )
 
 

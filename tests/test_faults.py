@@ -337,13 +337,49 @@ def test_delay_beyond_the_deadline_is_a_timeout_and_late_frames_cannot_rearm():
     assert run.node.commands_applied > 0 and run.drive_states[-1][1] is DriveState.FAULT
 
 
-def test_delay_below_the_timeouts_is_not_detected_known_gap():
-    """A constant extra delay of 2 ms is shorter than every timeout, and nothing on the wire
-    says which sample a command answers: neither side sees it, and the loop, built for a
-    0.2 ms delay, oscillates (docs/faults.md, gaps)."""
-    run = run_lab([f"delay:dir=to_controller,after_s={ONSET},delay_s=0.002"])
-    assert run.session.fault is None and run.drive_fault[0] > run.session_end_s()
-    assert run.session.metrics()["overshoot_pct"] > 100
+@pytest.mark.parametrize("direction", ["to_controller", "to_drive"])
+def test_delay_below_the_timeouts_is_caught_by_the_sample_echo(direction):
+    """2 ms of extra delay: every frame still arrives once a period, so no timeout sees it,
+    but each command answers a sample 2 periods old (its SampleEcho): the drive ignores them
+    as stale, nothing refreshes its timeout, and it faults COMMAND_LATE with a null valve."""
+    run = run_lab([f"delay:dir={direction},after_s={ONSET},delay_s=0.002"])
+    t_fault, code = run.drive_fault
+    assert code is FaultCode.COMMAND_LATE
+    last = run.last_command_applied_before(t_fault)
+    assert 5 * T < t_fault - last <= 6 * T and run.valve_null_s == pytest.approx(t_fault)
+    assert run.node.commands_stale >= 3 and run.session.fault.kind == "DRIVE_FAULT"
+
+
+def test_commands_a_period_late_for_ten_periods_are_a_fault():
+    """1.2 ms of extra delay: each command lands one period late (after the next tick), which
+    the drive accepts now and then, but not ten times in a row: the loop is not built for it."""
+    run = run_lab([f"delay:dir=to_controller,after_s={ONSET},delay_s=0.0012"])
+    t_fault, code = run.drive_fault
+    assert code is FaultCode.COMMAND_LATE and run.node.commands_late >= 10
+    assert 10 * T <= t_fault - ONSET <= 11 * T + 2 * HOP and run.valve_null_s == pytest.approx(t_fault)
+
+
+def test_a_stalled_controllers_backlog_is_ignored_and_costs_nothing():
+    """Answers to old samples (a controller catching up after a stall) are stale: ignored,
+    and the newest, in-time command still counts, so no fault."""
+    node = DriveNode(SystemParams(), T, "realtime", CODEC)
+    ctl = E2ESession.controller(CODEC)
+    from ehs_hil.protocol import sample_echo_for
+
+    now = 0.0
+    for word in (DISABLE, DISABLE, HOLD, ACTIVE, ACTIVE):
+        now += T
+        node.on_tick(now)
+        node.on_frame(*ctl.encode(DriveCommand(word, 0.0, sample_echo_for(node.sample_index))), now + 2e-4)
+    assert node.state is DriveState.ACTIVE
+    for _ in range(4):  # four samples the controller does not answer in time
+        now += T
+        node.on_tick(now)
+    newest = node.sample_index
+    for idx in range(newest - 3, newest + 1):  # the backlog, oldest first
+        node.on_frame(*ctl.encode(DriveCommand(ACTIVE, 0.001 * idx, sample_echo_for(idx))), now + 3e-4)
+    assert node.commands_stale == 2 and node.commands_late == 1  # idx-3, idx-2 stale; idx-1 late; idx in time
+    assert node.valve_setpoint_v == pytest.approx(0.001 * newest) and node.state is DriveState.ACTIVE
 
 
 @pytest.mark.parametrize("direction", ["to_drive", "to_controller"])
@@ -375,16 +411,17 @@ def test_flood_of_a_babbling_node_both_sides_fail_safe():
     assert run.node.state is DriveState.FAULT
 
 
-def test_stale_replays_are_rejected_but_a_counter_alias_passes_known_gap(baseline):
+def test_stale_replays_are_rejected_even_when_the_counter_aliases(baseline):
     run = run_lab([f"stale:after_s={ONSET},frames=1,age=5"])
     assert run.session.completed
     assert run.session.e2e.violations["WRONG_SEQUENCE"] == 2  # the replay and the next genuine frame
     assert run.node.e2e.violations["WRONG_SEQUENCE"] == 2
-    # 13 frames back the 4-bit counter (0..14) reads as "two lost": E2E accepts it; the drive
-    # applies a 13 ms old command for one period (profile-1 counters have no more freshness)
-    run = run_lab([f"stale:dir=to_drive,after_s={ONSET},frames=1,age=13"])
+    # 13 frames back the 4-bit counter (0..14) reads as "two lost" and E2E accepts the
+    # replay; its SampleEcho is 13 periods old, so the drive ignores it (never applied)
+    run = run_lab([f"stale:dir=to_drive,id=DriveCommand,after_s={ONSET},frames=1,age=13"])
     assert run.session.completed
     assert run.node.e2e.violations["OK_SOME_LOST"] == 1 and run.node.e2e.violations["WRONG_SEQUENCE"] == 1
+    assert run.node.commands_stale == 1
 
 
 def test_killed_controller_drive_at_null_within_its_timeout():
