@@ -727,6 +727,9 @@ class StreamStats:
         i = int(hist_value) if hist_value > 0 else 0
         self.hist[i if i < self.BINS else self.BINS] += 1
 
+    def __repr__(self) -> str:  # JSON writers fall back to repr: keep it a readable summary
+        return f"StreamStats(n={self.n}, mean={self.mean:.6g}, max={self.max:.6g})"
+
     def stats(self) -> dict[str, float]:
         if not self.n:
             return {"mean": math.nan, "std": math.nan, "min": math.nan, "max": math.nan}
