@@ -1,7 +1,7 @@
 """Record every frame a node sends and receives, off the control loop, and say what the log is.
 
     with FrameRecorder("run.blf", sidecar={"role": "controller", ...}) as rec:
-        rec.record(msg)                        # never blocks: a queue feeds a writer thread
+        rec.record(msg)                        # never blocks: a buffer feeds a writer thread
     rec.close(final={"exit": {...}})           # drains, flushes, closes, completes run.blf.json
 
 python-can picks the writer by extension (`can.Logger(path)`: .log .asc .blf .csv .trc,
@@ -11,11 +11,17 @@ renamed as python-can names it, `<stem>_<YYYY-MM-DDTHHMMSS>_#<NNN><suffix>` (#00
 and a new `path` is opened, so `path` always holds the newest part. `files` lists the
 parts oldest first (the sidecar too).
 
-`record` only enqueues; a daemon thread writes, and flushes text formats every
-`flush_interval_s` while idle (a SIGKILLed process loses at most that much). `close()`
-(idempotent, also on `with` exit) drains the queue, flushes and closes the file. When the
-queue is full (the disk cannot keep up) frames are dropped and counted in `dropped`,
-never stalling the loop.
+Off the loop: `record` appends to a buffer and returns; a daemon thread writes. The
+writer needs the GIL and a CPU, so it is woken by the frame that ends the node's part of
+a cycle (`wake_on`) and at least every WAKE_S: "tx" for the controller (it sends its
+command, then waits for the next sample), "rx" for a real-time drive (its sensor frames
+start the controller's work; the command's arrival starts the slack of both). Then the
+writer runs while both loops wait, not while one computes. Measured: waking on every
+frame costs the 1 kHz controller about 80 us of median latency (docs/logs.md, "Logging
+cost"). Text formats are flushed every `flush_interval_s` (a SIGKILLed process
+loses at most that much). `close()` (idempotent, also on `with` exit) drains the buffer,
+flushes and closes the file. When `max_queue` frames are waiting (the disk cannot keep
+up) frames are dropped and counted in `dropped`, never stalling the loop.
 
 Sidecar: with `sidecar` (a dict), `<path>.json` (`run.blf.json`, where
 `ehs_hil.logdecode.read_sidecar` looks) is written when recording starts, with the
@@ -28,10 +34,10 @@ docs/logs.md lists the keys.
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import os
-import queue
 import threading
 import time
 from pathlib import Path
@@ -44,10 +50,10 @@ __all__ = ["FrameRecorder", "RecorderError", "SIDECAR_SCHEMA", "ROTATING_SUFFIXE
 
 log = logging.getLogger(__name__)
 
-_STOP = object()
 SIDECAR_SCHEMA = "ehs-hil/log-sidecar/1"
 # What python-can's SizedRotatingLogger can rotate (its _supported_formats, minus .txt)
 ROTATING_SUFFIXES = (".asc", ".blf", ".csv", ".log")
+WAKE_S = 0.05  # the writer also wakes this often (a node that only receives)
 FORMATS_HINT = ".log, .asc, .blf, .csv or .trc (.mf4 with asammdf)"
 
 
@@ -110,7 +116,11 @@ def _suffix(path: Path) -> str:
 
 class FrameRecorder:
     def __init__(self, path: str | Path, max_queue: int = 200_000, *, max_bytes: int = 0,
-                 sidecar: dict[str, Any] | None = None, flush_interval_s: float = 0.5) -> None:
+                 sidecar: dict[str, Any] | None = None, flush_interval_s: float = 0.5,
+                 wake_on: str = "tx") -> None:
+        if wake_on not in ("tx", "rx"):
+            raise ValueError(f"wake_on must be 'tx' or 'rx', not {wake_on!r}")
+        self._wake_on_rx = wake_on == "rx"
         self.path = Path(path)
         self.max_bytes = int(max_bytes or 0)
         self.flush_interval_s = float(flush_interval_s)
@@ -151,7 +161,10 @@ class FrameRecorder:
             except OSError as exc:
                 self._writer.stop()
                 raise RecorderError(f"cannot write {self.sidecar_path}: {exc.strerror or exc}") from None
-        self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
+        self._buf: collections.deque = collections.deque()
+        self._max_queue = int(max_queue)
+        self._wake = threading.Event()
+        self._stopping = False
         self._thread = threading.Thread(target=self._run, name=f"FrameRecorder({self.path.name})", daemon=True)
         self._thread.start()
 
@@ -161,15 +174,18 @@ class FrameRecorder:
         """Queue one frame (`msg.is_rx` tells sent from received). Never blocks."""
         if self._closed:
             return
-        try:
-            self._queue.put_nowait(msg)
-        except queue.Full:
+        if len(self._buf) >= self._max_queue:
             self.dropped += 1
             return
+        self._buf.append(msg)
         if msg.is_rx:
             self.received += 1
         else:
             self.sent += 1
+        if msg.is_rx is self._wake_on_rx:
+            # the frame that ends this node's part of a cycle: write now, in the slack
+            # (module docstring), not while this node or its peer computes
+            self._wake.set()
 
     @property
     def frames(self) -> int:
@@ -191,20 +207,34 @@ class FrameRecorder:
             except Exception:  # flushing is best effort; close() reports real errors
                 pass
 
+    @staticmethod
+    def _demote_thread() -> None:
+        """The writer is never real-time: a thread inherits SCHED_FIFO and the CPU pin of a
+        loop that set them before it started (`--rt-priority`, `--cpu`), and would then
+        compete with the loop on its CPU. Normal policy, any CPU (Linux; best effort)."""
+        try:
+            if os.sched_getscheduler(0) != os.SCHED_OTHER:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            cpus = set(range(os.cpu_count() or 1))
+            if os.sched_getaffinity(0) != cpus:
+                os.sched_setaffinity(0, cpus)
+        except (AttributeError, OSError, ValueError):
+            pass
+
     def _run(self) -> None:
+        self._demote_thread()
         writer = self._writer
-        get = self._queue.get
+        buf = self._buf
+        popleft = buf.popleft
+        wake = self._wake
         interval = self.flush_interval_s
         last_flush = time.monotonic()
         dirty = False
         while True:
-            try:
-                msg = get(timeout=interval) if dirty else get()
-            except queue.Empty:
-                msg = None
-            if msg is _STOP:
-                return
-            if msg is not None:
+            wake.wait(WAKE_S)
+            wake.clear()
+            while buf:
+                msg = popleft()
                 try:
                     writer.on_message_received(msg)
                     self.written += 1
@@ -213,7 +243,9 @@ class FrameRecorder:
                     self.write_errors += 1
                     if self.write_errors == 1:
                         log.error("log %s: cannot write a frame: %s", self.path, exc)
-            if dirty and (msg is None or time.monotonic() - last_flush >= interval):
+            if self._stopping:
+                return
+            if dirty and time.monotonic() - last_flush >= interval:
                 self._flush()
                 last_flush = time.monotonic()
                 dirty = False
@@ -226,7 +258,8 @@ class FrameRecorder:
         if self._closed:
             return
         self._closed = True
-        self._queue.put(_STOP)
+        self._stopping = True
+        self._wake.set()
         self._thread.join(timeout_s)
         drained = not self._thread.is_alive()
         if not drained:

@@ -343,10 +343,11 @@ def run_target(args: Any) -> int:
     gc.collect()
     gc.freeze()  # keep collector pauses short in the loop
     bus = open_bus(**bus_kwargs_from_args(args), can_filters=receive_filters(["DriveCommand"], codec))
-    recorder = FrameRecorder(args.log, max_bytes=getattr(args, "log_max_bytes", 0), sidecar=sidecar_base(
-        "target", mode=mode, period_s=args.period_s, params=params.to_dict(), params_file=args.params,
-        command_timeout_s=node.command_timeout_s, bus=bus.channel_info,
-        bus_config={k: v for k, v in bus_kwargs_from_args(args).items() if v is not None})) if args.log else None
+    recorder = FrameRecorder(  # writes after a command arrives, while both loops wait (recording.py)
+        args.log, max_bytes=getattr(args, "log_max_bytes", 0), wake_on="rx", sidecar=sidecar_base(
+            "target", mode=mode, period_s=args.period_s, params=params.to_dict(), params_file=args.params,
+            command_timeout_s=node.command_timeout_s, bus=bus.channel_info,
+            bus_config={k: v for k, v in bus_kwargs_from_args(args).items() if v is not None})) if args.log else None
     if recorder is not None:
         sys.setswitchinterval(2e-4)  # the writer thread must not hold the GIL for 5 ms
     from ehs_hil.cli.run import set_realtime_priority

@@ -189,3 +189,39 @@ def test_bad_input_is_one_line_and_exit_2(recorded, capsys, tmp_path, case):
     err = capsys.readouterr().err.strip()
     assert err.startswith("ehs-hil replay: error: ") and "\n" not in err, err
     print(err)
+
+
+def test_to_bus_plays_the_recorded_frames_with_their_timing(recorded, tmp_path):
+    """`--to-bus --frames inputs`: the drive's frames of the log, in order, with the recorded gaps."""
+    import subprocess
+    import sys
+
+    from ehs_hil.transport import open_bus
+    from test_bridge import ROOT, env
+
+    log = recorded / "run.log"
+    group = unique_group()
+    observer = open_bus(channel=group)
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "ehs_hil", "replay", str(log), "--to-bus", "-c", group,
+                                 "--frames", "inputs", "--json", str(tmp_path / "played.json")],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env(), cwd=ROOT)
+        got = []
+        while True:
+            msg = observer.recv(0.5)
+            if msg is not None:
+                got.append(msg)
+            elif proc.poll() is not None:
+                break
+    finally:
+        observer.shutdown()
+    out, err = proc.communicate(10)
+    assert proc.returncode == 0, err
+    inputs = {ID[n] for n in ("PositionFeedback", "PressureFeedback", "DriveStatus")}
+    ref = [m for m in can.LogReader(str(log)) if m.arbitration_id in inputs]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in ref]
+    played = json.loads((tmp_path / "played.json").read_text())
+    assert played["sent"] == len(ref) and played["send_errors"] == 0
+    span_ref, span_got = ref[-1].timestamp - ref[0].timestamp, got[-1].timestamp - got[0].timestamp
+    assert span_got == pytest.approx(span_ref, abs=0.05)  # original timing, not back to back
+    print(out.strip())

@@ -12,8 +12,9 @@ overridable; `--params FILE` is applied over the sidecar's parameters. The pure 
 ControllerDiagTracking / Observer / Adaptation) is byte-identical, 1 when they diverge
 (the first divergence and the size of the difference are printed), 2 with one line for
 a missing, unreadable or cut log, a log without a sidecar and without the options that
-replace it, or bad options. Replaying onto a bus with the original timing:
-`python -m can.player` (docs/logs.md, "Replay").
+replace it, or bad options. `--to-bus` instead sends the log's frames onto a bus with
+their original timing, as `python -m can.player` does (which cannot reach ehs-hil's
+default loopback udp_multicast bus; docs/logs.md, "Replay").
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from ..controller import CONTROLLER_KINDS
+from ..transport import add_bus_arguments
 from .main import CliError
 
 
@@ -129,6 +131,53 @@ def run_replay(log_path: str | Path, *, params_file=None, controller=None, scena
     return report
 
 
+def play_to_bus(log_path, bus_kwargs: dict, which: str = "all", timestamps: bool = True) -> dict[str, Any]:
+    """`--to-bus`: send the log's frames onto a bus with their original timing, as
+    `python -m can.player` does (`can.MessageSync`, no minimum gap), but on ehs-hil's
+    buses (the loopback udp_multicast default, which python-can's stock udp_multicast
+    bus, and so can.player, cannot reach). `which`: all frames, the `inputs` (the drive's
+    frames: feed a live controller) or the `outputs` (the controller's)."""
+    import time
+
+    import can
+
+    from ..protocol import Codec
+    from ..replay import INPUT_MESSAGES, OUTPUT_MESSAGES
+    from ..transport import TransportError, open_bus
+
+    codec = Codec()
+    keep = None if which == "all" else {codec.frame_id(n) for n in (INPUT_MESSAGES if which == "inputs" else OUTPUT_MESSAGES)}
+    frames = [f for f in read_log_frames(log_path) if not f.is_special and (keep is None or f.arbitration_id in keep)]
+    if not frames:
+        raise CliError(f"{log_path}: no {which} frames to play")
+    msgs = [can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data,
+                        is_extended_id=f.is_extended_id) for f in frames]
+    try:
+        bus = open_bus(**bus_kwargs)
+    except TransportError as exc:
+        raise CliError(str(exc)) from None
+    sent = errors = 0
+    late: list[float] = []
+    t_start = time.perf_counter()
+    t0 = msgs[0].timestamp
+    try:
+        for msg in can.MessageSync(msgs, timestamps=timestamps, gap=0.0 if timestamps else 1e-4):
+            if timestamps:
+                late.append(time.perf_counter() - t_start - (msg.timestamp - t0))
+            try:
+                bus.send(msg)
+                sent += 1
+            except can.CanError:
+                errors += 1
+    finally:
+        bus.shutdown()
+    late.sort()
+    return {"log": str(log_path), "which": which, "frames": len(msgs), "sent": sent, "send_errors": errors,
+            "duration_s": time.perf_counter() - t_start, "recorded_duration_s": msgs[-1].timestamp - t0,
+            "lateness_us": {"p50": late[len(late) // 2] * 1e6, "p99": late[int(0.99 * (len(late) - 1))] * 1e6,
+                            "max": late[-1] * 1e6} if late else None}
+
+
 def _v(x) -> str:
     return "n/a" if x is None else f"{x:+.9f} V"
 
@@ -195,6 +244,18 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
     if args.json and Path(args.json).is_dir():
         raise CliError(f"--json {args.json} is a directory; give a file name")
+    if args.to_bus:
+        from ..transport import bus_kwargs_from_args
+
+        played = play_to_bus(args.log, bus_kwargs_from_args(args), args.frames, not args.ignore_timestamps)
+        if args.json:
+            Path(args.json).write_text(json.dumps(json_safe(played), indent=1) + "\n")
+        if not args.quiet:
+            lat = played["lateness_us"]
+            print(f"played {played['sent']} of {played['frames']} {args.frames} frames of {args.log} in "
+                  f"{played['duration_s']:.3f} s (recorded {played['recorded_duration_s']:.3f} s)"
+                  + (f"; late p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us, max {lat['max']:.0f} us" if lat else ""))
+        return 0 if played["send_errors"] == 0 else 1
     report = run_replay(args.log, params_file=args.params, controller=args.controller, scenario=args.scenario,
                         mode=args.mode, period_s=args.period_s)
     if args.json:
@@ -221,7 +282,7 @@ def register(subparsers) -> None:
             "bit-exactly with the same code and parameters. Exit 0: identical; 1: they diverge (first "
             "divergence, max and RMS command difference, frames that differ); 2: bad input."
         ),
-        epilog="Replay onto a bus with the original timing: python -m can.player LOG -i IF -c CH (docs/logs.md).",
+        epilog="Onto a bus with the original timing: --to-bus, or python -m can.player on other buses (docs/logs.md).",
     )
     p.add_argument("log", metavar="LOG", help="a controller's log (ehs-hil run --log, or can.logger output)")
     p.add_argument("--params", metavar="FILE.toml", help="parameter file applied over the sidecar's parameters")
@@ -231,4 +292,12 @@ def register(subparsers) -> None:
     p.add_argument("--period-s", type=float, metavar="S", help="control period (default: sidecar, else 0.001)")
     p.add_argument("--json", metavar="OUT.json", help="write the full report as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing; the exit status says it")
+    g = p.add_argument_group("onto a bus (instead of comparing)")
+    g.add_argument("--to-bus", action="store_true",
+                   help="send the log's frames onto the bus (-i/-c/...; default ehs-hil's udp_multicast on loopback) "
+                        "with their original timing, like python -m can.player; exit 0 when all were sent")
+    g.add_argument("--frames", choices=("all", "inputs", "outputs"), default="all",
+                   help="with --to-bus: all frames, the drive's (inputs) or the controller's (outputs)")
+    g.add_argument("--ignore-timestamps", action="store_true", help="with --to-bus: send back to back (0.1 ms gap)")
+    add_bus_arguments(p)
     p.set_defaults(func=_cmd)
