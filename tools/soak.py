@@ -23,10 +23,12 @@ exactly), and memory: the RSS of the three processes sampled every `--sample-s` 
 with its least-squares slope (KiB/min) over the samples after the first minute (or the
 second half of a short run).
 
-Supervision is relaxed by default (sensor 50 periods, status 10 cycles, drive 100 ms):
-this VM stops processes for 3-35 ms now and then (docs/bridge.md), which would end a
-minutes-long run at the default 3 periods / 5 ms; `sample_gaps_over_3_periods` counts how
-often the default rule would have tripped. `--strict` keeps the defaults. Exit 0 when the
+Supervision is relaxed by default to ride out stalls of `--tolerate-stall-ms` (200 ms:
+sensor 200 periods, status 20 cycles, drive 200 ms): this VM stops processes for 3-35 ms
+now and then, and for 50 ms and more now and then in minutes (docs/bridge.md), which
+would end a minutes-long run at the default 3 periods / 5 ms. That is for measuring, not
+safety: `sample_gaps_over_3_periods` and the drive's overruns count how often the default
+rules would have tripped. `--strict` keeps the defaults. Exit 0 when the
 run completed, no invalid frame was accepted and the memory slopes are below
 `--max-slope-kib-per-min`; 1 otherwise.
 """
@@ -47,8 +49,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 WINDOW_START_S = 3.0
-RELAXED = {"run": ["--sensor-timeout-cycles", "50", "--status-timeout-cycles", "10"],
-           "target": ["--command-timeout-s", "0.1"]}
+
+
+def relaxed(stall_ms: float, period_s: float) -> dict[str, list[str]]:
+    """Supervision that rides out a stall of `stall_ms` of either process."""
+    cycles = max(3, int(round(stall_ms * 1e-3 / period_s)))
+    return {"run": ["--sensor-timeout-cycles", str(cycles), "--status-timeout-cycles", str(max(3, cycles // 10))],
+            "target": ["--command-timeout-s", repr(stall_ms * 1e-3)]}
 
 
 def _env() -> dict:
@@ -171,6 +178,8 @@ def main(argv=None) -> int:
     ap.add_argument("--controller", default="compensated")
     ap.add_argument("--sample-s", type=float, default=None, help="RSS sampling interval (default 5 s, 1 s if short)")
     ap.add_argument("--strict", action="store_true", help="default supervision (3 periods, 5 ms)")
+    ap.add_argument("--tolerate-stall-ms", type=float, default=200.0,
+                    help="relaxed supervision rides out stalls this long (default 200 ms)")
     ap.add_argument("--via", choices=("bridge", "wrapper"), default="wrapper",
                     help="faults in the controller's own bus (`ehs-hil run --fault`, default), or in an "
                          "`ehs-hil faultbridge` process between two groups (two more hops of latency)")
@@ -201,11 +210,11 @@ def main(argv=None) -> int:
     traj = work / "trajectory.csv"
     write_trajectory(traj, duration)
     py = [sys.executable, "-m", "ehs_hil"]
-    relaxed = {} if args.strict else RELAXED
+    relaxed_args = {} if args.strict else relaxed(args.tolerate_stall_ms, args.period_s)
     if args.via == "wrapper":
         group_b = group_a
     target = _start(py + ["target", "-c", group_b, "--period-s", repr(args.period_s), "--stats-json",
-                          str(work / "drive.json"), "--spin-us", repr(args.drive_spin_us), *relaxed.get("target", [])],
+                          str(work / "drive.json"), "--spin-us", repr(args.drive_spin_us), *relaxed_args.get("target", [])],
                     work / "target.stderr", "virtual drive on")
     fault_args = [a for f in faults for a in ("--fault", f)]
     bridge = None
@@ -214,7 +223,7 @@ def main(argv=None) -> int:
                               str(work / "bridge.json"), *fault_args], work / "bridge.stderr", "controller side")
     run_cmd = py + ["run", "-c", group_a, "--scenario", str(traj), "--controller", args.controller,
                     "--period-s", repr(args.period_s), "--json", str(work / "run.json"), "--trace-limit", "5000",
-                    "--connect-timeout-s", "20", "-q", *relaxed.get("run", [])]
+                    "--connect-timeout-s", "20", "-q", *relaxed_args.get("run", [])]
     if args.via == "wrapper":
         run_cmd += [*fault_args, "--fault-seed", str(seed)]
     t0 = time.monotonic()
@@ -248,7 +257,8 @@ def main(argv=None) -> int:
         _stop(bridge)
     _stop(target)
     report: dict = {"duration_s": duration, "elapsed_s": elapsed, "period_s": args.period_s, "faults": faults,
-                    "seed": seed, "via": args.via, "strict_supervision": args.strict, "run_exit_status": rc,
+                    "seed": seed, "via": args.via, "strict_supervision": args.strict,
+                    "relaxed_supervision": relaxed_args, "run_exit_status": rc,
                     "files": str(work), "machine": {"cpus": os.cpu_count(), "loadavg_at_end": os.getloadavg()}}
     try:
         run_doc = json.loads((work / "run.json").read_text())
