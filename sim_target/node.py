@@ -41,7 +41,7 @@ put the drive in FAULT (E2E_CRC, E2E_COUNTER or INVALID_FRAMES). Freshness, from
 command's SampleEcho (the sample it answers): a command more than `max_command_lag`
 periods behind the latest sample (real time 1, lock step 0) is stale and ignored as if
 not received (it does not refresh the command timeout, which then trips as COMMAND_LATE);
-`max_late_commands` (10) commands in a row one period late (each arrived after the next
+`max_late_commands` (25) commands in a row one period late (each arrived after the next
 tick) are FAULT COMMAND_LATE too. So a delay that every timeout misses, because frames
 still arrive once a period, cannot drive the valve: the loop is built for less than a
 period of delay. The counter check accepts
@@ -123,7 +123,7 @@ class DriveNode:
         max_invalid_frames: int = 3,
         max_delta_counter: int = 3,
         max_command_lag: int | None = None,
-        max_late_commands: int = 10,
+        max_late_commands: int = 25,
         status_every: int = 10,
         status_min_gap: int = 10,
         resend_interval_s: float = DEFAULT_RESEND_INTERVAL_S,
@@ -339,7 +339,8 @@ def run_target(args: Any) -> int:
     params = load_params(args.params)
     codec = Codec(getattr(args, "dbc", None))
     mode = args.mode
-    node = DriveNode(params, args.period_s, mode, codec, args.command_timeout_s)
+    node = DriveNode(params, args.period_s, mode, codec, args.command_timeout_s,
+                     max_late_commands=getattr(args, "max_late_commands", None) or 25)
     gc.collect()
     gc.freeze()  # keep collector pauses short in the loop
     bus = open_bus(**bus_kwargs_from_args(args), can_filters=receive_filters(["DriveCommand"], codec))

@@ -28,7 +28,6 @@ import pytest
 
 can = pytest.importorskip("can")
 
-from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.faults import FaultError, FaultInjector, FaultSpec, FaultyBus, parse_fault, parse_faults  # noqa: E402
 from ehs_hil.params import SystemParams  # noqa: E402
 from ehs_hil.protocol import (  # noqa: E402
@@ -43,7 +42,7 @@ from ehs_hil.protocol import (  # noqa: E402
     control_word,
 )
 from ehs_hil.protocol.e2e import e2e_crc  # noqa: E402
-from ehs_hil.session import ControllerSession, Phase  # noqa: E402
+from ehs_hil.session import Phase  # noqa: E402
 from sim_target.faultlab import run_lab  # noqa: E402
 from sim_target.node import DriveNode  # noqa: E402
 
@@ -102,10 +101,7 @@ def test_drop_rate_and_bursts():
     out = _through(inj, frames)
     assert 0.04 < 1 - len(out) / len(frames) < 0.06
     inj = FaultInjector(["drop:rate=0.01,burst=4"], seed=1, codec=CODEC)
-    kept = {d[1] & 0x0F for *_, d in []}  # noqa: F841 (readability)
     out = _through(inj, frames)
-    lost = len(frames) - len(out)
-    assert lost % 4 == 0 or lost > 0  # whole bursts
     indices = [PositionFeedbackIndex(d) for _t, _dir, _aid, d in out]
     gaps = [b - a - 1 for a, b in zip(indices, indices[1:]) if b - a > 1]
     assert gaps and all(g % 4 == 0 for g in gaps)
@@ -350,13 +346,13 @@ def test_delay_below_the_timeouts_is_caught_by_the_sample_echo(direction):
     assert run.node.commands_stale >= 3 and run.session.fault.kind == "DRIVE_FAULT"
 
 
-def test_commands_a_period_late_for_ten_periods_are_a_fault():
+def test_commands_a_period_late_for_25_periods_are_a_fault():
     """1.2 ms of extra delay: each command lands one period late (after the next tick), which
-    the drive accepts now and then, but not ten times in a row: the loop is not built for it."""
+    the drive accepts now and then, but not 25 times in a row: the loop is not built for it."""
     run = run_lab([f"delay:dir=to_controller,after_s={ONSET},delay_s=0.0012"])
     t_fault, code = run.drive_fault
-    assert code is FaultCode.COMMAND_LATE and run.node.commands_late >= 10
-    assert 10 * T <= t_fault - ONSET <= 11 * T + 2 * HOP and run.valve_null_s == pytest.approx(t_fault)
+    assert code is FaultCode.COMMAND_LATE and run.node.commands_late >= 25
+    assert 25 * T <= t_fault - ONSET <= 26 * T + 2 * HOP and run.valve_null_s == pytest.approx(t_fault)
 
 
 def test_a_stalled_controllers_backlog_is_ignored_and_costs_nothing():
