@@ -64,8 +64,10 @@ import random
 import select
 import time
 from collections import deque
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields
 from typing import Any, Iterable
+
+import can
 
 __all__ = [
     "DIRECTIONS",
@@ -611,127 +613,103 @@ def _flip(rng: random.Random, data: bytes, bits: int) -> bytes:
 # ---------------------------------------------------------------------------------------
 
 
-def _can():
-    import can
+class FaultyBus(can.BusABC):
+    """A python-can bus that passes every frame through a FaultInjector.
 
-    return can
+    One node's view: with `role="controller"` its sends go `to_drive` and what it
+    receives comes `to_controller` (`role="drive"`: the other way round). Receive
+    filters are applied here (and handed to the inner bus, so SocketCAN still filters
+    in the kernel), so `recv(timeout=0)` returns None only when nothing is waiting.
+    Delayed sends go out on a later `send` or `recv` call (a control loop calls `recv`
+    at least once a period). Received frames carry the time they were delivered.
+    """
 
+    def __init__(self, bus, faults: Iterable[FaultSpec | str] = (), *, role: str = "controller",
+                 seed: int = 0, codec=None, clock=time.time, injector: FaultInjector | None = None,
+                 **kwargs) -> None:
+        if role not in ("controller", "drive"):
+            raise ValueError(f"role must be controller or drive, not {role!r}")
+        self._bus = bus
+        self._clock = clock
+        self.injector = injector or FaultInjector(faults, seed=seed, codec=codec)
+        self.role = role
+        self._send_dir = "to_drive" if role == "controller" else "to_controller"
+        self._recv_dir = "to_controller" if role == "controller" else "to_drive"
+        self._ready: deque = deque()
+        self.channel_info = f"{getattr(bus, 'channel_info', '') or type(bus).__name__} + faults"
+        self.channel = getattr(bus, "channel", None)
+        super().__init__(channel=self.channel, **kwargs)
 
-class FaultyBus:  # a python-can BusABC, created lazily so importing this module needs no python-can
-    def __new__(cls, *args, **kwargs):
-        return _faulty_bus_class()(*args, **kwargs)
+    def _apply_filters(self, filters) -> None:
+        try:
+            self._bus.set_filters(filters)
+        except Exception:  # the inner bus may not take them; we filter here anyway
+            pass
 
+    def send(self, msg, timeout: float | None = None) -> None:
+        if msg.is_error_frame or msg.is_remote_frame:
+            self._bus.send(msg, timeout)
+            return
+        now = self._clock()
+        self.injector.push(self._send_dir, msg.arbitration_id, msg.data, now)
+        self._flush(now)
 
-_FAULTY_BUS_CLASS = None
+    def _flush(self, now: float) -> None:
+        for direction, aid, data in self.injector.poll(now):
+            if direction == self._send_dir:
+                self._bus.send(_message(aid, data, now, is_rx=False))
+            else:
+                self._ready.append(_message(aid, data, now, is_rx=True, channel=self.channel))
 
+    def _pull(self) -> None:
+        from .transport import recv_pending
 
-def _faulty_bus_class():
-    global _FAULTY_BUS_CLASS
-    if _FAULTY_BUS_CLASS is not None:
-        return _FAULTY_BUS_CLASS
-    can = _can()
-
-    class _FaultyBus(can.BusABC):
-        """A python-can bus that passes every frame through a FaultInjector.
-
-        One node's view: with `role="controller"` its sends go `to_drive` and what it
-        receives comes `to_controller` (`role="drive"`: the other way round). Receive
-        filters are applied here (and handed to the inner bus, so SocketCAN still filters
-        in the kernel), so `recv(timeout=0)` returns None only when nothing is waiting.
-        Delayed sends go out on a later `send` or `recv` call (a control loop calls `recv`
-        at least once a period). Received frames carry the time they were delivered.
-        """
-
-        def __init__(self, bus, faults: Iterable[FaultSpec | str] = (), *, role: str = "controller",
-                     seed: int = 0, codec=None, clock=time.time, injector: FaultInjector | None = None,
-                     **kwargs) -> None:
-            if role not in ("controller", "drive"):
-                raise ValueError(f"role must be controller or drive, not {role!r}")
-            self._bus = bus
-            self._clock = clock
-            self.injector = injector or FaultInjector(faults, seed=seed, codec=codec)
-            self.role = role
-            self._send_dir = "to_drive" if role == "controller" else "to_controller"
-            self._recv_dir = "to_controller" if role == "controller" else "to_drive"
-            self._ready: deque = deque()
-            self.channel_info = f"{getattr(bus, 'channel_info', '') or type(bus).__name__} + faults"
-            self.channel = getattr(bus, "channel", None)
-            super().__init__(channel=self.channel, **kwargs)
-
-        def _apply_filters(self, filters) -> None:
-            try:
-                self._bus.set_filters(filters)
-            except Exception:  # the inner bus may not take them; we filter here anyway
-                pass
-
-        def send(self, msg, timeout: float | None = None) -> None:
+        for msg in recv_pending(self._bus):
             if msg.is_error_frame or msg.is_remote_frame:
-                self._bus.send(msg, timeout)
-                return
-            now = self._clock()
-            self.injector.push(self._send_dir, msg.arbitration_id, msg.data, now)
+                self._ready.append(msg)
+            else:
+                self.injector.push(self._recv_dir, msg.arbitration_id, msg.data, self._clock())
+
+    def _recv_internal(self, timeout: float | None):
+        clock = self._clock
+        end = None if timeout is None else clock() + timeout
+        while True:
+            self._pull()
+            now = clock()
             self._flush(now)
-
-        def _flush(self, now: float) -> None:
-            for direction, aid, data in self.injector.poll(now):
-                if direction == self._send_dir:
-                    self._bus.send(_message(aid, data, now, is_rx=False))
-                else:
-                    self._ready.append(_message(aid, data, now, is_rx=True, channel=self.channel))
-
-        def _pull(self) -> None:
-            from .transport import recv_pending
-
-            for msg in recv_pending(self._bus):
+            while self._ready:
+                msg = self._ready.popleft()
+                if self._matches_filters(msg):
+                    return msg, True
+            now = clock()
+            wait = 0.05 if end is None else end - now
+            nxt = self.injector.next_event_s()
+            if nxt is not None:
+                wait = min(wait, max(0.0, nxt - now))
+            if end is not None and end - now <= 0.0:
+                return None, True
+            msg = self._bus.recv(timeout=max(0.0, wait))
+            if msg is not None:
                 if msg.is_error_frame or msg.is_remote_frame:
                     self._ready.append(msg)
                 else:
-                    self.injector.push(self._recv_dir, msg.arbitration_id, msg.data, self._clock())
+                    self.injector.push(self._recv_dir, msg.arbitration_id, msg.data, clock())
 
-        def _recv_internal(self, timeout: float | None):
-            clock = self._clock
-            end = None if timeout is None else clock() + timeout
-            while True:
-                self._pull()
-                now = clock()
-                self._flush(now)
-                while self._ready:
-                    msg = self._ready.popleft()
-                    if self._matches_filters(msg):
-                        return msg, True
-                now = clock()
-                wait = 0.05 if end is None else end - now
-                nxt = self.injector.next_event_s()
-                if nxt is not None:
-                    wait = min(wait, max(0.0, nxt - now))
-                if end is not None and end - now <= 0.0:
-                    return None, True
-                msg = self._bus.recv(timeout=max(0.0, wait))
-                if msg is not None:
-                    if msg.is_error_frame or msg.is_remote_frame:
-                        self._ready.append(msg)
-                    else:
-                        self.injector.push(self._recv_dir, msg.arbitration_id, msg.data, clock())
+    def fileno(self) -> int:
+        return -1  # recv(0) drains everything itself (see class docstring)
 
-        def fileno(self) -> int:
-            return -1  # recv(0) drains everything itself (see class docstring)
+    def shutdown(self) -> None:
+        if getattr(self, "_is_shutdown", False):
+            return
+        super().shutdown()
+        self._bus.shutdown()
 
-        def shutdown(self) -> None:
-            if getattr(self, "_is_shutdown", False):
-                return
-            super().shutdown()
-            self._bus.shutdown()
-
-        @property
-        def state(self):
-            return self._bus.state
-
-    _FAULTY_BUS_CLASS = _FaultyBus
-    return _FaultyBus
+    @property
+    def state(self):
+        return self._bus.state
 
 
 def _message(aid: int, data: bytes, timestamp: float, is_rx: bool, channel=None):
-    can = _can()
     return can.Message(timestamp=timestamp, arbitration_id=aid, data=data, is_extended_id=aid > 0x7FF,
                        is_fd=len(data) > 8, is_rx=is_rx, channel=channel)
 
@@ -748,7 +726,6 @@ def run_bridge(bus_controller, bus_drive, injector: FaultInjector, *, stop=None,
     """
     from .transport import recv_pending
 
-    can = _can()
     end = math.inf if duration_s is None else clock() + duration_s
     buses = {"to_drive": bus_drive, "to_controller": bus_controller}
     fds = []

@@ -29,7 +29,6 @@ end) a new pair starts.
 
 from __future__ import annotations
 
-import math
 import random
 import time
 from typing import Any
