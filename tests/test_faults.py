@@ -269,6 +269,24 @@ def test_drive_status_loss_faults_the_controller_after_three_status_cycles():
     assert run.valve_null_s is not None and run.valve_null_s - run.controller_fault_s <= HOP + 1e-5
 
 
+def test_random_and_burst_loss_within_the_counter_tolerance(baseline):
+    """1 % random loss, and bursts of two frames in a row: the counter check accepts a jump of
+    3, every loss is counted, the run completes."""
+    run = run_lab([f"drop:after_s={ONSET},rate=0.01"], seed=3)
+    assert run.session.completed and run.session.e2e.lost_frames > 0 and run.node.e2e.lost_frames > 0
+    run = run_lab([f"drop:dir=to_controller,id=PositionFeedback+PressureFeedback,after_s={ONSET},frames=4",
+                   f"drop:dir=to_drive,id=DriveCommand,after_s={ONSET},frames=2"])
+    assert run.session.completed
+    assert run.session.e2e.lost_frames == 4 and run.node.e2e.lost_frames == 2
+    assert run.session.counters["lost_samples"] == 2
+
+
+def test_a_burst_of_three_lost_samples_is_a_sensor_timeout():
+    run = run_lab([f"drop:dir=to_controller,id=PositionFeedback+PressureFeedback,after_s={ONSET},frames=6"])
+    assert run.session.fault.kind == "SENSOR_TIMEOUT"
+    assert run.controller_fault_s - run.session._last_sample_s == pytest.approx(3 * T, abs=1e-4)
+
+
 @pytest.mark.parametrize("direction", ["to_drive", "to_controller"])
 def test_single_bad_crc_is_rejected_counted_and_the_run_completes(baseline, direction):
     ids = "" if direction == "to_drive" else ",id=PositionFeedback"
@@ -442,11 +460,16 @@ def test_sigint_null_and_disable_at_once_and_the_drive_confirms():
     assert any(state is DriveState.DISABLED and t >= ONSET for t, state, _ in run.drive_states)
 
 
-def test_light_random_faults_cost_frames_not_the_run(baseline):
-    run = run_lab(["light"], seed=11)
+def test_light_random_faults_cost_frames_not_the_run():
+    from ehs_hil import scenarios
+
+    run = run_lab(["light"], seed=12, scenario=scenarios.step(duration_s=2.0))
     assert run.session.completed
-    m, b = run.session.metrics(), baseline.session.metrics()
-    assert m["settling_time_s"] == pytest.approx(b["settling_time_s"], abs=0.003)
+    injected = sum(run.injector.stats[d]["invalid"][k] for d in ("to_drive", "to_controller")
+                   for k in ("crc", "length", "repeated", "stale"))
+    assert injected > 3  # they did act
+    m = run.session.metrics()
+    assert m["settling_time_s"] == pytest.approx(0.031, abs=0.003)
 
 
 # --- recovery: fault reset through the control word, and no accidental re-arm ---------
@@ -652,6 +675,34 @@ def test_process_killed_drive_and_sigint_through_the_bridge(tmp_path):
     assert rc == 130, err
     nulls = [r for t, r in observer.of("DriveCommand") if t > t_sig and r == DriveCommand(DISABLE, 0.0)]
     assert nulls and "drive confirmed DISABLED" in err
+
+
+def test_process_flood_on_udp_multicast_without_arbitration_fails_safe(tmp_path):
+    """udp_multicast has no arbitration: a babbling node's frames reach every receiver, which
+    drops each one in python-can's filter. The loop either keeps up or slows until its
+    commands land late or its sensors time out: it must end safe either way (run exit 0
+    or a fault line, the drive's valve null at the end, no invalid frame accepted)."""
+    ga, gb = unique_group(), unique_group()
+    drive_json = tmp_path / "drive.json"
+    target, _ = start_target(["-c", gb, "--stats-json", str(drive_json), "--command-timeout-s", "0.05"], tmp_path)
+    bridge, _blog, bstats = start_bridge(tmp_path, ga, gb, "flood:after_s=1.5,for_s=30,rate_hz=20000,block=0")
+    run = start_run(["-c", ga], tmp_path, "--scenario", "ramp", "--duration-s", "3", "--controller", "compensated",
+                    "--sensor-timeout-cycles", "50", "--status-timeout-cycles", "10", "--json", str(tmp_path / "r.json"))
+    try:
+        rc = run.wait(30)
+        err = run.stderr.read()
+    finally:
+        stop_process(run)
+        stop_process(bridge)
+        stop_process(target)
+    doc = json.loads(bstats.read_text())
+    res = json.loads((tmp_path / "r.json").read_text())["extra"]
+    drive = json.loads(drive_json.read_text())
+    print(f"udp flood: {doc['directions']['to_controller']['invalid']['flood']} frames to the controller's group; "
+          f"run {res['status']} {res['fault'] and res['fault']['message']}")
+    assert rc in (0, 1) and (rc == 0 or re.search(r"ehs-hil run: FAULT [A-Z_]+: ", err)), err
+    assert drive["valve_setpoint_v"] == 0.0  # the run ended (DISABLE) or the drive faulted
+    assert res["e2e"]["violations"]["WRONG_CRC"] == 0 and res["e2e"]["violations"]["MALFORMED"] == 0
 
 
 def test_process_flood_on_udp_multicast_fails_safe(tmp_path):

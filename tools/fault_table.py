@@ -34,7 +34,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ehs_hil.protocol import Codec, DriveState  # noqa: E402
+from ehs_hil import scenarios  # noqa: E402
+from ehs_hil.protocol import Codec, DriveState, FaultCode  # noqa: E402
 from sim_target.faultlab import run_lab  # noqa: E402
 
 T = 1e-3
@@ -53,6 +54,15 @@ LAB_ROWS = [
     ("status loss", "no DriveStatus reaches the controller",
      dict(faults=[f"silence:dir=to_controller,id=DriveStatus,after_s={ONSET}"]),
      "test_drive_status_loss_faults_the_controller_after_three_status_cycles"),
+    ("random loss", "1 % of the frames both ways dropped at random",
+     dict(faults=[f"drop:after_s={ONSET},rate=0.01"], seed=3), "test_random_and_burst_loss_within_the_counter_tolerance"),
+    ("burst loss, 2 frames", "2 PositionFeedback and PressureFeedback frames in a row dropped, and 2 DriveCommands",
+     dict(faults=[f"drop:dir=to_controller,id=PositionFeedback+PressureFeedback,after_s={ONSET},frames=4",
+                  f"drop:dir=to_drive,id=DriveCommand,after_s={ONSET},frames=2"]),
+     "test_random_and_burst_loss_within_the_counter_tolerance"),
+    ("burst loss, 3 sensor samples", "3 samples in a row dropped (6 frames)",
+     dict(faults=[f"drop:dir=to_controller,id=PositionFeedback+PressureFeedback,after_s={ONSET},frames=6"]),
+     "test_a_burst_of_three_lost_samples_is_a_sensor_timeout"),
     ("bad CRC, one command", "one DriveCommand with a flipped bit",
      dict(faults=[f"bitflip:dir=to_drive,id=DriveCommand,after_s={ONSET},frames=1"]),
      "test_single_bad_crc_is_rejected_counted_and_the_run_completes[to_drive]"),
@@ -119,7 +129,8 @@ LAB_ROWS = [
      "E2E accepts the replay (4-bit counter) and rejects the next genuine frame; the SampleEcho (13 periods old) "
      "keeps the old command off the valve"),
     ("light random faults", "tools/soak.py's set: 0.005-0.05 % each of drop, flip, duplicate, cut, stale, reorder, delay, unknown ID",
-     dict(faults=["light"], seed=11), "test_light_random_faults_cost_frames_not_the_run"),
+     dict(faults=["light"], seed=12, scenario=scenarios.step(duration_s=2.0)),
+     "test_light_random_faults_cost_frames_not_the_run"),
     ("killed controller", "the controller stops at 0.15 s (as SIGKILL)", dict(kill_controller_s=ONSET),
      "test_killed_controller_drive_at_null_within_its_timeout"),
     ("killed drive", "the drive stops at 0.15 s", dict(kill_drive_s=ONSET),
@@ -302,7 +313,7 @@ def process_rows(work: Path, rng: random.Random) -> list[dict]:
     if last is not None and fault:
         t, r = fault[0]
         rows.append({"row": "killed controller (processes)", "fault": "SIGKILL to `ehs-hil run` during a ramp",
-                     "detected": f"drive {r.fault_code and 'COMMAND_TIMEOUT'}: its FAULT status seen {_ms(t - last)} "
+                     "detected": f"drive {FaultCode(r.fault_code).name}: its FAULT status seen {_ms(t - last)} "
                                  f"after the last command (5 ms timeout + status gap + observer)",
                      "valve": f"null (ValveActual {r.valve_actual_v:g} V)", "outcome": "drive stays in FAULT",
                      "test": "test_process_killed_controller_through_the_bridge", "kind": "process"})
@@ -383,7 +394,7 @@ def _udp_flood(work: Path, rng: random.Random, block: bool) -> dict:
             break
     r = json.loads(run_json.read_text())["extra"]
     d = json.loads(drive_json.read_text())
-    rate = flood / max(1e-9, min(b["elapsed_s"] - 2.0, 0.3 if block else 30))
+    rate = flood / 2 / max(1e-9, min(b["elapsed_s"] - 2.0, 0.3 if block else 30))  # per group
     tm = r["timing"]
     fault = r["fault"]["message"] if r["fault"] else None
     if block:
@@ -400,7 +411,7 @@ def _udp_flood(work: Path, rng: random.Random, block: bool) -> dict:
                         f"missed deadlines {tm['missed_deadlines']} of {tm['samples']}",
             "valve": "followed the commands" if r["status"] == "completed" else f"null (drive {d['fault_code']})",
             "outcome": f"{r['status']}; the receivers drop each frame in python-can's filter (about 10 us each)",
-            "test": "test_process_flood_on_udp_multicast_fails_safe (with arbitration)", "kind": "process"}
+            "test": "test_process_flood_on_udp_multicast_without_arbitration_fails_safe", "kind": "process"}
 
 
 def render(rows: list[dict]) -> str:
