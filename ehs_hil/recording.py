@@ -165,6 +165,7 @@ class FrameRecorder:
         self._max_queue = int(max_queue)
         self._wake = threading.Event()
         self._stopping = False
+        self._owner_tid = threading.get_native_id()
         self._thread = threading.Thread(target=self._run, name=f"FrameRecorder({self.path.name})", daemon=True)
         self._thread.start()
 
@@ -209,20 +210,31 @@ class FrameRecorder:
 
     @staticmethod
     def _demote_thread() -> None:
-        """The writer is never real-time: a thread inherits SCHED_FIFO and the CPU pin of a
-        loop that set them before it started (`--rt-priority`, `--cpu`), and would then
-        compete with the loop on its CPU. Normal policy, any CPU (Linux; best effort)."""
+        """The writer is never real-time: a thread inherits SCHED_FIFO from a loop that set
+        it before the thread started (`--rt-priority`), and would then not yield the CPU
+        to its loop. Normal policy (Linux; best effort). A CPU pin (`--cpu`) is kept on
+        purpose: on the loop's CPU the writer runs exactly when the loop blocks, and a
+        real-time loop on another CPU cannot preempt it while it holds the GIL."""
         try:
             if os.sched_getscheduler(0) != os.SCHED_OTHER:
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-            cpus = set(range(os.cpu_count() or 1))
-            if os.sched_getaffinity(0) != cpus:
+        except (AttributeError, OSError, ValueError):
+            pass
+
+    def _follow_owner_cpus(self) -> None:
+        """Keep the writer on the CPUs of the thread that created the recorder, also when
+        that thread pins itself later (`ehs-hil target` opens its log first)."""
+        try:
+            cpus = os.sched_getaffinity(self._owner_tid)
+            if cpus != os.sched_getaffinity(0):
                 os.sched_setaffinity(0, cpus)
         except (AttributeError, OSError, ValueError):
             pass
 
     def _run(self) -> None:
         self._demote_thread()
+        self._follow_owner_cpus()
+        next_check = time.monotonic() + 1.0
         writer = self._writer
         buf = self._buf
         popleft = buf.popleft
@@ -245,7 +257,11 @@ class FrameRecorder:
                         log.error("log %s: cannot write a frame: %s", self.path, exc)
             if self._stopping:
                 return
-            if dirty and time.monotonic() - last_flush >= interval:
+            now = time.monotonic()
+            if now >= next_check:
+                self._follow_owner_cpus()
+                next_check = now + 1.0
+            if dirty and now - last_flush >= interval:
                 self._flush()
                 last_flush = time.monotonic()
                 dirty = False

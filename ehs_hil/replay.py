@@ -37,6 +37,7 @@ reported. docs/logs.md, "Replay", describes the report.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, NamedTuple, Sequence
@@ -360,6 +361,13 @@ def _compare(name: str, rec: list[_Out], rep: list[_Out], codec, fid: int, t0: f
             "recorded": _context(r, t0),
             "replayed": _context(p, t0),
         }
+    if first is not None and r is not None and p is not None:
+        a, b = codec.decode(fid, r.data).record, codec.decode(fid, p.data).record
+        if a is not None and b is not None and dataclasses.is_dataclass(a):
+            first["differing_fields"] = {f.name: [getattr(a, f.name), getattr(b, f.name)]
+                                         for f in dataclasses.fields(a) if getattr(a, f.name) != getattr(b, f.name)}
+        if first.get("differing_fields") == {}:  # same record: the E2E counter or CRC differs
+            first["differing_fields"] = {"AliveCounter/CRC": [r.data[:2].hex(), p.data[:2].hex()]}
     if name == "DriveCommand":
         diffs = []
         value_diffs = 0

@@ -223,6 +223,10 @@ def render(report: dict) -> list[str]:
             lines.append(f"  recorded {r}, replayed {p}")
         else:
             lines.append(f"  recorded {rec['payload'] if rec else 'none'}, replayed {rep['payload'] if rep else 'none'}")
+        fields = first.get("differing_fields")
+        if fields:
+            lines.append("  differing: " + ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in
+                                                      ((k, *v) for k, v in fields.items())))
     s = report["session"]
     lines.append(f"replayed session: {s['status']}, {s['samples_run']} of {s['samples_planned']} samples"
                  + (f", {s['fault']['message']}" if s.get("fault") else ""))
