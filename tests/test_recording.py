@@ -393,3 +393,54 @@ def test_rotation_splits_the_drives_log_and_loses_nothing(lockstep_logs):
     logger = log_frames(tmp / "canlogger.asc")
     assert by_id(msgs, DRIVE_IDS, rx=False) == by_id(logger, DRIVE_IDS, rx=None)
     assert by_id(msgs, {ID["DriveCommand"]}, rx=True) == by_id(logger, {ID["DriveCommand"]}, rx=None)
+
+
+# --- the recorder in process ------------------------------------------------------------
+
+
+def _frames(n: int):
+    from ehs_hil.protocol import DriveCommand, E2ESession
+
+    e2e = E2ESession.controller(CODEC)
+    for i in range(n):
+        aid, data = e2e.encode(DriveCommand(7, i * 1e-3))
+        yield can.Message(timestamp=1.7e9 + i * 1e-3, arbitration_id=aid, data=data, is_extended_id=False,
+                          is_rx=bool(i % 2))
+
+
+def test_recorder_errors_are_one_line(tmp_path):
+    from ehs_hil.recording import FrameRecorder, RecorderError
+
+    cases = [(tmp_path / "x.xyz", {}, "use .log, .asc, .blf"), (tmp_path / "x.trc", {"max_bytes": 1000}, "cannot rotate"),
+             (tmp_path / "x.log", {"max_bytes": -1}, "must be >= 0")]
+    try:
+        import asammdf  # noqa: F401
+    except ImportError:
+        cases.append((tmp_path / "x.mf4", {}, "pip install 'ehs-hil\\[mf4\\]'"))
+    for path, kwargs, text in cases:
+        with pytest.raises(RecorderError, match=text) as info:
+            FrameRecorder(path, **kwargs)
+        assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("ext", ["log", "blf", "log.gz", "mf4"])
+def test_recorder_writes_every_frame_and_completes_the_sidecar(tmp_path, ext):
+    if ext == "mf4":
+        pytest.importorskip("asammdf")
+    from ehs_hil.recording import FrameRecorder
+
+    path = tmp_path / f"x.{ext}"
+    rec = FrameRecorder(path, sidecar={"role": "controller", "mode": "lockstep"})
+    started = sidecar(path)
+    assert started["log"]["complete"] is False and started["mode"] == "lockstep"
+    frames = list(_frames(300))
+    for m in frames:
+        rec.record(m)
+    rec.close(final={"exit": {"status": "completed"}})
+    rec.close()  # twice is fine
+    back = list(can.LogReader(str(path)))
+    assert [(m.arbitration_id, bytes(m.data), m.is_rx) for m in back] == \
+        [(m.arbitration_id, bytes(m.data), m.is_rx) for m in frames]
+    done = sidecar(path)
+    assert done["log"]["complete"] is True and done["exit"]["status"] == "completed"
+    assert done["log"]["frames"] == {"sent": 150, "received": 150, "written": 300, "dropped": 0, "write_errors": 0}
