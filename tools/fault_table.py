@@ -356,7 +356,7 @@ def process_rows(work: Path, rng: random.Random) -> list[dict]:
                          "detected": f"controller SENSOR_TIMEOUT after {m.group(2) if m else '?'} ms "
                                      f"({m.group(1) if m else '?'} cycles); exit {rc}: `{line}`",
                          "valve": "drive gone; the controller's null command went out",
-                         "outcome": f"stopped, exit {rc} ({took:.1f} s incl. writing the result)",
+                         "outcome": f"stopped, exit {rc}, {took * 1e3:.0f} ms after the kill",
                          "test": "test_process_killed_drive_and_sigint_through_the_bridge", "kind": "process"})
         else:
             disabled = [t for t, r in obs.of("DriveStatus") if r.drive_state is DriveState.DISABLED and t >= t0]

@@ -29,8 +29,9 @@ now and then, and for 50 ms and more now and then in minutes (docs/bridge.md), w
 would end a minutes-long run at the default 3 periods / 5 ms. That is for measuring, not
 safety: `sample_gaps_over_3_periods` and the drive's overruns count how often the default
 rules would have tripped. `--strict` keeps the defaults. Exit 0 when the
-run completed, no invalid frame was accepted and the memory slopes are below
-`--max-slope-kib-per-min`; 1 otherwise.
+run completed, no invalid frame was accepted and no process grew by more than
+`--max-growth-kib` (1 MiB) after the warm-up (the slope is reported; over seconds it is
+page-size noise); 1 otherwise.
 """
 from __future__ import annotations
 
@@ -185,7 +186,8 @@ def main(argv=None) -> int:
                          "`ehs-hil faultbridge` process between two groups (two more hops of latency)")
     ap.add_argument("--drive-spin-us", type=float, default=200.0,
                     help="the drive's spin before each tick (default 200 us, as ehs-hil target on two CPUs)")
-    ap.add_argument("--max-slope-kib-per-min", type=float, default=256.0)
+    ap.add_argument("--max-growth-kib", type=float, default=1024.0,
+                    help="memory counts as flat when no process grew more than this after the warm-up (default 1 MiB)")
     ap.add_argument("--json", metavar="OUT", help="write the report here too")
     ap.add_argument("--keep", metavar="DIR", help="keep the processes' files (logs, JSON) in DIR")
     args = ap.parse_args(argv)
@@ -290,8 +292,8 @@ def main(argv=None) -> int:
                               if len(v) > 1 and v[-1][1] is not None and v[0][1] is not None and v[-1][0] > v[0][0]
                               else None for k, v in cpu.items()}
     report["rss_samples"] = {k: [[round(t, 1), x] for t, x in v] for k, v in rss.items()}
-    slopes = [m["slope_kib_per_min"] for m in report["memory"].values() if m["slope_kib_per_min"] is not None]
-    report["memory_flat"] = bool(slopes) and all(abs(s) < args.max_slope_kib_per_min for s in slopes)
+    growth = [m["growth_kib_after_warmup"] for m in report["memory"].values()]
+    report["memory_flat"] = all(g is not None and g < args.max_growth_kib for g in growth)
     ok = extra["status"] == "completed" and not report["invalid_frame_accepted"] and report["memory_flat"]
     report["ok"] = ok
     text = json.dumps(report, indent=2, default=str)
