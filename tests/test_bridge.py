@@ -47,7 +47,7 @@ from ehs_hil.protocol import (  # noqa: E402
 )
 from ehs_hil.session import ControllerSession, Phase, SessionLimits  # noqa: E402
 from ehs_hil.simulation import simulate  # noqa: E402
-from ehs_hil.transport import TransportError, open_bus, resolve_bus_config  # noqa: E402
+from ehs_hil.transport import BusObserver, TransportError, open_bus, resolve_bus_config  # noqa: E402
 from ehs_hil.protocol.e2e import e2e_crc  # noqa: E402
 from sim_target.node import DriveNode  # noqa: E402
 from sim_target.plant import CylinderPlant  # noqa: E402
@@ -199,30 +199,9 @@ def compare_with_simulate(session: ControllerSession, scenario, kind: str) -> No
             assert mine == pytest.approx(value, rel=0.10), name
 
 
-class Observer:
-    """A third node on the bus: decodes (CRC check only) what drive and controller send."""
-
-    def __init__(self, **bus_kwargs) -> None:
-        self.bus = open_bus(**bus_kwargs)
-        self.frames: list[tuple[float, str, object]] = []
-
-    def poll(self, duration_s: float, until=None) -> None:
-        end = time.monotonic() + duration_s
-        while time.monotonic() < end:
-            msg = self.bus.recv(0.005)
-            if msg is None:
-                continue
-            d = CODEC.decode(msg.arbitration_id, msg.data)
-            if d.record is not None:
-                self.frames.append((time.monotonic(), d.name, d.record))
-                if until is not None and until(d.name, d.record):
-                    return
-
-    def of(self, name: str):
-        return [(t, r) for t, n, r in self.frames if n == name]
-
-    def close(self) -> None:
-        self.bus.shutdown()
+def Observer(**bus_kwargs) -> BusObserver:
+    """A third node on the bus (ehs_hil.transport.BusObserver) with the tests' codec."""
+    return BusObserver(CODEC, **bus_kwargs)
 
 
 def drive_active(name, record) -> bool:

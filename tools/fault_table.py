@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ehs_hil import scenarios  # noqa: E402
-from ehs_hil.protocol import Codec, DriveState, FaultCode  # noqa: E402
+from ehs_hil.protocol import DriveState, FaultCode  # noqa: E402
 from sim_target.faultlab import run_lab  # noqa: E402
 
 T = 1e-3
@@ -256,31 +256,10 @@ def _stop(proc, sig=signal.SIGTERM):
             proc.wait()
 
 
-class _Observer:
-    def __init__(self, group: str) -> None:
-        from ehs_hil.transport import open_bus
+def _Observer(group: str):
+    from ehs_hil.transport import BusObserver
 
-        self.codec = Codec()
-        self.bus = open_bus(channel=group)
-        self.frames: list = []
-
-    def poll(self, duration_s: float, until=None) -> None:
-        end = time.monotonic() + duration_s
-        while time.monotonic() < end:
-            msg = self.bus.recv(0.005)
-            if msg is None:
-                continue
-            d = self.codec.decode(msg.arbitration_id, msg.data)
-            if d.record is not None:
-                self.frames.append((time.monotonic(), d.name, d.record))
-                if until is not None and until(d.name, d.record):
-                    return
-
-    def of(self, name: str):
-        return [(t, r) for t, n, r in self.frames if n == name]
-
-    def close(self) -> None:
-        self.bus.shutdown()
+    return BusObserver(channel=group)
 
 
 def _active(name, record) -> bool:
