@@ -195,10 +195,16 @@ def test_interop_cantools_decode_prints_the_same_values(tmp_path, step_run):
     path.write_text("".join(candump_line(m.timestamp, m.arbitration_id, bytes(m.data)) + "\n" for m in frames[:400]))
     out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", "--no-decode-choices", str(DBC)],
                          stdin=path.open(), capture_output=True, text=True, timeout=60, check=True).stdout
-    log = decode_log(path)
-    rows = {name: 0 for name in log.messages}
+    rows, checked = assert_cantools_decode_matches(out, decode_log(path))
+    assert sum(rows.values()) == 400 and checked > 1500
+
+
+def assert_cantools_decode_matches(cantools_stdout: str, log) -> tuple[dict[str, int], int]:
+    """Every signal value of `cantools decode --single-line` output equals ours, frame by
+    frame per message; returns frames per message and the number of values compared."""
+    rows = dict.fromkeys(log.messages, 0)
     checked = 0
-    for line in out.splitlines():
+    for line in cantools_stdout.splitlines():
         _, _, decoded = line.partition(" :: ")
         name, _, body = decoded.partition("(")
         m = log.messages[name]
@@ -208,7 +214,7 @@ def test_interop_cantools_decode_prints_the_same_values(tmp_path, step_run):
             sig, _, value = item.partition(": ")
             assert float(value.split()[0]) == m.columns[sig][i], (name, i, sig)
             checked += 1
-    assert sum(rows.values()) == 400 and checked > 1500
+    return rows, checked
 
 
 @pytest.mark.parametrize("ext", ["blf", "log"])

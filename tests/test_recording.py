@@ -34,6 +34,7 @@ from ehs_hil.logdecode import decode_log, result_from_log  # noqa: E402
 from ehs_hil.results import read_result  # noqa: E402
 from ehs_hil.transport import open_bus  # noqa: E402
 from test_bridge import CODEC, ID, ROOT, env, start_run, start_target, stop_process, unique_group  # noqa: E402
+from test_logs import assert_cantools_decode_matches  # noqa: E402
 
 DRIVE_IDS = {ID[n] for n in ("PositionFeedback", "PressureFeedback", "DriveStatus")}
 CONTROLLER_IDS = {ID[n] for n in ("DriveCommand", "ControllerDiagTracking", "ControllerDiagObserver",
@@ -329,19 +330,7 @@ def test_our_blf_reads_in_can_logconvert_and_cantools_decode(lockstep_logs):
                             str(ROOT / "dbc" / "ehs_hil.dbc")], stdin=fh, capture_output=True, text=True,
                            env=env(), cwd=ROOT, timeout=60)
     assert r.returncode == 0, r.stderr
-    log = decode_log(blf)
-    rows = dict.fromkeys(log.messages, 0)
-    checked = 0
-    for line in r.stdout.splitlines():
-        _, _, decoded = line.partition(" :: ")
-        name, _, body = decoded.partition("(")
-        m = log.messages[name]
-        i = rows[name]
-        rows[name] += 1
-        for item in body.rstrip(")").split(", "):
-            sig, _, value = item.partition(": ")
-            assert float(value.split()[0]) == m.columns[sig][i], (name, i, sig)
-            checked += 1
+    rows, checked = assert_cantools_decode_matches(r.stdout, decode_log(blf))
     assert sum(rows.values()) == len(ours) and rows["DriveCommand"] > 500
     print(f"cantools decode: {len(ours)} frames, {checked} signal values equal to ehs-hil decode")
 
