@@ -364,3 +364,23 @@ def _section_name(obj: Any) -> str:
         if isinstance(obj, cls):
             return name
     return type(obj).__name__
+
+
+# The control period every command accepts (simulate, report, run, target, demo, replay,
+# identify): one bound, one check, one wording. Below 0.1 ms a loop is no longer one a CAN
+# bus can carry (a cycle is three classic frames, about 0.35 ms at 1 Mbit/s, and the wire's
+# command-delay field counts in 64 us steps), and in process it only multiplies the work
+# (the plant integrates at 0.5 ms internally). Above 0.1 s the observers and the prefilter
+# (bandwidths of 100-1500 rad/s) are no longer discretised faithfully.
+MIN_PERIOD_S = 1e-4
+MAX_PERIOD_S = 0.1
+
+
+def check_period_s(period_s: float, option: str = "--period-s") -> float:
+    """`period_s` if it is a finite number in [MIN_PERIOD_S, MAX_PERIOD_S], else ParameterError
+    (one line, the same words for every command)."""
+    ok = isinstance(period_s, (int, float)) and not isinstance(period_s, bool) and math.isfinite(period_s)
+    if not (ok and MIN_PERIOD_S <= period_s <= MAX_PERIOD_S):
+        raise ParameterError(f"{option} must be in [{MIN_PERIOD_S:g}, {MAX_PERIOD_S:g}] s "
+                             f"({1 / MIN_PERIOD_S / 1e3:g} kHz down to {1 / MAX_PERIOD_S:g} Hz), got {period_s!r}")
+    return float(period_s)

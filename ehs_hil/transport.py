@@ -27,6 +27,7 @@ interfaces filter in python-can's `recv`.
 from __future__ import annotations
 
 import argparse
+import configparser
 import errno
 import logging
 import os
@@ -185,7 +186,16 @@ def resolve_bus_config(
     if fd:
         given["fd"] = True
     defaulted = False
-    if "interface" not in given and _configured_interface(config_file, context) is None:
+    try:
+        configured = _configured_interface(config_file, context) if "interface" not in given else None
+    except configparser.Error as exc:  # e.g. MissingSectionHeaderError: not an INI file
+        where = config_file or "python-can's config file (~/can.conf, /etc/can.conf, ~/.canrc)"
+        first = str(exc).splitlines()[0].rstrip(".") if str(exc) else type(exc).__name__
+        raise TransportError(f"bad bus config file {where}: {first} (python-can reads an INI file with a "
+                             f"[default] section: interface=, channel=, ...)") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise TransportError(f"cannot read bus config file {config_file}: {exc}") from None
+    if "interface" not in given and configured is None:
         given["interface"] = DEFAULT_INTERFACE
         defaulted = True
     name = given.get("interface")
@@ -199,6 +209,8 @@ def resolve_bus_config(
         raise TransportError(f"unknown CAN interface: {exc}") from None
     except (ValueError, TypeError) as exc:
         raise TransportError(f"bad bus configuration: {exc}") from None
+    except configparser.Error as exc:
+        raise TransportError(f"bad bus config file {config_file}: {str(exc).splitlines()[0]}") from None
     name = config["interface"]
     if name == "udp_multicast":
         if config.get("channel") is None:

@@ -23,6 +23,8 @@ from ..logdecode import DecodedLog, LogError, Table, decode_log, frame_rows, mes
 from .main import CliError
 
 OUTPUT_SUFFIXES = (".csv", ".parquet")
+# --resample-s: beyond this many rows (a 10 s log at 1 us) the step is a typo, not a wish
+MAX_RESAMPLED_ROWS = 10_000_000
 _PARQUET_BATCH = 65536
 
 
@@ -141,6 +143,10 @@ def _cmd(args: argparse.Namespace) -> int:
                     p = split_path(out, name)
                     written.append((p, write_table(message_rows(decoded, name), p), "frames of " + name))
         elif args.resample_s is not None:
+            rows = int(decoded.duration_s / args.resample_s) + 1
+            if rows > MAX_RESAMPLED_ROWS:
+                raise CliError(f"--resample-s {args.resample_s:g} over the log's {decoded.duration_s:.3f} s is {rows:,} "
+                               f"rows (at most {MAX_RESAMPLED_ROWS:,}): use a longer step")
             table = resampled_rows(decoded, args.resample_s)
             written.append((out, write_table(table, out), f"one row per {args.resample_s:g} s, zero-order hold"))
         else:

@@ -106,8 +106,9 @@ def _cmd(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} exists and is not a directory")
-    if not (0 < args.period_s <= 0.1):
-        raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
+    from ..params import check_period_s
+
+    check_period_s(args.period_s)
     if args.sensor_timeout_cycles < 1:
         raise CliError(f"--sensor-timeout-cycles must be >= 1, got {args.sensor_timeout_cycles}")
     if args.command_timeout_s is not None and not args.command_timeout_s > 0:

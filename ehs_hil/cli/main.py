@@ -71,13 +71,36 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # a reader that left early shows here at the latest
+        return status
+    except BrokenPipeError:
+        return _stdout_closed()
     except _user_errors() as exc:
-        print(f"ehs-hil {args.command}: error: {exc}", file=sys.stderr)
+        print(f"ehs-hil {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"ehs-hil {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _one_line(exc: BaseException) -> str:
+    """The error's text on one line (some library messages span several)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _stdout_closed() -> int:
+    """stdout was closed by its reader (`ehs-hil decode ... | head`): not an error. Exit 0
+    quietly, with stdout pointed at /dev/null so the interpreter's final flush cannot fail
+    again (the recipe of Python's signal documentation, "Note on SIGPIPE")."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

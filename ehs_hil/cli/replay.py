@@ -244,8 +244,10 @@ def _cmd(args: argparse.Namespace) -> int:
 
     if args.controller is not None and args.controller not in CONTROLLER_KINDS:
         raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
-    if args.period_s is not None and not (0 < args.period_s <= 0.1):
-        raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
+    if args.period_s is not None:
+        from ..params import check_period_s
+
+        check_period_s(args.period_s)
     if args.json and Path(args.json).is_dir():
         raise CliError(f"--json {args.json} is a directory; give a file name")
     if args.to_bus:

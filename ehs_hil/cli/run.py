@@ -215,18 +215,22 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
 def _check_args(args: argparse.Namespace) -> None:
     if args.controller not in CONTROLLER_KINDS:
         raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
-    for opt in ("period_s", "connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles",
+    from ..params import check_period_s
+
+    check_period_s(args.period_s)
+    for opt in ("connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles",
                 "status_timeout_cycles", "trace_limit"):
         value = getattr(args, opt)
         if value is not None and not (math.isfinite(value) and value > 0):
             raise CliError(f"--{opt.replace('_', '-')} must be > 0, got {value!r}")
-    if args.period_s > 0.1:
-        raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
     for opt, path in (("--json", args.json), ("--plot", args.plot)):
         if path and Path(path).is_dir():
             raise CliError(f"{opt} {path} is a directory; give a file name")
     if args.json and not args.json.endswith(".json"):
         raise CliError(f"--json {args.json}: the file name must end in .json (the trace goes next to it as .trace.csv)")
+    from .simulate import check_plot_path
+
+    check_plot_path("--plot", args.plot)
 
 
 def timing_line(timing: dict) -> str:
@@ -345,14 +349,14 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..params import load_params
     from ..protocol import Codec
     from ..recording import RecorderError
-    from ..scenarios import by_name
+    from ..scenarios import by_name, check_limits
     from ..session import ControllerSession, SessionLimits
     from ..transport import TransportError, bus_kwargs_from_args
 
     _check_args(args)
     params, auto_delay = controller_params_for_mode(load_params(args.params), args.mode, args.period_s,
                                                     args.command_delay_s)
-    scenario = by_name(args.scenario, args.duration_s)
+    scenario = check_limits(by_name(args.scenario, args.duration_s), params)
     limits = SessionLimits(
         connect_timeout_s=args.connect_timeout_s,
         fault_reset=not args.no_fault_reset,

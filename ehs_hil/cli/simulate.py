@@ -65,10 +65,46 @@ def build_params(args: argparse.Namespace) -> SystemParams:
     return params
 
 
+# simulate keeps every sample of the trace in memory (19 float columns, 152 bytes a sample)
+# and steps about 20 000 samples a second on one core: 1e6 samples is about 150 MB and
+# a minute of work. Beyond that it refuses, saying why, instead of running silently for long.
+MAX_SIMULATE_SAMPLES = 1_000_000
+
+
+def check_work(duration_s: float, period_s: float) -> int:
+    """The number of samples a simulation of `duration_s` at `period_s` steps; CliError
+    above MAX_SIMULATE_SAMPLES."""
+    samples = int(round(duration_s / period_s)) + 1
+    if samples > MAX_SIMULATE_SAMPLES:
+        raise CliError(f"{duration_s:g} s at a period of {period_s:g} s is {samples:,} samples; simulate keeps "
+                       f"every sample in memory and does at most {MAX_SIMULATE_SAMPLES:,}: shorten --duration-s or "
+                       f"lengthen --period-s")
+    return samples
+
+
 def check_period(period_s: float) -> float:
-    if not (math.isfinite(period_s) and 0 < period_s <= 0.1):
-        raise CliError(f"--period-s must be in (0, 0.1] s, got {period_s!r}")
-    return period_s
+    """The one period check of every command (ehs_hil.params.check_period_s)."""
+    from ..params import check_period_s
+
+    return check_period_s(period_s)
+
+
+def check_plot_path(opt: str, path: str | None) -> str | None:
+    """`path` if matplotlib is installed and can write its extension: checked before any
+    work or any file, so a typo (`--plot x.jpgx`) costs nothing and leaves nothing."""
+    if not path:
+        return path
+    try:
+        from matplotlib.backend_bases import FigureCanvasBase
+    except ImportError:
+        raise CliError(f"{opt} {path}: plotting needs matplotlib: pip install 'ehs-hil[plot]'") from None
+    kinds = FigureCanvasBase.get_supported_filetypes()
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in kinds:
+        shown = ", ".join(f".{k}" for k in ("png", "pdf", "svg", "jpg") if k in kinds)
+        raise CliError(f"{opt} {path}: matplotlib cannot write {('.' + suffix) if suffix else 'a file without an extension'}; "
+                       f"use {shown} (or another of {', '.join(sorted(kinds))})")
+    return path
 
 
 def check_controller(name: str) -> str:
@@ -107,7 +143,7 @@ def summary_lines(result: Result) -> list[str]:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from ..scenarios import by_name
+    from ..scenarios import by_name, check_limits
 
     controller = check_controller(args.controller)
     period_s = check_period(args.period_s)
@@ -118,8 +154,10 @@ def _cmd(args: argparse.Namespace) -> int:
             raise CliError(f"{opt} {path} is a directory; give a file name")
     if args.json and not args.json.endswith(".json"):
         raise CliError(f"--json {args.json}: the file name must end in .json (the trace goes next to it as .trace.csv)")
+    check_plot_path("--plot", args.plot)
     params = build_params(args)
-    scenario = by_name(args.scenario, args.duration_s)
+    scenario = check_limits(by_name(args.scenario, args.duration_s), params)
+    check_work(scenario.duration_s, period_s)
     extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params}
     try:
         result = run_one(scenario, controller, params, period_s, extra)

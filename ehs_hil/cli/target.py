@@ -24,12 +24,17 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..recording import RecorderError
     from ..transport import TransportError
 
-    if not (math.isfinite(args.period_s) and 0 < args.period_s <= 0.1):
-        raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
+    from ..params import check_period_s
+
+    check_period_s(args.period_s)
     if args.command_timeout_s is not None and not (math.isfinite(args.command_timeout_s) and args.command_timeout_s > 0):
         raise CliError(f"--command-timeout-s must be > 0, got {args.command_timeout_s!r}")
     if not (math.isfinite(args.spin_us) and 0 <= args.spin_us * 1e-6 < args.period_s):
         raise CliError(f"--spin-us must be in [0, period), got {args.spin_us!r}")
+    from pathlib import Path
+
+    if args.stats_json and Path(args.stats_json).is_dir():
+        raise CliError(f"--stats-json {args.stats_json} is a directory; give a file name")
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise CliError(f"--duration-s must be > 0, got {args.duration_s!r}")
     try:
