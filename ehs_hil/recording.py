@@ -117,7 +117,10 @@ def _suffix(path: Path) -> str:
 class FrameRecorder:
     def __init__(self, path: str | Path, max_queue: int = 200_000, *, max_bytes: int = 0,
                  sidecar: dict[str, Any] | None = None, flush_interval_s: float = 0.5,
-                 wake_on: str = "tx") -> None:
+                 wake_on: str = "tx", channel: str | None = None) -> None:
+        # python-can's writers name a frame without a channel "vcan0" (candump) or 1: give
+        # ours the bus's real channel (transport.log_channel), as received frames carry it
+        self.channel = channel
         if wake_on not in ("tx", "rx"):
             raise ValueError(f"wake_on must be 'tx' or 'rx', not {wake_on!r}")
         self._wake_on_rx = wake_on == "rx"
@@ -178,6 +181,8 @@ class FrameRecorder:
         if len(self._buf) >= self._max_queue:
             self.dropped += 1
             return
+        if msg.channel is None and self.channel is not None:
+            msg.channel = self.channel
         self._buf.append(msg)
         if msg.is_rx:
             self.received += 1

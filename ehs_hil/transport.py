@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import configparser
 import errno
+import inspect
 import logging
 import os
 import select
@@ -54,15 +55,23 @@ __all__ = [
     "add_bus_arguments",
     "bus_kwargs_from_args",
     "describe_bus",
+    "log_channel",
 ]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_INTERFACE = "udp_multicast"
-# Administratively scoped ("local scope", 239.255/16) and distinct from python-can's own
-# default (239.74.163.2:43113), so ehs-hil never talks to another python-can program.
+# Our own group, administratively scoped ("local scope", 239.255/16) and distinct from
+# python-can's default group (239.74.163.2), so ehs-hil never joins another program's bus.
 DEFAULT_UDP_GROUP = "239.255.74.72"
-DEFAULT_UDP_PORT = 43408
+# python-can's own default port (43113 in python-can 4.x), read from the installed
+# package: `python -m can.logger -i udp_multicast -c GROUP` and `can.player`, `can.viewer`
+# then meet an ehs-hil bus with no extra arguments (docs/logs.md, "python-can's tools").
+# Our sockets bind to their group and switch IP_MULTICAST_ALL off, so a python-can
+# program on another group of this port never reaches us; a python-can socket (bound to
+# the port on every address, IP_MULTICAST_ALL on) does see our frames, as a bus monitor
+# should. The port is always printed with the bus (`describe_bus`).
+DEFAULT_UDP_PORT = int(inspect.signature(UdpMulticastBus.__init__).parameters["port"].default)
 
 _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux
 _IPV6_MULTICAST_ALL = 29  # Linux
@@ -238,6 +247,21 @@ def _is_multicast(channel: Any) -> bool:
     return False
 
 
+def log_channel(bus_kwargs: dict[str, Any]) -> str | None:
+    """The channel as a CAN log names it (candump's device field, one token, at most 21
+    characters for can-utils): python-can's channel of the resolved configuration, e.g.
+    `vcan0`, or the multicast group `239.255.74.72` for udp_multicast (the interface and
+    the port are in the log's sidecar, `bus`). None when it cannot be resolved."""
+    try:
+        channel = resolve_bus_config(**bus_kwargs).get("channel")
+    except TransportError:
+        return None
+    if channel is None:
+        return None
+    text = "".join(str(channel).split())
+    return text or None
+
+
 def describe_bus(config_or_bus: dict[str, Any] | can.BusABC) -> str:
     """One line: interface and channel (and group:port for udp_multicast)."""
     if isinstance(config_or_bus, can.BusABC):
@@ -246,7 +270,7 @@ def describe_bus(config_or_bus: dict[str, Any] | can.BusABC) -> str:
     config = config_or_bus
     name = config.get("interface")
     if name == "udp_multicast":
-        where = f"{config.get('channel')}:{config.get('port', 43113)}"
+        where = f"{config.get('channel')}:{config.get('port', DEFAULT_UDP_PORT)}"
         return f"udp_multicast {where}" + (" (loopback)" if config.get("loopback") else "")
     text = f"{name} {config.get('channel')}"
     if config.get("bitrate"):

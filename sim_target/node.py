@@ -334,7 +334,7 @@ def run_target(args: Any) -> int:
 
     from ehs_hil.params import load_params
     from ehs_hil.recording import FrameRecorder, sidecar_base
-    from ehs_hil.transport import bus_kwargs_from_args, open_bus, receive_filters
+    from ehs_hil.transport import bus_kwargs_from_args, log_channel, open_bus, receive_filters
 
     params = load_params(args.params)
     codec = Codec(getattr(args, "dbc", None))
@@ -345,7 +345,8 @@ def run_target(args: Any) -> int:
     gc.freeze()  # keep collector pauses short in the loop
     bus = open_bus(**bus_kwargs_from_args(args), can_filters=receive_filters(["DriveCommand"], codec))
     recorder = FrameRecorder(  # writes after a command arrives, while both loops wait (recording.py)
-        args.log, max_bytes=getattr(args, "log_max_bytes", 0), wake_on="rx", sidecar=sidecar_base(
+        args.log, max_bytes=getattr(args, "log_max_bytes", 0), wake_on="rx",
+        channel=log_channel(bus_kwargs_from_args(args)), sidecar=sidecar_base(
             "target", mode=mode, period_s=args.period_s, params=params.to_dict(), params_file=args.params,
             command_timeout_s=node.command_timeout_s, bus=bus.channel_info,
             bus_config={k: v for k, v in bus_kwargs_from_args(args).items() if v is not None})) if args.log else None

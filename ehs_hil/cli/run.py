@@ -285,7 +285,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     """
     from ..recording import FrameRecorder
     from ..session import Phase, SessionFault
-    from ..transport import describe_bus, open_bus, receive_filters
+    from ..transport import describe_bus, log_channel, open_bus, receive_filters
 
     gc.collect()
     gc.freeze()  # before the bus opens: a collection here would leave a backlog of stale frames
@@ -297,7 +297,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
         bus = FaultyBus(bus, faults, role="controller", seed=fault_seed, codec=session.e2e.codec, can_filters=filters)
     bus_text = getattr(bus, "channel_info", "") or describe_bus(bus)
     try:
-        recorder = FrameRecorder(log_path, max_bytes=log_max_bytes, sidecar=log_sidecar(
+        recorder = FrameRecorder(log_path, max_bytes=log_max_bytes, channel=log_channel(bus_kwargs), sidecar=log_sidecar(
             session, bus_text, bus_kwargs, params_file, auto_delay=auto_delay and not session.lockstep)) if log_path else None
     except Exception:
         bus.shutdown()
