@@ -428,6 +428,9 @@ def run_target(args: Any) -> int:
                         f"{late.percentile(99):.0f} us, max {late.max:.0f} us, "
                         f"overruns {stats['overruns']} ({stats['skipped_ticks']} ticks skipped)")
         bad = {k: v for k, v in node.e2e.violations.items() if v}
+        lost = getattr(node.e2e, "lost_frames", 0)
+        if lost:  # the link's health in the console, not only in --stats-json (issue 13)
+            summary += f"; {lost} command frames lost"
         if bad:
             summary += "; E2E " + ", ".join(f"{k} {v}" for k, v in sorted(bad.items()))
         if getattr(args, "stats_json", None):

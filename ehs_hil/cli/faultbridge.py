@@ -83,9 +83,13 @@ def _cmd(args: argparse.Namespace) -> int:
            "controller_bus": bus_a.channel_info, "drive_bus": bus_b.channel_info, **summary, "bridge": shell}
     d = summary["directions"]
     line = "; ".join(
-        f"{name}: {s['in']} in, {s['out']} out, {s['dropped']} dropped, {s['blocked']} blocked, "
-        f"invalid delivered " + (", ".join(f"{k} {v}" for k, v in s["invalid"].items() if v) or "none")
+        f"{name}: {s['in']} in, {s['out']} out, {s['dropped']} dropped, {s['blocked']} blocked"
+        + "".join(f", {s[k]} {k}" for k in ("delayed", "reordered", "injected", "undetectable") if s.get(k))
+        + ", invalid delivered " + (", ".join(f"{k} {v}" for k, v in s["invalid"].items() if v) or "none")
         for name, s in d.items())
+    hit = sum(s["dropped"] + s["blocked"] + s.get("delayed", 0) + s.get("reordered", 0) + s.get("injected", 0)
+              + sum(s["invalid"].values()) for s in d.values())
+    line = (f"{hit} frames affected by faults" if hit else "no frame affected") + "; " + line
     print(f"ehs-hil faultbridge: stopped ({doc['stopped_by']}); {line}", file=sys.stderr, flush=True)
     if args.stats_json:
         path = Path(args.stats_json)

@@ -15,6 +15,7 @@ command and DISABLE went out; 2 for a usage error.
 from __future__ import annotations
 
 import argparse
+import collections
 import gc
 import itertools
 import logging
@@ -246,6 +247,57 @@ def timing_line(timing: dict) -> str:
                    f"missed deadlines {timing['missed_deadlines']} of {timing['samples']}")
 
 
+def link_problems(extra: dict) -> list[str]:
+    """What went wrong on the link and in the loop, from a run result's `extra` (its JSON):
+    frames lost (E2E counter gaps), frames rejected by E2E (here and at the drive), sensor
+    samples lost or stale, missed deadlines (real time only: lock step has no clock),
+    injected faults (`--fault`), warnings (quality, supervision). Empty for a clean run."""
+    out: list[str] = []
+    e2e = extra.get("e2e") or {}
+    lost = int(e2e.get("lost_frames") or 0)
+    if lost:
+        out.append(f"{lost} frames lost")
+    viol = e2e.get("violations") or {}
+    rejected = {k: v for k, v in viol.items() if v and k != "OK_SOME_LOST"}
+    if rejected:
+        out.append(f"{sum(rejected.values())} frames rejected by E2E ("
+                   + ", ".join(f"{k} {v}" for k, v in sorted(rejected.items())) + ")")
+    drive_rejected = extra.get("drive_rejected_frames") or 0
+    if drive_rejected:
+        out.append(f"{drive_rejected} commands rejected by the drive")
+    counters = extra.get("counters") or {}
+    for key, text in (("lost_samples", "sensor samples lost"), ("stale_samples", "stale samples")):
+        if counters.get(key):
+            out.append(f"{counters[key]} {text}")
+    timing = extra.get("timing") or {}
+    if timing.get("mode") == "realtime" and timing.get("missed_deadlines"):
+        out.append(f"{timing['missed_deadlines']} of {timing.get('samples')} deadlines missed")
+    injected = (extra.get("faults") or {}).get("directions") or {}
+    if injected:
+        total = collections.Counter()
+        for d in injected.values():
+            for key in ("dropped", "blocked", "delayed", "reordered", "injected", "undetectable"):
+                total[key] += int(d.get(key) or 0)
+            total["made invalid"] += sum((d.get("invalid") or {}).values())
+        shown = ", ".join(f"{v} {k}" for k, v in total.items() if v)
+        out.append("faults injected: " + (shown or "none hit"))
+    quality = extra.get("quality")
+    quality_warnings = quality.get("warnings") if isinstance(quality, dict) else None
+    warnings = list(extra.get("warnings") or []) + [w for w in (quality_warnings or []) if w not in (extra.get("warnings") or [])]
+    if warnings:
+        out.append(f"{len(warnings)} warning{'s' if len(warnings) > 1 else ''}")
+    return out
+
+
+def link_line(extra: dict) -> str:
+    """The summary's `link:` line (link_problems, or that the run was clean)."""
+    problems = link_problems(extra)
+    if not problems:
+        missed = "" if (extra.get("timing") or {}).get("mode") == "lockstep" else ", no missed deadline"
+        return f"link: clean (no frame lost or rejected{missed}, no warning)"
+    return "link: " + "; ".join(problems)
+
+
 def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, **more: Any) -> dict[str, Any]:
     """The start of a controller log's sidecar (`<log>.json`, docs/logs.md): what replay
     needs to build the same ControllerSession, and where the log came from."""
@@ -386,6 +438,8 @@ def _cmd(args: argparse.Namespace) -> int:
     bus_text = saved.extra.get("bus", "")
     if session.fault is not None and session.stop_signal is None:
         print(f"ehs-hil run: {session.fault.message}", file=sys.stderr)
+        if link_problems(saved.extra):
+            print(f"ehs-hil run: {link_line(saved.extra)}", file=sys.stderr)
     elif session.stop_signal is not None:
         confirmed = session.drive_status is not None and session.drive_status.drive_state.name in ("DISABLED", "INIT")
         print(f"ehs-hil run: stopped by {session.stop_signal}: null command and DISABLE sent"
@@ -395,9 +449,13 @@ def _cmd(args: argparse.Namespace) -> int:
 
         lines = summary_lines(saved)
         lines[0] += f", {args.mode} over {bus_text}"
+        problems = link_problems(saved.extra)
+        if problems:  # the first line a reader sees says it was not a clean run
+            lines[0] += f"; NOT CLEAN: {problems[0]}" + (f" (+{len(problems) - 1} more, see link:)" if len(problems) > 1 else "")
         for line in lines:
             print(line)
         print(timing_line(saved.extra["timing"]))
+        print(link_line(saved.extra))
         for text in session.warnings:
             print(f"warning: {text}")
         if args.json:
