@@ -517,14 +517,27 @@ def _completeness(path: Path, suffix: str, gz: bool, reader, decoded: DecodedLog
     return None
 
 
+def _counted(frames: Iterable, progress, every: int = 4096):
+    """`frames`, calling `progress(n)` every `every` frames and once at the end."""
+    n = 0
+    for msg in frames:
+        n += 1
+        if not n % every:
+            progress(n)
+        yield msg
+    progress(n)
+
+
 def decode_log(
     path: str | Path,
     dbc=None,
     *,
     messages: Iterable[str] | None = None,
     max_delta_counter: int = 2,
+    progress=None,
 ) -> DecodedLog:
     """Read a log file (format by extension) and decode it. `dbc`: a path or a Codec.
+    `progress(frames_read)`, if given, is called every 4096 frames and at the end.
 
     Raises LogError when the file is missing, its format unknown, or not one frame can be
     read; ProtocolError (from the Codec) when the DBC lacks what ehs-hil needs.
@@ -558,7 +571,7 @@ def decode_log(
         except Exception as exc:  # BLFParseError, struct.error, ...: not this format
             raise LogError(f"{path} is not a readable {fmt_name} file ({type(exc).__name__}: {exc})") from None
         try:
-            decoded = decode_frames(reader, codec, select=messages, max_delta_counter=max_delta_counter,
+            decoded = decode_frames(reader if progress is None else _counted(reader, progress), codec, select=messages, max_delta_counter=max_delta_counter,
                                     direction_recorded=direction, path=path, fmt=suffix)
         finally:
             try:

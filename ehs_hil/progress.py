@@ -31,9 +31,11 @@ class Progress:
     """Progress of `total` units of work (samples, frames, runs); `update(done)` sets the
     count reached. Draws nothing unless `stream` is a terminal and `quiet` is false."""
 
-    def __init__(self, total: float, label: str = "", quiet: bool = False, stream: TextIO | None = None) -> None:
+    def __init__(self, total: float, label: str = "", quiet: bool = False, stream: TextIO | None = None,
+                 keep: bool = True) -> None:
         self.total = float(total) if total and total > 0 else 0.0
         self.label = label
+        self.keep = keep  # False: close() erases the bar (a caller prints its own result line)
         self.stream = stream if stream is not None else sys.stderr
         isatty = getattr(self.stream, "isatty", None)
         self.enabled = not quiet and bool(isatty and isatty())
@@ -76,9 +78,17 @@ class Progress:
         self._drawn = True
 
     def close(self) -> None:
-        """Draw the final state and end the line (only if anything was drawn)."""
+        """Draw the final state and end the line, or with keep=False erase the bar (only if
+        anything was drawn)."""
         if self.enabled and self._drawn:
-            self._draw(time.monotonic())
-            self.stream.write("\n")
+            if self.keep:
+                self._draw(time.monotonic())
+                self.stream.write("\n")
+            else:
+                self.stream.write("\r" + " " * 80 + "\r")
             self.stream.flush()
             self._drawn = False
+
+    def __call__(self, done: float) -> None:
+        """A Progress is also the `progress(done)` callback the library loops take."""
+        self.update(done)

@@ -59,11 +59,13 @@ def simulate(
     period_s: float = DEFAULT_PERIOD_S,
     internal_dt_s: float | None = None,
     command_delay_s: float = 0.0,
+    progress=None,
 ) -> SimulationResult:
     """Run one scenario in process. `plant_params` (default: `params`) lets the plant differ
     from the controller's model, for robustness tests. `command_delay_s` (< period) holds
     the previous command that long into each period, as the transport latency of a real-time
-    CAN loop does (the drive applies a command when it arrives).
+    CAN loop does (the drive applies a command when it arrives). `progress(samples_done)`,
+    if given, is called every 256 samples and at the end (e.g. an ehs_hil.progress.Progress).
     """
     if not 0.0 <= command_delay_s < period_s:
         raise ValueError(f"command_delay_s must be in [0, period_s), got {command_delay_s!r}")
@@ -80,6 +82,8 @@ def simulate(
     ctl.reset(plant.sample().position_m)
     previous_command = 0.0
     for k in range(n):
+        if progress is not None and not k & 255:
+            progress(k)
         t = k * period_s
         s = plant.sample()
         r = start + scenario.setpoint(t)
@@ -114,5 +118,7 @@ def simulate(
         else:
             plant.step(out.command_v, period_s)
         previous_command = out.command_v
+    if progress is not None:
+        progress(n)
     metrics = scenario_metrics(scenario, cols["time_s"], cols["position_m"] - start, cols["setpoint_m"] - start, cols["command_v"])
     return SimulationResult(scenario, controller, period_s, cols, metrics)

@@ -36,9 +36,14 @@ def parse_messages(values: list[str] | None) -> list[str] | None:
     return names or None
 
 
-def write_table(table: Table, out: Path) -> int:
-    """Write a table as CSV or Parquet (by suffix); returns the number of rows."""
+def write_table(table: Table, out: Path, progress=None) -> int:
+    """Write a table as CSV or Parquet (by suffix); returns the number of rows.
+    `progress(rows_written)` every 4096 rows, if given."""
     out.parent.mkdir(parents=True, exist_ok=True)
+    if progress is not None:
+        from ..logdecode import _counted
+
+        table = Table(table.header, table.kinds, _counted(table.rows, progress))
     if out.suffix.lower() == ".parquet":
         return _write_parquet(table, out)
     n = 0
@@ -86,6 +91,31 @@ def _to_arrow(pa, schema, rows: list[list]):
     return pa.Table.from_arrays([pa.array(list(c), type=f.type) for c, f in zip(columns, schema)], schema=schema)
 
 
+def estimate_frames(path: Path) -> int:
+    """About how many frames the log holds, for the progress bar (0: unknown): the lines
+    of a text log (headers make it a slight overestimate), the object count in a BLF
+    header (0 when the BLF was never closed), unknown for .gz, .mf4 and .db."""
+    try:
+        suffix = path.suffix.lower()
+        if suffix == ".blf":
+            import can
+
+            reader = can.BLFReader(str(path))
+            try:
+                return int(getattr(reader, "object_count", 0) or 0)
+            finally:
+                reader.stop()
+        if suffix in (".log", ".asc", ".csv", ".trc"):
+            n = 0
+            with path.open("rb") as fh:
+                for chunk in iter(lambda: fh.read(1 << 20), b""):
+                    n += chunk.count(b"\n")
+            return n
+    except Exception:  # an estimate only: the decoding reports real problems
+        return 0
+    return 0
+
+
 def split_path(out: Path, message: str) -> Path:
     """run.csv -> run.DriveCommand.csv"""
     return out.with_name(f"{out.stem}.{message}{out.suffix}")
@@ -131,26 +161,42 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError("--split and --resample-s need an output file (-o OUT.csv)")
     if out is not None and out.suffix.lower() == ".parquet":
         require_pyarrow()  # fail before the decoding work
+    from ..progress import Progress
+
+    bar = Progress(0, f"decode {Path(args.log).name}", quiet=args.quiet or args.json, keep=False)
+    if bar.enabled:
+        bar.total = float(estimate_frames(Path(args.log)))
     try:
-        decoded = decode_log(args.log, args.dbc, messages=messages)
+        with bar:
+            decoded = decode_log(args.log, args.dbc, messages=messages, progress=bar if bar.enabled else None)
     except LogError as exc:
         raise CliError(str(exc)) from None
     written = []
+
+    def writing(rows: int, what: str) -> Progress:
+        return Progress(rows, f"write {what}", quiet=args.quiet or args.json, keep=False)
+
     if out is not None:
         if args.split:
             for name, m in decoded.messages.items():
                 if len(m):
                     p = split_path(out, name)
-                    written.append((p, write_table(message_rows(decoded, name), p), "frames of " + name))
+                    with writing(len(m), p.name) as wbar:
+                        written.append((p, write_table(message_rows(decoded, name), p, wbar if wbar.enabled else None),
+                                        "frames of " + name))
         elif args.resample_s is not None:
             rows = int(decoded.duration_s / args.resample_s) + 1
             if rows > MAX_RESAMPLED_ROWS:
                 raise CliError(f"--resample-s {args.resample_s:g} over the log's {decoded.duration_s:.3f} s is {rows:,} "
                                f"rows (at most {MAX_RESAMPLED_ROWS:,}): use a longer step")
             table = resampled_rows(decoded, args.resample_s)
-            written.append((out, write_table(table, out), f"one row per {args.resample_s:g} s, zero-order hold"))
+            with writing(rows, out.name) as wbar:
+                written.append((out, write_table(table, out, wbar if wbar.enabled else None),
+                                f"one row per {args.resample_s:g} s, zero-order hold"))
         else:
-            written.append((out, write_table(frame_rows(decoded), out), "one row per frame"))
+            with writing(decoded.frames_read, out.name) as wbar:
+                written.append((out, write_table(frame_rows(decoded), out, wbar if wbar.enabled else None),
+                                "one row per frame"))
     if args.json:
         doc = decoded.summary()
         doc["written"] = [{"file": str(p), "rows": n} for p, n, _ in written]
@@ -188,5 +234,7 @@ def register(subparsers) -> None:
                    help="comma-separated message names to decode (default: all); repeatable")
     p.add_argument("--split", action="store_true", help="one file per message: OUT.<Message>.csv")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but warnings and errors")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="print nothing but warnings and errors, and no progress bar (there is none when stderr is no "
+                        "terminal)")
     p.set_defaults(func=_cmd)

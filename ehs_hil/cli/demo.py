@@ -179,7 +179,8 @@ def _cmd(args: argparse.Namespace) -> int:
                     res = execute_run(session, params, run_bus, json_path=out / f"{scen}_{ctl}.json",
                                       log_path=(out / f"{scen}_{ctl}.blf") if args.log else None,
                                       spin_s=args.spin_us * 1e-6, params_file=args.params,
-                                      auto_delay=auto_delay)
+                                      auto_delay=auto_delay, quiet=args.quiet,
+                                      progress_label=f"  {scen:<5} {ctl:<14} run {i + 1} of {len(runs)}")
                 finally:
                     target.stop()
                 if session.stop_signal is not None:
@@ -211,6 +212,8 @@ def _cmd(args: argparse.Namespace) -> int:
         plots = False
         print("ehs-hil demo: matplotlib missing, report without figures (pip install ehs-hil[plot])", file=sys.stderr)
     if results:
+        if not args.quiet and sys.stderr.isatty():  # the figures take a few seconds
+            print("  writing the report and its figures ...", file=sys.stderr, flush=True)
         report = build_report(results, out, plots=plots)
         print()
         print(render_text(report))
@@ -254,4 +257,6 @@ def register(subparsers) -> None:
                    help="drive supervision (default 0.005 s in real time, 0.5 s in lock step)")
     add_realtime_arguments(p)
     add_command_delay_argument(p)
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress bar during the runs (there is none when stderr is no terminal)")
     p.set_defaults(func=_cmd)

@@ -294,17 +294,26 @@ def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = Tr
 # --- the command ------------------------------------------------------------------------
 
 
-def simulate_default_runs(out_dir: Path, params, period_s: float, extra: dict) -> list[Result]:
-    """Step and ramp x compensated, uncompensated, pid, saved as result files in out_dir."""
+def simulate_default_runs(out_dir: Path, params, period_s: float, extra: dict, quiet: bool = True) -> list[Result]:
+    """Step and ramp x compensated, uncompensated, pid, saved as result files in out_dir
+    (a progress bar over all of them on a terminal unless `quiet`)."""
+    from ..progress import Progress
     from ..scenarios import by_name
 
+    controllers = ("uncompensated", "compensated", "pid")
+    scenarios = [by_name(scen) for scen in DEFAULT_SCENARIOS]
+    samples = [int(round(sc.duration_s / period_s)) + 1 for sc in scenarios]
     results = []
-    for scen in DEFAULT_SCENARIOS:
-        sc = by_name(scen)
-        for ctl in ("uncompensated", "compensated", "pid"):
-            res = run_one(sc, ctl, params, period_s, extra)
-            save_result(res, out_dir / f"{scen}_{ctl}.json")
-            results.append(res)
+    with Progress(len(controllers) * sum(samples), "report: simulating", quiet=quiet, keep=False) as bar:
+        base = 0
+        for scen, sc, n in zip(DEFAULT_SCENARIOS, scenarios, samples):
+            for ctl in controllers:
+                bar.label = f"report: simulating {scen} {ctl}"
+                res = run_one(sc, ctl, params, period_s, extra,
+                              progress=(lambda k, b=base: bar.update(b + k)) if bar.enabled else None)
+                base += n
+                save_result(res, out_dir / f"{scen}_{ctl}.json")
+                results.append(res)
     return results
 
 
@@ -338,7 +347,7 @@ def _cmd(args: argparse.Namespace) -> int:
         params = build_params(args)
         extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params}
         out_dir.mkdir(parents=True, exist_ok=True)
-        results = simulate_default_runs(out_dir, params, period_s, extra)
+        results = simulate_default_runs(out_dir, params, period_s, extra, quiet=args.quiet)
     report = build_report(results, out_dir, plots=not args.no_plots)
     if not args.quiet:
         print(render_text(report))

@@ -108,7 +108,7 @@ class TransportDelayEstimator:
 
 
 def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: float = 0.0,
-                auto_delay: bool = False) -> dict[str, Any]:
+                auto_delay: bool = False, progress=None) -> dict[str, Any]:
     """Drive `session` over `bus` until it finishes; returns shell statistics.
 
     `auto_delay` (real time): keep the controller's transport-delay correction at the
@@ -117,6 +117,9 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
     `spin_s` > 0 (real time): from `spin_s` before the next sample is due, poll the bus
     instead of sleeping in select, which saves the wake-up latency (tens of us on a VM)
     at the cost of CPU. Shared by `ehs-hil run`, the tests and tools/bench_bridge.py.
+
+    `progress(samples_done)` (an ehs_hil.progress.Progress; None: nothing) is called once
+    per loop pass, after the frames are out; it redraws at most five times a second.
     """
     import can
 
@@ -159,6 +162,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
             recorder.record(msg)
     handled = 0
     while not session.finished:
+        if progress is not None:
+            progress(session._k)
         if stop.count > handled:
             handled = stop.count
             name = signal.Signals(stop.signum).name
@@ -327,7 +332,8 @@ def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
 
 def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=None, plot_path=None,
                 spin_s: float = 0.0, handle_signals: bool = True, params_file=None, auto_delay: bool = False,
-                log_max_bytes: int = 0, faults=None, fault_seed: int = 0):
+                log_max_bytes: int = 0, faults=None, fault_seed: int = 0, quiet: bool = True,
+                progress_label: str = ""):
     """Open the bus, drive `session` to its end, write the result files; returns the Result.
 
     The Result (kind "run") carries the session's outcome in `extra` (status, fault,
@@ -361,8 +367,13 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     log.info("controller on %s, mode %s, %s / %s", bus_text, session.mode, session.scenario.name,
              session.controller_kind)
     shell: dict[str, Any] = {}
+    from ..progress import Progress
+
+    bar = Progress(session.n_samples, progress_label or f"{session.scenario.name} {session.controller_kind}",
+                   quiet=quiet, keep=False)  # quiet=False: a bar on a terminal (stderr)
     try:
-        shell = run_session(session, bus, recorder, stop, spin_s=spin_s, auto_delay=auto_delay)
+        shell = run_session(session, bus, recorder, stop, spin_s=spin_s, auto_delay=auto_delay,
+                            progress=bar if bar.enabled else None)
     except Exception as exc:  # the bus went away: still try the null command
         import can
 
@@ -376,6 +387,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
         session.fault = SessionFault("BUS_ERROR", f"bus error: {exc}", session.phase, session.scenario_time_s)
         session.phase = Phase.FAULT
     finally:
+        bar.close()
         if recorder is not None:
             try:
                 final = log_sidecar_final(session, shell)
@@ -432,7 +444,7 @@ def _cmd(args: argparse.Namespace) -> int:
         saved = execute_run(session, params, bus_kwargs_from_args(args), log_path=args.log, json_path=args.json,
                             plot_path=args.plot, spin_s=args.spin_us * 1e-6, params_file=args.params,
                             log_max_bytes=args.log_max_bytes,
-                            auto_delay=auto_delay, faults=faults, fault_seed=args.fault_seed)
+                            auto_delay=auto_delay, faults=faults, fault_seed=args.fault_seed, quiet=args.quiet)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
     bus_text = saved.extra.get("bus", "")
@@ -539,7 +551,8 @@ def register(subparsers) -> None:
     p.add_argument("--trace-limit", type=int, default=None, metavar="N",
                    help="keep only the last N samples of the trace and stream the timing statistics, so memory "
                         "stays flat in long runs (metrics are then not computed); default: keep everything")
-    p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="print nothing on success, and no progress bar (there is none when stderr is no terminal)")
     p.set_defaults(func=_cmd)
 
 

@@ -113,11 +113,13 @@ def check_controller(name: str) -> str:
     return name
 
 
-def run_one(scenario, controller: str, params: SystemParams, period_s: float, extra: dict | None = None) -> Result:
-    """Simulate in process and wrap the outcome as a Result (kind 'simulate')."""
+def run_one(scenario, controller: str, params: SystemParams, period_s: float, extra: dict | None = None,
+            progress=None) -> Result:
+    """Simulate in process and wrap the outcome as a Result (kind 'simulate');
+    `progress(samples_done)` as in ehs_hil.simulation.simulate."""
     from ..simulation import simulate
 
-    sim = simulate(scenario, controller, params=params, period_s=period_s)
+    sim = simulate(scenario, controller, params=params, period_s=period_s, progress=progress)
     return from_simulation(sim, params, extra=extra)
 
 
@@ -157,10 +159,13 @@ def _cmd(args: argparse.Namespace) -> int:
     check_plot_path("--plot", args.plot)
     params = build_params(args)
     scenario = check_limits(by_name(args.scenario, args.duration_s), params)
-    check_work(scenario.duration_s, period_s)
+    samples = check_work(scenario.duration_s, period_s)
     extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params}
+    from ..progress import Progress
+
     try:
-        result = run_one(scenario, controller, params, period_s, extra)
+        with Progress(samples, f"{scenario.name} {controller}", quiet=args.quiet, keep=False) as bar:
+            result = run_one(scenario, controller, params, period_s, extra, progress=bar if bar.enabled else None)
     except ValueError as exc:  # metrics on a record too short, a bad period for the controller
         raise CliError(str(exc)) from None
     if args.json:
@@ -214,7 +219,8 @@ def register(subparsers) -> None:
     p.add_argument("--duration-s", type=float, metavar="S", help="override the scenario's duration (seconds)")
     p.add_argument("--json", metavar="OUT.json", help="write the result JSON here and the trace to OUT.trace.csv")
     p.add_argument("--plot", metavar="OUT.png", help="write a plot of every signal (needs matplotlib)")
-    p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="print nothing on success, and no progress bar (there is none when stderr is no terminal)")
     p.set_defaults(func=_cmd)
 
 
