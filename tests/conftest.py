@@ -39,6 +39,7 @@ def pytest_runtest_setup(item):
 OPT_IN_MARKERS = {
     "fuzz": "one million fuzzed frames through every receive path (opt in: pytest -m fuzz)",
     "soak": "bounded long real-time runs with light faults (opt in: pytest -m soak)",
+    "wheel": "build the wheel, install it in a fresh venv, run simulate and demo from it (opt in: pytest -m wheel)",
 }
 
 

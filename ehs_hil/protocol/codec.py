@@ -54,7 +54,18 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-DEFAULT_DBC_PATH = Path(__file__).resolve().parents[2] / "dbc" / "ehs_hil.dbc"
+
+
+def _default_dbc_path() -> Path:
+    """The protocol's DBC: `ehs_hil/data/ehs_hil.dbc` in an installed wheel (pyproject.toml
+    maps the repo's `dbc/` folder to the package `ehs_hil.data`), else the one source file
+    `dbc/ehs_hil.dbc` of the source tree (a checkout, an editable install)."""
+    here = Path(__file__).resolve()
+    installed = here.parents[1] / "data" / "ehs_hil.dbc"
+    return installed if installed.is_file() else here.parents[2] / "dbc" / "ehs_hil.dbc"
+
+
+DEFAULT_DBC_PATH = _default_dbc_path()
 FRAME_LENGTH = e2e.FRAME_LENGTH
 DATA_ID_ATTRIBUTE = "E2EDataID"
 
