@@ -613,13 +613,24 @@ def test_process_killed_controller_through_the_bridge(tmp_path):
         stop_process(run)
         stop_process(bridge)
         stop_process(target)
+    # Safe, whatever the machine's timing: the drive's command supervision trips and the
+    # valve goes to null. Which supervision trips depends on timing: COMMAND_TIMEOUT when
+    # the commands just stop; COMMAND_LATE when the last ones came a sample late under load
+    # (a stale command does not refresh the timeout, sim_target/node.py). Both are the
+    # drive's own, both null the valve; nothing else is accepted.
+    safe_codes = (FaultCode.COMMAND_TIMEOUT, FaultCode.COMMAND_LATE)
     last_command = observer.of("DriveCommand")[-1][0]
     fault = [(t, r) for t, r in observer.of("DriveStatus") if r.drive_state is DriveState.FAULT]
-    assert fault and fault[0][1].fault_code == FaultCode.COMMAND_TIMEOUT and fault[0][1].valve_actual_v == 0.0
-    print(f"drive FAULT seen {1e3 * (fault[0][0] - last_command):.1f} ms after the last command through the bridge")
+    assert fault, "the drive never faulted after its controller was killed"
+    assert fault[0][1].fault_code in safe_codes and fault[0][1].valve_actual_v == 0.0, fault[0][1]
+    # ... and stays there, valve at null, until the end
+    assert all(r.drive_state is DriveState.FAULT and r.valve_actual_v == 0.0 for _, r in fault), fault[-1][1]
+    print(f"drive FAULT {FaultCode(fault[0][1].fault_code).name} seen {1e3 * (fault[0][0] - last_command):.1f} ms after "
+          f"the last command through the bridge")
     assert fault[0][0] - last_command < 5e-3 + 10 * T + 0.1
     drive = json.loads((tmp_path / "drive.json").read_text())
-    assert drive["state"] == "FAULT" and drive["fault_code"] == "COMMAND_TIMEOUT" and drive["valve_setpoint_v"] == 0
+    assert drive["state"] == "FAULT" and drive["fault_code"] in [c.name for c in safe_codes], drive
+    assert drive["valve_setpoint_v"] == 0
     bridge_doc = json.loads(bstats.read_text())
     assert bridge_doc["bridge"]["forwarded"]["to_drive"] > 100 and bridge_doc["bridge"]["forwarded"]["to_controller"] > 300
 
