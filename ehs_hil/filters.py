@@ -39,7 +39,7 @@ class Prefilter:
     """Critically damped reference prefilter of order 3 or 4, all poles at -p (rad/s).
 
     Gives xd, dxd/dt, d2xd/dt2 (and the jerk) with bounded derivatives from any raw
-    setpoint, a step included, as the compensator needs (equations.md section 3). Unity DC
+    setpoint, a step included, as the compensator needs (docs/equations.md section 3). Unity DC
     gain, no overshoot. Order 4 (the default) also makes the jerk continuous: the force
     demand then starts from zero rate instead of jumping, so the valve command does not
     swing from sample to sample after a step.

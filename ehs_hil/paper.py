@@ -2,7 +2,7 @@
 
 Cheng & Wang, "Analysis and Compensation for Friction in Electro-hydraulic Servo System",
 CECNet 2011, Figures 1-4 (read off the figures and the text; the numbers are the paper's
-"about" values, see /work/shared/design/equations.md section 4). The paper's own parameter
+"about" values). The paper's own parameter
 list cannot reproduce them exactly, so the report shows them side by side with what our
 plant and controller do, never as a target the code is tuned to.
 

@@ -26,14 +26,14 @@ class ParameterError(ValueError):
 
 @dataclass(frozen=True)
 class FrictionParams:
-    """LuGre friction (Canudas de Wit 1995), equations.md section 2."""
+    """LuGre friction (Canudas de Wit 1995), docs/equations.md section 2."""
 
     sigma0_n_per_m: float = 1.2e5  # paper: bristle stiffness
     sigma1_ns_per_m: float = 759.3  # paper: bristle damping
     sigma2_ns_per_m: float = 24.5  # paper: viscous friction
     stribeck_velocity_m_per_s: float = 0.015  # paper: vs
     # Not in the paper: a few hundred newtons is typical of a 52 kg slide on a
-    # cylinder of this size (equations.md section 1); Fs > Fc gives the Stribeck dip.
+    # cylinder of this size (docs/parameters.md); Fs > Fc gives the Stribeck dip.
     coulomb_n: float = 300.0
     static_n: float = 450.0
 
@@ -48,7 +48,7 @@ class FrictionParams:
 
 @dataclass(frozen=True)
 class CylinderParams:
-    """Valve-controlled asymmetric cylinder, equations.md section 1."""
+    """Valve-controlled asymmetric cylinder, docs/equations.md section 1."""
 
     mass_kg: float = 52.0  # paper: m_t
     bulk_modulus_pa: float = 7e8  # paper: beta_e
@@ -122,7 +122,7 @@ class ValveParams:
     # a typical servo valve has about 2 ms.
     spool_time_constant_s: float = 0.0
     # Regularisation of sqrt(dp): below this pressure drop the orifice flow is laminar
-    # (linear in dp), continuous in value and slope at the edge (equations.md section 1).
+    # (linear in dp), continuous in value and slope at the edge (docs/equations.md section 1).
     laminar_dp_pa: float = 1e4
 
     @property
@@ -134,7 +134,7 @@ class ValveParams:
         """c1..c4 (symmetric valve), m^3/(s V sqrt(Pa)).
 
         Chosen so the nonlinear flow at the null point matches the linear gain:
-        Q1 = Ksv*Ka*u at a pressure drop of ps/2 (equations.md section 1).
+        Q1 = Ksv*Ka*u at a pressure drop of ps/2 (docs/equations.md section 1).
         """
         return self.flow_gain_m3_per_s_v / math.sqrt(0.5 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa))
 
@@ -177,7 +177,7 @@ class ControllerParams:
     """Gains of the dual-observer adaptive compensator and its baselines (docs/controller.md)."""
 
     # Paper: h = 100, k = 50. With m = 52 kg, h = 100 gives m/h = 0.5 s, far slower than the
-    # paper's own figures (equations.md section 4), so we choose our own: the error dynamics
+    # paper's own figures (ehs_hil/paper.py), so we choose our own: the error dynamics
     # e1'' + (k + h/m) e1' + k (h/m) e1 = 0 get a double pole at -k when h = m*k.
     h_ns_per_m: float = 52.0 * 300.0
     k_per_s: float = 300.0

@@ -21,7 +21,7 @@ sending and supervising, as SIGKILL), `kill_drive_s` (the drive stops), `sigint_
 (`session.stop("SIGINT")`). `sessions=2` starts a new controller session (a new `ehs-hil
 run`) `restart_after_s` after the first one ended: the recovery path through FAULT_RESET.
 
-The dependency direction of docs/style.md holds: sim_target uses ehs_hil, not the reverse.
+The project's dependency direction holds: sim_target uses ehs_hil, never the reverse.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Nonlinear valve-controlled asymmetric cylinder with LuGre friction (equations.md section 1).
+"""Nonlinear valve-controlled asymmetric cylinder with LuGre friction (docs/equations.md section 1).
 
 The one implementation of the plant physics: the in-process simulation, the CAN target and
 the batch simulator (sim_target.batch, same equations over numpy arrays) all use it.

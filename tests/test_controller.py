@@ -1,4 +1,4 @@
-"""Properties of the compensator, its observers and filters (equations.md sections 3-4)."""
+"""Properties of the compensator, its observers and filters (docs/controller.md, docs/equations.md section 3)."""
 
 import math
 
@@ -95,7 +95,7 @@ def test_lyapunov_function_never_increases_on_the_rigid_body_model():
     dV = np.diff(V)
     # never increases beyond integration error (per step, relative to V)
     assert np.max(dV) <= 1e-7 * V[0]
-    # and it decreases by exactly the dissipation of equations.md section 3 (to 1 %):
+    # and it decreases by exactly the dissipation of the Lyapunov argument (docs/controller.md) (to 1 %):
     # every cross term cancels, or this identity breaks.
     assert V[0] - V[-1] == pytest.approx(dissipation, rel=0.01)
     assert V[-1] < 0.5 * V[0]

@@ -1,4 +1,4 @@
-"""Properties of the LuGre model (equations.md section 2)."""
+"""Properties of the LuGre model (docs/equations.md section 2)."""
 
 import math
 

@@ -11,7 +11,7 @@ def test_defaults_are_the_papers_set():
     assert (p.valve.ksv_m3_per_s_a, p.valve.ka_a_per_v, p.valve.kce_m3_per_s_pa) == (0.02625, 0.02, 7.5e-12)
     f = p.friction
     assert (f.sigma0_n_per_m, f.sigma1_ns_per_m, f.sigma2_ns_per_m, f.stribeck_velocity_m_per_s) == (1.2e5, 759.3, 24.5, 0.015)
-    # the linearised model of (15)-(16): c = Vt/(4 beta Kce) is about 0.076 s (equations.md)
+    # the linearised model of (15)-(16): c = Vt/(4 beta Kce) is about 0.076 s (docs/equations.md section 4)
     assert p.model_c_s == pytest.approx(0.0762, rel=1e-3)
     assert p.model_b_ns_per_m == pytest.approx(3.1e-4**2 / 7.5e-12)
 

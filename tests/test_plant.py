@@ -1,4 +1,4 @@
-"""Properties of the nonlinear cylinder plant (equations.md section 1)."""
+"""Properties of the nonlinear cylinder plant (docs/equations.md section 1)."""
 
 import math
 

@@ -229,7 +229,7 @@ def test_round_trip_within_half_step_random(record):
     assert_close_to_grid(CODEC, record, decoded.record)
 
 
-# -- resolution (equations.md section 5) --------------------------------------------
+# -- resolution (docs/equations.md section 5) -----------------------------------------
 
 
 def test_valve_command_resolution(codec):

@@ -81,7 +81,7 @@ class _SignalSpec:
     length: int
     signed: bool
     bits: bool = False  # bit field: out of range encodes as 0 instead of saturating
-    max_scale: float | None = None  # resolution the physics needs (equations.md section 5)
+    max_scale: float | None = None  # resolution the physics needs (docs/equations.md section 5)
 
 
 @dataclass(frozen=True, slots=True)
