@@ -39,6 +39,8 @@ def pytest_runtest_setup(item):
 OPT_IN_MARKERS = {
     "fuzz": "one million fuzzed frames through every receive path (opt in: pytest -m fuzz)",
     "soak": "bounded long real-time runs with light faults (opt in: pytest -m soak)",
+    "realtime": "control bounds of 1 kHz real-time runs over udp_multicast: they hold only where the host "
+                "keeps the timing (opt in: pytest -m realtime; .ci/run runs them with up to 3 attempts, reported)",
     "guest": "tools/with-vcan0 with a virtualenv under /tmp (opt in: pytest -m guest)",
     "wheel": "build the wheel, install it in a fresh venv, run simulate and demo from it (opt in: pytest -m wheel)",
 }

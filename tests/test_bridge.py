@@ -411,7 +411,11 @@ def test_killing_the_controller_faults_the_drive_with_a_null_valve(tmp_path):
     fault = [(t, r) for t, r in statuses if r.drive_state is DriveState.FAULT]
     assert fault, [r for _, r in statuses[-5:]]
     t_fault, status = fault[0]
-    assert status.fault_code == FaultCode.COMMAND_TIMEOUT
+    # the drive's command supervision, either way the timing went: COMMAND_TIMEOUT when the
+    # commands just stop, COMMAND_LATE when the last ones came a sample late under load
+    # (tests/test_faults.py::test_process_killed_controller_through_the_bridge); both null the valve
+    safe_codes = (FaultCode.COMMAND_TIMEOUT, FaultCode.COMMAND_LATE)
+    assert status.fault_code in safe_codes, status
     assert status.valve_actual_v == 0.0
     # 5 ms timeout, then at most one status gap (10 cycles) before it is reported; the
     # rest is the observer's and the scheduler's delay on a shared machine
@@ -423,7 +427,8 @@ def test_killing_the_controller_faults_the_drive_with_a_null_valve(tmp_path):
     # the drive's log (closed on SIGTERM) has the FAULT status it sent
     logged = [CODEC.decode(m.arbitration_id, m.data).record for m in can.LogReader(str(tmp_path / "drive.trc"))
               if m.arbitration_id == ID["DriveStatus"]]
-    assert any(r.drive_state is DriveState.FAULT and r.fault_code == FaultCode.COMMAND_TIMEOUT for r in logged)
+    assert any(r.drive_state is DriveState.FAULT and r.fault_code in safe_codes and r.valve_actual_v == 0.0
+               for r in logged)
 
 
 def test_killing_the_drive_stops_run_with_a_clear_message(tmp_path):
@@ -466,26 +471,37 @@ def test_killing_the_drive_stops_run_with_a_clear_message(tmp_path):
     assert len(sent) > 100
 
 
-def test_sigint_on_run_sends_null_and_disable_and_exits_130(tmp_path):
-    group = unique_group()
-    target, _ = start_target(["-c", group, "--command-timeout-s", "0.05"], tmp_path)
-    observer = Observer(channel=group)
-    # relaxed supervision: a scheduler hiccup must not end the run before the signal
-    run = start_run(["-c", group], tmp_path, "--scenario", "ramp", "--controller", "compensated",
-                    "--sensor-timeout-cycles", "50", "--json", str(tmp_path / "run.json"),
-                    "--log", str(tmp_path / "run.csv"))
-    try:
-        observer.poll(20.0, until=drive_active)
-        observer.poll(0.1)
-        t_sig = time.monotonic()
-        run.send_signal(signal.SIGINT)
-        observer.poll(2.0, until=lambda n, r: n == "DriveStatus" and r.drive_state is DriveState.DISABLED)
-        rc = run.wait(10)
-        err = run.stderr.read()
-    finally:
-        observer.close()
-        stop_process(run)
-        stop_process(target)
+def test_sigint_on_run_sends_null_and_disable_and_exits_130(tmp_path_factory):
+    # relaxed supervision: a scheduler hiccup must not end the run before the signal; one
+    # that does anyway (a supervision fault, safe, but not what this test is about: e.g.
+    # STATUS_TIMEOUT while arming on a loaded machine) is repeated, at most three in all
+    for attempt in range(3):
+        tmp_path = tmp_path_factory.mktemp(f"sigint{attempt}")
+        group = unique_group()
+        target, _ = start_target(["-c", group, "--command-timeout-s", "0.05"], tmp_path)
+        observer = Observer(channel=group)
+        run = start_run(["-c", group], tmp_path, "--scenario", "ramp", "--controller", "compensated",
+                        "--sensor-timeout-cycles", "50", "--json", str(tmp_path / "run.json"),
+                        "--log", str(tmp_path / "run.csv"))
+        try:
+            observer.poll(20.0, until=drive_active)
+            observer.poll(0.1)
+            alive = run.poll() is None
+            t_sig = time.monotonic()
+            run.send_signal(signal.SIGINT)
+            observer.poll(2.0, until=lambda n, r: n == "DriveStatus" and r.drive_state is DriveState.DISABLED)
+            rc = run.wait(10)
+            err = run.stderr.read()
+        finally:
+            observer.close()
+            stop_process(run)
+            stop_process(target)
+        # it ended on its own, by a supervision fault, safely, before or as the signal came
+        faulted = rc != 130 and re.search(r"^ehs-hil run: FAULT [A-Z_]+: ", err, re.M) is not None
+        if alive and not faulted:
+            break
+        print(f"attempt {attempt}: the run ended before the SIGINT: {err.strip()}")
+    assert alive and not faulted, "the run ended before the SIGINT in all three attempts"
     assert rc == 130, err
     after = [(t, r) for t, r in observer.of("DriveCommand") if t > t_sig]
     nulls = [r for _, r in after if r.control_word == DISABLE and r.valve_command_v == 0.0]
@@ -559,8 +575,14 @@ def print_realtime(label: str, session: ControllerSession) -> dict:
     return m
 
 
+@pytest.mark.realtime
 def test_realtime_1khz_step_over_udp_multicast(tmp_path):
-    """Real time on a shared machine: assert the control result, report the timing."""
+    """Real time on a shared machine: assert the control result, report the timing.
+
+    Opt in (`pytest -m realtime`): on a loaded 2-CPU machine even three attempts can all
+    miss deadlines, and the control bounds of a run that missed 140 of 500 deadlines say
+    nothing about the controller (the default suite must give the same verdict on every
+    run). .ci/run runs it with up to three attempts and reports each failed one."""
     groups = []
 
     def target_args():

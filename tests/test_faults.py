@@ -748,4 +748,7 @@ def test_process_flood_on_udp_multicast_fails_safe(tmp_path):
     assert rc == 1, err
     assert re.search(r"FAULT (SENSOR_TIMEOUT|STATUS_TIMEOUT|DRIVE_FAULT)", err), err
     drive = json.loads(drive_json.read_text())
-    assert drive["fault_code"] == "COMMAND_TIMEOUT" and drive["valve_setpoint_v"] == 0.0
+    # the drive's command supervision tripped (COMMAND_LATE if its last commands came a
+    # sample late under load) and the valve is at null
+    assert drive["state"] == "FAULT" and drive["fault_code"] in ("COMMAND_TIMEOUT", "COMMAND_LATE"), drive
+    assert drive["valve_setpoint_v"] == 0.0

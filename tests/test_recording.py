@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -183,26 +184,38 @@ def start_observed_run(tmp_path: Path, log_name: str, *run_args: str):
     return group, observer, run, log
 
 
-def test_sigint_leaves_complete_logs_with_every_frame_that_crossed_the_bus(tmp_path, capsys):
-    group, observer, run, log = start_observed_run(tmp_path, "run.log", "--sensor-timeout-cycles", "50",
-                                                    "--json", str(tmp_path / "run.json"), *FIXED_DELAY)
-    target, tlog = start_target(["-c", group, "--command-timeout-s", "0.05", "--log", str(tmp_path / "drive.blf")],
-                                tmp_path)
-    try:
-        observer.poll(30.0, until=active_seen(observer))
-        observer.poll(0.6)
-        assert run.poll() is None, run.stderr.read()
-        run.send_signal(signal.SIGINT)
-        observer.poll(10.0, until=lambda: run.poll() is not None)
-        observer.poll(0.1)
-        target.send_signal(signal.SIGTERM)
-        observer.poll(10.0, until=lambda: target.poll() is not None)
-        observer.poll(0.1)
-    finally:
-        observer.close()
-        stop_process(run)
-        stop_process(target)
-    err = run.stderr.read()
+def test_sigint_leaves_complete_logs_with_every_frame_that_crossed_the_bus(tmp_path_factory, capsys):
+    # A scheduler stall on a loaded machine can fault the real-time run (its supervision,
+    # safely) before the SIGINT this test is about: such an attempt is repeated, at most
+    # three in all, and reported.
+    for attempt in range(3):
+        tmp_path = tmp_path_factory.mktemp(f"sigint{attempt}")
+        group, observer, run, log = start_observed_run(tmp_path, "run.log", "--sensor-timeout-cycles", "50",
+                                                        "--json", str(tmp_path / "run.json"), *FIXED_DELAY)
+        target, tlog = start_target(["-c", group, "--command-timeout-s", "0.05", "--log",
+                                     str(tmp_path / "drive.blf")], tmp_path)
+        try:
+            observer.poll(30.0, until=active_seen(observer))
+            observer.poll(0.6)
+            alive = run.poll() is None
+            if alive:
+                run.send_signal(signal.SIGINT)
+                observer.poll(10.0, until=lambda: run.poll() is not None)
+                observer.poll(0.1)
+            target.send_signal(signal.SIGTERM)
+            observer.poll(10.0, until=lambda: target.poll() is not None)
+            observer.poll(0.1)
+        finally:
+            observer.close()
+            stop_process(run)
+            stop_process(target)
+        err = run.stderr.read()
+        # ended on its own by a supervision fault (safe), before or as the signal came
+        faulted = run.returncode != 130 and re.search(r"^ehs-hil run: FAULT [A-Z_]+: ", err, re.M) is not None
+        if alive and not faulted:
+            break
+        print(f"attempt {attempt}: the run ended before the SIGINT: {err.strip()}")
+    assert alive and not faulted, "the run ended before the SIGINT in all three attempts"
     assert run.returncode == 130, err
     side = assert_controller_log_complete(log, observer, all_rx=False)
     assert side["exit"]["status"] == "stopped" and side["exit"]["stop_signal"] == "SIGINT"
@@ -217,25 +230,32 @@ def test_sigint_leaves_complete_logs_with_every_frame_that_crossed_the_bus(tmp_p
     replays_exactly(log, capsys)  # the stop applied where it came
 
 
-def test_killed_peer_leaves_a_complete_controller_log(tmp_path, capsys):
+def test_killed_peer_leaves_a_complete_controller_log(tmp_path_factory, capsys):
     """The drive is SIGKILLed mid-run: the controller faults (SENSOR_TIMEOUT) and its log
-    has every frame; the drive's own log cannot be closed, and its sidecar says so."""
-    group, observer, run, log = start_observed_run(tmp_path, "run.blf", "--sensor-timeout-cycles", "20", *FIXED_DELAY)
-    target, _ = start_target(["-c", group, "--command-timeout-s", "0.05", "--log", str(tmp_path / "drive.log")],
-                             tmp_path)
-    try:
-        observer.poll(30.0, until=active_seen(observer))
-        observer.poll(0.5)
-        alive = run.poll() is None
-        target.kill()
-        target.wait()
-        observer.poll(10.0, until=lambda: run.poll() is not None)
-        observer.poll(0.1)
-    finally:
-        observer.close()
-        stop_process(run)
-        stop_process(target)
-    err = run.stderr.read()
+    has every frame; the drive's own log cannot be closed, and its sidecar says so. An
+    attempt that a scheduler stall ended before the kill is repeated (at most three)."""
+    for attempt in range(3):
+        tmp_path = tmp_path_factory.mktemp(f"killed{attempt}")
+        group, observer, run, log = start_observed_run(tmp_path, "run.blf", "--sensor-timeout-cycles", "20",
+                                                        *FIXED_DELAY)
+        target, _ = start_target(["-c", group, "--command-timeout-s", "0.05", "--log", str(tmp_path / "drive.log")],
+                                 tmp_path)
+        try:
+            observer.poll(30.0, until=active_seen(observer))
+            observer.poll(0.5)
+            alive = run.poll() is None
+            target.kill()
+            target.wait()
+            observer.poll(10.0, until=lambda: run.poll() is not None)
+            observer.poll(0.1)
+        finally:
+            observer.close()
+            stop_process(run)
+            stop_process(target)
+        err = run.stderr.read()
+        if alive:
+            break
+        print(f"attempt {attempt}: the run ended before the kill: {err.strip()}")
     assert alive, err
     assert run.returncode == 1 and "FAULT SENSOR_TIMEOUT" in err, err
     side = assert_controller_log_complete(log, observer, all_rx=True)

@@ -449,9 +449,7 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     bus_text = saved.extra.get("bus", "")
     if session.fault is not None and session.stop_signal is None:
-        print(f"ehs-hil run: {session.fault.message}", file=sys.stderr)
-        if link_problems(saved.extra):
-            print(f"ehs-hil run: {link_line(saved.extra)}", file=sys.stderr)
+        print(f"ehs-hil run: {session.fault.message}", file=sys.stderr)  # one line; the JSON has the rest
     elif session.stop_signal is not None:
         confirmed = session.drive_status is not None and session.drive_status.drive_state.name in ("DISABLED", "INIT")
         print(f"ehs-hil run: stopped by {session.stop_signal}: null command and DISABLE sent"
