@@ -571,7 +571,8 @@ def decode_log(
         except Exception as exc:  # BLFParseError, struct.error, ...: not this format
             raise LogError(f"{path} is not a readable {fmt_name} file ({type(exc).__name__}: {exc})") from None
         try:
-            decoded = decode_frames(reader if progress is None else _counted(reader, progress), codec, select=messages, max_delta_counter=max_delta_counter,
+            frames = reader if progress is None else _counted(reader, progress)
+            decoded = decode_frames(frames, codec, select=messages, max_delta_counter=max_delta_counter,
                                     direction_recorded=direction, path=path, fmt=suffix)
         finally:
             try:
