@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from ..controller import CONTROLLER_KINDS
+from ..hostcheck import StallTracker, describe_stall, stall_near
 from ..transport import add_bus_arguments
 from .main import CliError
 
@@ -130,6 +131,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
     delay = TransportDelayEstimator(period) if auto_delay and not session.lockstep and set_delay else None
     idle_timeout = period if not session.lockstep else 0.02
     clock = time.time
+    # real time: this loop's own gaps between iterations, so a fault can be named a host stall
+    stalls = None if session.lockstep else StallTracker(min_gap_s=2 * period)
 
     def send(frames) -> None:
         for arbitration_id, data in frames:
@@ -171,6 +174,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
         timeout = idle_timeout
         deadline = session.next_deadline_s()
         now = clock()
+        if stalls is not None:
+            stalls.note(now)
         if deadline is not None:
             timeout = min(timeout, max(0.0, deadline - now) + 20e-6)
         if spin_s > 0.0:
@@ -205,11 +210,43 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
                 if session.finished:
                     break
         send(session.on_tick(clock()))
+    if stalls is not None:
+        stalls.note(clock())
+        stats["loop_max_gap_s"] = stalls.max_gap_s
+        stats["loop_gaps"] = [list(g) for g in stalls.gaps]
+        if session.fault is not None:  # the loop ends right after the fault
+            stats["fault_wall_s"] = clock()
     if delay is not None:
         stats["command_delay_estimate_s"] = delay.estimate_s
         stats["command_delay_updates"] = delay.updates
         stats["command_delay_late_reports"] = delay.late_reports
     return stats
+
+
+HOST_STALL_FAULTS = ("SENSOR_TIMEOUT", "STATUS_TIMEOUT")
+
+
+def name_host_stall(session, shell: dict) -> dict | None:
+    """A timeout fault in real time: the loop's largest own gap around it (`host_stall` in
+    the result). When that gap is at least half the timeout that tripped, the host, not the
+    bus or the drive, stalled: the fault's text says so ("host stall of 17.0 ms")."""
+    import dataclasses
+
+    fault = session.fault
+    if fault is None or fault.kind not in HOST_STALL_FAULTS or "fault_wall_s" not in shell:
+        return None
+    timeout = session.sensor_timeout_s if fault.kind == "SENSOR_TIMEOUT" else session.status_timeout_s
+    near = stall_near(shell.get("loop_gaps") or [], shell["fault_wall_s"], timeout + session.period_s)
+    gap = near[1] if near else 0.0
+    named = gap >= 0.5 * timeout
+    if named:
+        why = describe_stall(gap, timeout)
+    else:  # this loop ran: the frames stopped at the sender's end
+        why = (f"this process ran on time around the fault (largest loop gap {gap * 1e3:.1f} ms): the frames "
+               "stopped at the sender (a stall of the drive process or its host, or the bus)")
+    session.fault = dataclasses.replace(fault, detail=f"{fault.detail}; {why}")
+    return {"loop_gap_s": gap, "gap_end_wall_s": near[0] if near else None, "timeout_s": timeout,
+            "named_host_stall": named, "loop_max_gap_s": shell.get("loop_max_gap_s")}
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -271,13 +308,14 @@ def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
 
 def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=None, plot_path=None,
                 spin_s: float = 0.0, handle_signals: bool = True, params_file=None, auto_delay: bool = False,
-                log_max_bytes: int = 0, faults=None, fault_seed: int = 0):
+                log_max_bytes: int = 0, faults=None, fault_seed: int = 0, host_check=None):
     """Open the bus, drive `session` to its end, write the result files; returns the Result.
 
     The Result (kind "run") carries the session's outcome in `extra` (status, fault,
     timing, e2e, counters, bus). Raises TransportError / RecorderError before anything was
     sent. A bus that fails mid-run ends the session as FAULT BUS_ERROR. `log_path`: every
     frame to that log (rotated at `log_max_bytes` > 0) and its sidecar `<log>.json`.
+    `host_check`: the start-up host check (cli.check_host.startup_check), kept in the result.
     """
     from ..recording import FrameRecorder
     from ..session import Phase, SessionFault
@@ -305,8 +343,10 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     log.info("controller on %s, mode %s, %s / %s", bus_text, session.mode, session.scenario.name,
              session.controller_kind)
     shell: dict[str, Any] = {}
+    host_stall = None
     try:
         shell = run_session(session, bus, recorder, stop, spin_s=spin_s, auto_delay=auto_delay)
+        host_stall = name_host_stall(session, shell)  # before the log's sidecar takes the fault text
     except Exception as exc:  # the bus went away: still try the null command
         import can
 
@@ -331,6 +371,10 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
             signal.signal(s, handler)
     result = session.result()
     result["bus"] = bus_text
+    if host_check is not None:
+        result["host_check"] = host_check
+    if host_stall is not None:
+        result["host_stall"] = host_stall
     result["shell"] = shell
     if faults:
         result["faults"] = bus.injector.summary()
@@ -372,11 +416,19 @@ def _cmd(args: argparse.Namespace) -> int:
     warning = set_realtime_priority(args.rt_priority, args.cpu)
     if warning:
         print(f"ehs-hil run: warning: {warning}", file=sys.stderr)
+    host_check = None
+    if args.mode == "realtime":  # after the priority and pinning: measured as the run will be scheduled
+        from .check_host import startup_check
+
+        host_check = startup_check("run", args.period_s, {"sensor timeout": session.sensor_timeout_s,
+                                                          "status timeout": session.status_timeout_s},
+                                   args.spin_us * 1e-6, args.host_check_s, args.ignore_host_check)
     try:
         saved = execute_run(session, params, bus_kwargs_from_args(args), log_path=args.log, json_path=args.json,
                             plot_path=args.plot, spin_s=args.spin_us * 1e-6, params_file=args.params,
                             log_max_bytes=args.log_max_bytes,
-                            auto_delay=auto_delay, faults=faults, fault_seed=args.fault_seed)
+                            auto_delay=auto_delay, faults=faults, fault_seed=args.fault_seed,
+                            host_check=host_check)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
     bus_text = saved.extra.get("bus", "")
@@ -469,6 +521,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-fault-reset", action="store_true",
                    help="refuse to start when the drive is in FAULT instead of sending a fault reset")
     add_realtime_arguments(p)
+    from .check_host import add_startup_check_arguments
+
+    add_startup_check_arguments(p)
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc); must hold the ehs-hil messages")
     p.add_argument("--fault", action="append", metavar="SPEC",
                    help="inject faults into this process's frames, e.g. drop:rate=0.01 or 'light' (repeatable; "

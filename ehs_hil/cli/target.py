@@ -32,6 +32,16 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(f"--spin-us must be in [0, period), got {args.spin_us!r}")
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise CliError(f"--duration-s must be > 0, got {args.duration_s!r}")
+    if args.mode == "realtime":  # scheduled as the drive will be, before the bus opens
+        from sim_target.node import DEFAULT_COMMAND_TIMEOUT_CYCLES
+
+        from .check_host import startup_check
+        from .run import set_realtime_priority
+
+        set_realtime_priority(args.rt_priority, args.cpu)  # run_target warns if refused
+        timeout = args.command_timeout_s or DEFAULT_COMMAND_TIMEOUT_CYCLES * args.period_s
+        startup_check("target", args.period_s, {"command timeout": timeout}, args.spin_us * 1e-6,
+                      args.host_check_s, args.ignore_host_check)
     try:
         return run_target(args)
     except (TransportError, RecorderError) as exc:
@@ -70,4 +80,7 @@ def register(subparsers) -> None:
                    help="at exit, write what the drive did as JSON (state, fault, commands, E2E counts, tick timing)")
     # spinning only pays where the controller has a CPU of its own
     add_realtime_arguments(p, spin_default_us=200.0 if (os.cpu_count() or 1) >= 2 else 0.0)
+    from .check_host import add_startup_check_arguments
+
+    add_startup_check_arguments(p)
     p.set_defaults(func=_cmd)
