@@ -16,8 +16,8 @@ timeout the host alone causes. `measure_ticks` takes the clock, the sleep and th
 check as arguments, so the statistics and the verdict are tested on a made-up clock.
 
 `StallTracker` is the same measurement inside a running loop: it keeps the loop's largest
-recent gaps, so a SENSOR_TIMEOUT can be named a host stall when this process itself was
-not scheduled around the fault (`stall_near`).
+recent stalls (waits that took longer than asked), so a SENSOR_TIMEOUT can be named a host
+stall when this process itself was not scheduled around the fault (`stall_near`).
 """
 
 from __future__ import annotations
@@ -223,24 +223,28 @@ def worst(levels) -> str:
 
 
 class StallTracker:
-    """The largest gaps between consecutive iterations of a running loop (at most `keep`,
-    only those longer than `min_gap_s`), with the time each ended. `note(now)` once per
-    iteration costs one subtraction and a comparison."""
+    """How much longer than it asked each wait of a running loop took: `note(now, wait_s)`
+    once per iteration, with the timeout the loop is about to wait for. The excess of an
+    iteration (time since the last note minus the wait asked then) is time this process
+    was not running when it wanted to: a stall. Keeps the largest (at most `keep`, only
+    those over `min_gap_s`), with the time each ended."""
 
-    __slots__ = ("min_gap_s", "keep", "last_s", "gaps", "max_gap_s")
+    __slots__ = ("min_gap_s", "keep", "last_s", "last_wait_s", "gaps", "max_gap_s")
 
     def __init__(self, min_gap_s: float, keep: int = 64) -> None:
         self.min_gap_s = float(min_gap_s)
         self.keep = int(keep)
         self.last_s: float | None = None
-        self.gaps: list[tuple[float, float]] = []  # (end time, gap)
+        self.last_wait_s = 0.0
+        self.gaps: list[tuple[float, float]] = []  # (end time, excess)
         self.max_gap_s = 0.0
 
-    def note(self, now_s: float) -> None:
+    def note(self, now_s: float, wait_s: float = 0.0) -> None:
         last, self.last_s = self.last_s, now_s
+        asked, self.last_wait_s = self.last_wait_s, max(0.0, wait_s)
         if last is None:
             return
-        gap = now_s - last
+        gap = now_s - last - asked
         if gap > self.max_gap_s:
             self.max_gap_s = gap
         if gap > self.min_gap_s:
@@ -261,6 +265,7 @@ def stall_near(gaps, fault_s: float, window_s: float) -> tuple[float, float] | N
 
 
 def describe_stall(gap_s: float, timeout_s: float) -> str:
-    """'host stall of 17.0 ms (this process was not scheduled; timeout 3 ms)'."""
-    return (f"host stall of {gap_s * 1e3:.1f} ms (this process was not scheduled for that long, "
-            f"timeout {timeout_s * 1e3:g} ms; `ehs-hil check-host` measures this host)")
+    """'host stall of 17.0 ms around the fault (...)'."""
+    return (f"host stall of {gap_s * 1e3:.1f} ms around the fault: this process was not scheduled for that "
+            f"long (timeout {timeout_s * 1e3:g} ms); the host, not the bus or the drive, is the limit "
+            "(`ehs-hil check-host` measures it)")

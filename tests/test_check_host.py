@@ -98,16 +98,23 @@ def test_bad_period_or_duration_is_refused():
         measure_ticks(T, float("nan"))
 
 
-def test_stall_tracker_and_stall_near():
-    tr = StallTracker(min_gap_s=2e-3, keep=3)
-    for t in (0.0, 0.001, 0.002, 0.019, 0.020, 0.021, 0.5, 0.503):
-        tr.note(t)
-    assert tr.gaps == [(0.019, pytest.approx(0.017)), (0.5, pytest.approx(0.479)), (0.503, pytest.approx(0.003))]
-    assert tr.max_gap_s == pytest.approx(0.479)
-    # the 17 ms gap overlaps a fault at 21 ms; a fault at 0.3 s is inside the 479 ms one
-    assert stall_near([(0.019, 0.017)], 0.021, 4e-3) == (0.019, 0.017)
-    assert stall_near([(0.019, 0.017)], 0.2, 4e-3) is None
-    assert stall_near(tr.gaps, 0.3, 4e-3)[1] == pytest.approx(0.479)
+def test_stall_tracker_counts_only_the_time_beyond_the_wait_asked():
+    tr = StallTracker(min_gap_s=1e-3, keep=3)
+    # (time, wait asked next): waiting 3 ms for a frame that does not come is no stall;
+    # a wait of 1 ms that took 18 ms is a 17 ms stall
+    for t, wait in ((0.0, 1e-3), (0.001, 3e-3), (0.004, 1e-3), (0.022, 1e-3), (0.023, 0.0),
+                    (0.5, 1e-3), (0.5035, 0.0)):
+        tr.note(t, wait)
+    assert [(e, round(g, 6)) for e, g in tr.gaps] == [(0.022, 0.017), (0.5, 0.477), (0.5035, 0.0025)]
+    assert tr.max_gap_s == pytest.approx(0.477)
+    tr2 = StallTracker(min_gap_s=1e-3, keep=1)
+    for t in (0.0, 0.003, 0.006):
+        tr2.note(t, 3e-3)
+    assert tr2.gaps == [] and tr2.max_gap_s < 1e-9
+    # the 17 ms stall overlaps a fault at 23 ms; a fault at 0.3 s lies inside the 477 ms one
+    assert stall_near([(0.022, 0.017)], 0.023, 4e-3) == (0.022, 0.017)
+    assert stall_near([(0.022, 0.017)], 0.2, 4e-3) is None
+    assert stall_near(tr.gaps, 0.3, 4e-3)[1] == pytest.approx(0.477)
 
 
 def _session(kind: str):
@@ -123,16 +130,16 @@ def test_a_sensor_timeout_during_a_stall_of_this_process_is_named_a_host_stall()
     s = _session("SENSOR_TIMEOUT")
     info = name_host_stall(s, {"fault_wall_s": 10.0, "loop_gaps": [[9.0, 0.004], [10.0, 0.017]], "loop_max_gap_s": 0.017})
     assert info["named_host_stall"] and info["loop_gap_s"] == 0.017
-    assert "host stall of 17.0 ms" in s.fault.message and s.fault.kind == "SENSOR_TIMEOUT"
+    assert info["text"].startswith("host stall of 17.0 ms") and "not the bus or the drive" in info["text"]
     # this loop ran on time: not a stall of this process, and the text says where the frames stopped
-    s = _session("SENSOR_TIMEOUT")
     info = name_host_stall(s, {"fault_wall_s": 10.0, "loop_gaps": [[5.0, 0.017]], "loop_max_gap_s": 0.017})
-    assert not info["named_host_stall"] and "host stall" not in s.fault.message
-    assert "stopped at the sender" in s.fault.message
+    assert not info["named_host_stall"] and not info["text"].startswith("host stall")
+    assert "stopped at the sender" in info["text"]
+    # a stall shorter than half the timeout is not the cause
+    info = name_host_stall(s, {"fault_wall_s": 10.0, "loop_gaps": [[10.0, 0.0012]]})
+    assert not info["named_host_stall"]
     # other faults are left alone
-    s = _session("E2E_CRC")
-    assert name_host_stall(s, {"fault_wall_s": 10.0, "loop_gaps": [[10.0, 0.017]]}) is None
-    assert "host stall" not in s.fault.message
+    assert name_host_stall(_session("E2E_CRC"), {"fault_wall_s": 10.0, "loop_gaps": [[10.0, 0.017]]}) is None
 
 
 class _StallingBus:
@@ -167,8 +174,9 @@ def test_run_session_records_its_own_gaps_in_real_time():
                                 SessionLimits(connect_timeout_s=0.15))
     stats = run_session(session, _StallingBus())
     assert session.fault is not None and session.fault.kind == "CONNECT_TIMEOUT"
-    assert stats["loop_max_gap_s"] >= 0.025
-    assert any(gap >= 0.025 for _end, gap in stats["loop_gaps"])
+    # 25 ms in a recv asked to wait at most one period: at least 24 ms beyond the wait
+    assert stats["loop_max_gap_s"] >= 0.024
+    assert any(gap >= 0.024 for _end, gap in stats["loop_gaps"])
     assert "fault_wall_s" in stats
 
 

@@ -131,8 +131,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
     delay = TransportDelayEstimator(period) if auto_delay and not session.lockstep and set_delay else None
     idle_timeout = period if not session.lockstep else 0.02
     clock = time.time
-    # real time: this loop's own gaps between iterations, so a fault can be named a host stall
-    stalls = None if session.lockstep else StallTracker(min_gap_s=2 * period)
+    # real time: how much longer than asked this loop's waits took, so a fault can be named a host stall
+    stalls = None if session.lockstep else StallTracker(min_gap_s=period)
 
     def send(frames) -> None:
         for arbitration_id, data in frames:
@@ -174,8 +174,6 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
         timeout = idle_timeout
         deadline = session.next_deadline_s()
         now = clock()
-        if stalls is not None:
-            stalls.note(now)
         if deadline is not None:
             timeout = min(timeout, max(0.0, deadline - now) + 20e-6)
         if spin_s > 0.0:
@@ -186,6 +184,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
                         timeout = 0.0
                 else:
                     timeout = min(timeout, expected - spin_s - now)
+        if stalls is not None:
+            stalls.note(now, timeout)
         msg = bus.recv(timeout=timeout)
         # Frames first, supervision after: after a stall of this process, the frames waiting
         # in the socket carry their arrival times; judging the drive before reading them
@@ -227,11 +227,10 @@ HOST_STALL_FAULTS = ("SENSOR_TIMEOUT", "STATUS_TIMEOUT")
 
 
 def name_host_stall(session, shell: dict) -> dict | None:
-    """A timeout fault in real time: the loop's largest own gap around it (`host_stall` in
-    the result). When that gap is at least half the timeout that tripped, the host, not the
-    bus or the drive, stalled: the fault's text says so ("host stall of 17.0 ms")."""
-    import dataclasses
-
+    """A timeout fault in real time: the loop's largest own stall around it (`host_stall` in
+    the result: how much longer than asked a wait of this loop took). When that stall is at
+    least half the timeout that tripped, the host, not the bus or the drive, stalled: `text`
+    says so ("host stall of 17.0 ms") and becomes the fault's `cause` in the result."""
     fault = session.fault
     if fault is None or fault.kind not in HOST_STALL_FAULTS or "fault_wall_s" not in shell:
         return None
@@ -240,12 +239,11 @@ def name_host_stall(session, shell: dict) -> dict | None:
     gap = near[1] if near else 0.0
     named = gap >= 0.5 * timeout
     if named:
-        why = describe_stall(gap, timeout)
+        text = describe_stall(gap, timeout)
     else:  # this loop ran: the frames stopped at the sender's end
-        why = (f"this process ran on time around the fault (largest loop gap {gap * 1e3:.1f} ms): the frames "
-               "stopped at the sender (a stall of the drive process or its host, or the bus)")
-    session.fault = dataclasses.replace(fault, detail=f"{fault.detail}; {why}")
-    return {"loop_gap_s": gap, "gap_end_wall_s": near[0] if near else None, "timeout_s": timeout,
+        text = (f"this process ran on time around the fault (largest stall {gap * 1e3:.1f} ms): the frames "
+                "stopped at the sender (the drive process or its host stalled, or the bus)")
+    return {"text": text, "loop_gap_s": gap, "gap_end_wall_s": near[0] if near else None, "timeout_s": timeout,
             "named_host_stall": named, "loop_max_gap_s": shell.get("loop_max_gap_s")}
 
 
@@ -375,6 +373,8 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
         result["host_check"] = host_check
     if host_stall is not None:
         result["host_stall"] = host_stall
+        if host_stall["named_host_stall"] and result.get("fault"):
+            result["fault"]["cause"] = host_stall["text"]
     result["shell"] = shell
     if faults:
         result["faults"] = bus.injector.summary()
@@ -433,6 +433,9 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     bus_text = saved.extra.get("bus", "")
     if session.fault is not None and session.stop_signal is None:
+        stall = saved.extra.get("host_stall") or {}
+        if stall.get("named_host_stall"):
+            print(f"ehs-hil run: {stall['text']}", file=sys.stderr)
         print(f"ehs-hil run: {session.fault.message}", file=sys.stderr)
     elif session.stop_signal is not None:
         confirmed = session.drive_status is not None and session.drive_status.drive_state.name in ("DISABLED", "INIT")
