@@ -29,11 +29,11 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-# A period is not held when more than 1 % of the wake-ups come a whole period late.
-CANNOT_PERCENTILE = 99.0
-# Marginal when one wake-up in a thousand eats more than half the period (the loop's own
-# work must fit in the rest).
-MARGINAL_PERCENTILE = 99.9
+# Levels of `judge`: the period cannot be held when the median wake-up is a whole period
+# late (the loop is behind on most cycles: `run` and `target` refuse to start); marginal
+# when more than 1 % of the wake-ups are a period late, when one in a thousand eats more
+# than half the period (the loop's own work must fit in the rest), or when some gap
+# between ticks was longer than a supervision timeout.
 MARGINAL_FRACTION = 0.5
 STARTUP_CHECK_S = 0.4  # `run` / `target --mode realtime`: the short check at start-up
 
@@ -158,13 +158,13 @@ def _ms(us: float) -> str:
 def judge(stats: TickStats, timeouts_s: Mapping[str, float]) -> Verdict:
     """The plain verdict on one measurement (pure).
 
-    cannot: the p99 wake-up lateness reaches the period (over 1 % of the cycles a period
-    late: the loop misses deadlines all the time). marginal: the p99.9 lateness is more
+    cannot: the median wake-up lateness reaches the period (the loop is a period behind on
+    most cycles). marginal: the p99 lateness reaches the period, the p99.9 lateness is more
     than half the period, or some gap was longer than a supervision timeout (that timeout
     would have tripped on this host alone). ok otherwise."""
     period_us = stats.period_s * 1e6
     lines: list[str] = []
-    period_held = stats.lateness_p99_us < period_us
+    period_held = stats.lateness_p50_us < period_us
     level = "ok"
     head = (f"period {_ms(period_us)}: wake-up lateness p50 {_ms(stats.lateness_p50_us)}, p99 "
             f"{_ms(stats.lateness_p99_us)}, p99.9 {_ms(stats.lateness_p999_us)}, max {_ms(stats.lateness_max_us)}; "
@@ -172,8 +172,12 @@ def judge(stats: TickStats, timeouts_s: Mapping[str, float]) -> Verdict:
     lines.append(head)
     if not period_held:
         level = "cannot"
-        lines.append(f"the period cannot be held: more than 1 % of the wake-ups come a whole period "
-                     f"({_ms(period_us)}) late or later")
+        lines.append(f"the period cannot be held: most wake-ups come a whole period ({_ms(period_us)}) "
+                     f"late or later")
+    elif stats.lateness_p99_us >= period_us:
+        level = "marginal"
+        lines.append(f"the period is marginal: more than 1 % of the wake-ups come a whole period late "
+                     f"(p99 {_ms(stats.lateness_p99_us)})")
     elif stats.lateness_p999_us > MARGINAL_FRACTION * period_us:
         level = "marginal"
         lines.append(f"the period is marginal: one wake-up in a thousand is more than half the period late "

@@ -245,3 +245,10 @@ def test_check_host_text_and_bad_options(capsys):
         assert main(["check-host", *bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "error" in err[0]
+
+
+def test_one_wake_up_in_fifty_a_period_late_is_marginal_not_cannot():
+    stats = measure(FakeHost(lambda t: 1.2 * T if int(t * 1000) % 50 == 0 else 0.0))
+    assert stats.lateness_p99_us >= T * 1e6 > stats.lateness_p50_us
+    v = judge(stats, {"long timeout": 1.0})
+    assert v.level == "marginal" and v.period_held and any("more than 1 %" in ln for ln in v.lines)
