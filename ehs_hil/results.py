@@ -324,8 +324,88 @@ def save_result(result: Result, path_json: str | Path) -> Path:
 
 # --- presentation of metric values (shared by `simulate` and `report`) -----------------
 
+# What a CAN run's controller sees at least: the wire's resolution (docs/protocol.md).
+WIRE_QUANTISATION = {"position_m": 1e-9, "p1_p2_pa": 125.0, "ps_pa": 500.0, "valve_command_v": 1e-8}
+
+
+def effective_sensors(result: "Result") -> dict[str, float]:
+    """The sensor resolution and noise the controller of `result` saw: its parameters'
+    `sensors`, and for a CAN run (kind "run", from its JSON or from its log) at least the
+    wire's resolution. Zero where the result says nothing."""
+    s = result.params.get("sensors") if isinstance(result.params, dict) else None
+    s = s if isinstance(s, dict) else {}
+
+    def num(key: str) -> float:
+        v = s.get(key)
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else 0.0
+
+    out = {k: num(k) for k in ("position_quantum_m", "pressure_quantum_pa", "position_noise_std_m",
+                               "pressure_noise_std_pa")}
+    if result.kind == "run":
+        wire = result.extra.get("wire_quantisation") if isinstance(result.extra.get("wire_quantisation"), dict) \
+            else WIRE_QUANTISATION
+        out["position_quantum_m"] = max(out["position_quantum_m"], float(wire.get("position_m") or 0.0))
+        out["pressure_quantum_pa"] = max(out["pressure_quantum_pa"], float(wire.get("p1_p2_pa") or 0.0))
+    return out
+
+
+def _si(value: float, unit: str) -> str:
+    for factor, prefix in ((1e-9, "n"), (1e-6, "µ"), (1e-3, "m"), (1.0, ""), (1e3, "k"), (1e6, "M")):
+        if abs(value) < 1000 * factor:
+            return f"{value / factor:.3g} {prefix}{unit}"
+    return f"{value:.3g} {unit}"
+
+
+def sensor_label(result: "Result") -> str:
+    """What the sensors were, from the result itself: 'ideal sensors', or their steps and
+    noise, e.g. 'sensors: steps 1 nm, 125 Pa; no noise' (a CAN run always has the wire's steps)."""
+    e = effective_sensors(result)
+    if not any(e.values()):
+        return "ideal sensors"
+    steps = (f"steps {_si(e['position_quantum_m'], 'm')}, {_si(e['pressure_quantum_pa'], 'Pa')}"
+             if e["position_quantum_m"] or e["pressure_quantum_pa"] else "no quantisation")
+    noise = (f"noise σ {_si(e['position_noise_std_m'], 'm')}, {_si(e['pressure_noise_std_pa'], 'Pa')}"
+             if e["position_noise_std_m"] or e["pressure_noise_std_pa"] else "no noise")
+    return f"sensors: {steps}; {noise}"
+
+
+def derived_metrics(result: "Result") -> dict[str, float]:
+    """Metrics the report adds from the trace (pure): the step's tracking error against the
+    prefiltered reference x_d the controller was asked to follow (RMS and max |x - x_d|).
+    Against the raw step both are dominated by the step itself (the max is the step size
+    for every controller); against x_d they say how well each law tracks. Empty where the
+    trace has no reference_m."""
+    x, ref = result.trace.get("position_m"), result.trace.get("reference_m")
+    if x is None or ref is None:
+        return {}
+    x, ref = np.asarray(x, dtype=float), np.asarray(ref, dtype=float)
+    ok = np.isfinite(x) & np.isfinite(ref)
+    if not np.any(ok):
+        return {}
+    e = x[ok] - ref[ok]
+    return {"rms_error_vs_reference_m": float(np.sqrt(np.mean(e * e))),
+            "max_error_vs_reference_m": float(np.max(np.abs(e)))}
+
+
+# One display unit per quantity and scenario, whatever the values: tables and titles of
+# different reports compare without reading the unit again (a ramp's valve command is
+# tens of µV, a step's volts).
+COMMAND_UNIT = {"step": "V", "ramp": "µV", "trajectory": "V"}
+
+
+def metric_unit(scenario: str, metric: str) -> tuple[str, float]:
+    """(display unit, factor from SI) of a metric in a scenario; fixed, never value-dependent."""
+    _label, unit, factor = METRIC_DISPLAY.get(metric, (metric, "", 1.0))
+    if unit == "V":
+        unit = COMMAND_UNIT.get(scenario, "V")
+        factor = VOLT_FACTORS[unit]
+    return unit, factor
+
+
 # metric name -> (human label, display unit, factor from SI to the display unit)
 METRIC_DISPLAY: dict[str, tuple[str, str, float]] = {
+    "rms_error_vs_reference_m": ("RMS tracking error (vs prefiltered reference x_d)", "µm", 1e6),
+    "max_error_vs_reference_m": ("max tracking error (vs prefiltered reference x_d)", "µm", 1e6),
     "settling_time_s": ("settling time (2 %)", "s", 1.0),
     "overshoot_pct": ("overshoot", "%", 1.0),
     "rise_time_s": ("rise time (10-90 %)", "s", 1.0),

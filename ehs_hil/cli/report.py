@@ -18,8 +18,9 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from ..metrics import json_safe
-from ..paper import PAPER_CLAIMS, PAPER_NOTES, PAPER_SOURCE
-from ..results import METRIC_DISPLAY, VOLT_FACTORS, Result, ResultError, format_number, read_result, save_result, scale_volts, utc_now_iso
+from ..paper import PAPER_CLAIMS, PAPER_NOTES, PAPER_SOURCE, explain
+from ..results import (METRIC_DISPLAY, Result, ResultError, derived_metrics, format_number, metric_unit, read_result,
+                       save_result, sensor_label, trace_path_for, utc_now_iso)
 from .main import CliError
 from .simulate import add_common_options, build_params, check_period, run_one
 
@@ -33,8 +34,8 @@ ROWS: tuple[tuple[str, str], ...] = (
     ("step", "overshoot_pct"),
     ("step", "rise_time_s"),
     ("step", "steady_state_error_m"),
-    ("step", "rms_tracking_error_m"),
-    ("step", "max_tracking_error_m"),
+    ("step", "rms_error_vs_reference_m"),  # results.derived_metrics: against the raw step both
+    ("step", "max_error_vs_reference_m"),  # are the step itself (report.json keeps those)
     ("step", "peak_command_v"),
     ("step", "rms_command_v"),
     ("ramp", "rms_tracking_error_m"),
@@ -81,15 +82,6 @@ def assign_columns(results: Iterable[Result]) -> list[tuple[str, list[Result]]]:
     return [(name, list(columns[name].values())) for name in ordered]
 
 
-def _row_unit(metric: str, values: list[Any]) -> tuple[str, float]:
-    _label, unit, factor = METRIC_DISPLAY.get(metric, (metric, "", 1.0))
-    if unit == "V":
-        finite = [abs(v) for v in values if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)]
-        _, unit = scale_volts(max(finite) if finite else 0.0)
-        factor = VOLT_FACTORS[unit]
-    return unit, factor
-
-
 def _cell(metric: str, value: Any, factor: float, duration_s: Any = None) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         if metric == "settling_time_s":
@@ -109,19 +101,29 @@ def build_table(results: list[Result]) -> dict:
     cols = assign_columns(results)
     col_names = [f"paper {c}" for c in PAPER_COLUMNS] + [name for name, _ in cols]
     present = {r.scenario_name for r in results}
+    metrics_of = {id(r): {**r.metrics, **derived_metrics(r)} for r in results}
     rows = []
     for scenario, metric in ROWS:
         if scenario not in present:
             continue
         ours: dict[str, tuple[Any, Any]] = {}
+        by_controller: dict[str, Any] = {}
+        first_run = {}
         for name, runs in cols:
             run = next((r for r in runs if r.scenario_name == scenario), None)
-            if run is not None and metric in run.metrics:
-                ours[name] = (run.metrics[metric], run.scenario.get("duration_s"))
+            if run is not None and metric in metrics_of[id(run)]:
+                ours[name] = (metrics_of[id(run)][metric], run.scenario.get("duration_s"))
+                if run.controller not in by_controller:
+                    by_controller[run.controller] = metrics_of[id(run)][metric]
+                    first_run[run.controller] = run
         if not ours:
             continue
         paper = {f"paper {c}": PAPER_CLAIMS.get(scenario, {}).get(c, {}).get(metric) for c in PAPER_COLUMNS}
-        unit, factor = _row_unit(metric, [v for v, _ in ours.values()] + list(paper.values()))
+        unit, factor = metric_unit(scenario, metric)
+        ref_run = first_run.get("uncompensated") or next(iter(first_run.values()))
+        unc = first_run.get("uncompensated")
+        note_text = explain(scenario, metric, by_controller, ref_run.params, ref_run.scenario,
+                            {"steady_state_error_m": unc.metrics.get("steady_state_error_m") if unc else None})
         label = METRIC_DISPLAY.get(metric, (metric, "", 1.0))[0]
         note = ROW_NOTES.get((scenario, metric))
         display: dict[str, str] = {}
@@ -141,6 +143,7 @@ def build_table(results: list[Result]) -> dict:
                 "unit": unit,
                 "values_si": {**{k: v for k, v in paper.items()}, **{k: v for k, (v, _) in ours.items()}},
                 "display": display,
+                "note": note_text,
             }
         )
     return {"columns": col_names, "rows": rows, "runs_by_column": {name: [r.label for r in runs] for name, runs in cols}}
@@ -150,13 +153,25 @@ def render_text(report: dict) -> str:
     """Fixed-width text table of a report (what the command prints)."""
     table = report["table"]
     cols = table["columns"]
-    head = ["metric", "unit", *cols]
-    body = [[r["label"], r["unit"], *(r["display"][c] for c in cols)] for r in table["rows"]]
+    head = ["metric", "unit", *cols, "notes"]
+    notes: list[str] = []
+    body = []
+    for r in table["rows"]:
+        ref = ""
+        if r.get("note"):
+            if r["note"] not in notes:
+                notes.append(r["note"])
+            ref = f"[{notes.index(r['note']) + 1}]"
+        body.append([r["label"], r["unit"], *(r["display"][c] for c in cols), ref])
     widths = [max(len(str(row[i])) for row in [head, *body]) for i in range(len(head))]
     lines = ["  ".join(str(h).ljust(w) for h, w in zip(head, widths)).rstrip()]
     lines.append("  ".join("-" * w for w in widths))
     for row in body:
-        lines.append("  ".join(str(v).ljust(w) if i < 2 else str(v).rjust(w) for i, (v, w) in enumerate(zip(row, widths))).rstrip())
+        lines.append("  ".join(str(v).ljust(w) if i < 2 or i == len(row) - 1 else str(v).rjust(w)
+                               for i, (v, w) in enumerate(zip(row, widths))).rstrip())
+    if notes:
+        lines.append("")
+        lines += [f"[{i}] {text}" for i, text in enumerate(notes, 1)]
     return "\n".join(lines)
 
 
@@ -170,14 +185,15 @@ def render_markdown(report: dict) -> str:
         + ", ".join(f"{r['label']} ({r['kind']})" for r in report["runs"])
         + ".",
         "",
-        "| metric | unit | " + " | ".join(cols) + " |",
-        "|---|---|" + "---:|" * len(cols),
+        "| metric | unit | " + " | ".join(cols) + " | notes |",
+        "|---|---|" + "---:|" * len(cols) + "---|",
     ]
     def md(text: str) -> str:
         return str(text).replace("|", "\\|")
 
     for r in table["rows"]:
-        out.append(f"| {md(r['label'])} | {md(r['unit'])} | " + " | ".join(md(r["display"][c]) for c in cols) + " |")
+        out.append(f"| {md(r['label'])} | {md(r['unit'])} | " + " | ".join(md(r["display"][c]) for c in cols)
+                   + f" | {md(r.get('note') or '')} |")
     out += [
         "",
         "Definitions: docs/metrics.md. Step metrics are measured against the raw step at t = 0"
@@ -199,14 +215,6 @@ def render_markdown(report: dict) -> str:
     if report["files"].get("paper_figures"):
         out += ["", f"![paper figures]({Path(report['files']['paper_figures']).name})"]
     return "\n".join(out) + "\n"
-
-
-def _sensors(res: Result) -> str:
-    s = res.params.get("sensors") if isinstance(res.params, dict) else None
-    if not isinstance(s, dict):
-        return ""
-    keys = ("position_quantum_m", "pressure_quantum_pa", "position_noise_std_m", "pressure_noise_std_pa")
-    return "ideal sensors" if all(not s.get(k) for k in keys) else "quantised, noisy sensors"
 
 
 def _plot_names(results: list[Result]) -> list[str]:
@@ -233,16 +241,76 @@ def _rel(path: str | Path | None, base: Path) -> str | None:
         return str(p)
 
 
+def _inside(path: Path, base: Path) -> Path | None:
+    try:
+        rp = path.resolve()
+        rp.relative_to(base.resolve())
+        return rp
+    except (ValueError, OSError):
+        return None
+
+
+def _previous_outputs(out: Path) -> set[Path]:
+    """The files the report last written into `out` made or used there (its report.json:
+    `outputs`, else, for reports before that field, `files` and each run's plot and result)."""
+    try:
+        doc = json.loads((out / "report.json").read_text())
+    except (OSError, ValueError):
+        return set()
+    if not isinstance(doc, dict):
+        return set()
+    names: list[str] = []
+    if isinstance(doc.get("outputs"), list):
+        names += [n for n in doc["outputs"] if isinstance(n, str)]
+    if isinstance(doc.get("files"), dict):
+        names += [v for v in doc["files"].values() if isinstance(v, str)]
+    for run in doc.get("runs") or []:
+        if isinstance(run, dict):
+            for key in ("plot_file", "result_file"):
+                if isinstance(run.get(key), str):
+                    names.append(run[key])
+                    if key == "result_file" and run[key].endswith(".json"):
+                        names.append(str(trace_path_for(run[key])))
+    found = set()
+    for name in names:
+        for cand in (out / name, Path(name)):
+            rp = _inside(cand, out)
+            if rp is not None and rp.is_file():
+                found.add(rp)
+    return found
+
+
 def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = True) -> dict:
     """Write paper_figures.png, one plot per run, report.md and report.json into out_dir.
 
     `results` may come from anywhere (simulate, CAN run, decoded logs): only their
     metadata (scenario, controller, kind) and metrics are used, and their traces for
     the plots. Returns the report dict (as written to report.json).
+
+    A directory used before holds no stale files afterwards: the files the previous
+    report wrote or used there (its `outputs`) that this one does not are removed (never
+    an input of this report), and listed in `removed_stale`.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     results = list(results)
+    names = _plot_names(results) if plots else []
+    keep: set[Path] = {(out / n).resolve() for n in ("report.md", "report.json", *names)}
+    if plots:
+        keep.add((out / "paper_figures.png").resolve())
+    for r in results:
+        if r.path is not None:
+            keep |= {Path(r.path).resolve(), trace_path_for(r.path).resolve()}
+            extra_log = r.extra.get("log_file") if isinstance(r.extra, dict) else None
+            if isinstance(extra_log, str):
+                keep.add(Path(extra_log).resolve())
+    removed = []
+    for stale in sorted(_previous_outputs(out) - keep):
+        try:
+            stale.unlink()
+            removed.append(str(stale.relative_to(out.resolve())))
+        except OSError:
+            pass
     table = build_table(results)
     col_of: dict[int, str] = {}
     for name, runs in assign_columns(results):
@@ -253,7 +321,7 @@ def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = Tr
     if plots:
         from ..plotting import plot_paper_figures, plot_run
 
-        for i, (r, name) in enumerate(zip(results, _plot_names(results))):
+        for i, (r, name) in enumerate(zip(results, names)):
             if r.trace:
                 plot_files[i] = str(plot_run(r, out / name))
         by_key: dict[tuple[str, str], Result] = {}
@@ -268,7 +336,7 @@ def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = Tr
             "scenario": r.scenario,
             "controller": r.controller,
             "period_s": r.period_s,
-            "sensors": _sensors(r),
+            "sensors": sensor_label(r),
             "result_file": _rel(r.path, out),
             "plot_file": _rel(plot_files[i], out),
             "created_utc": r.created_utc,
@@ -284,6 +352,10 @@ def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = Tr
         "table": table,
         "runs": runs,
         "files": files,
+        # what this report wrote or used in its directory: the next report there removes what it does not rewrite
+        "outputs": sorted(str(k.relative_to(out.resolve())) for k in keep if _inside(k, out) is not None and k.exists()
+                          or k.name in ("report.md", "report.json")),
+        "removed_stale": removed,
     }
     report = json_safe(report)
     (out / "report.json").write_text(json.dumps(report, indent=2, ensure_ascii=False, allow_nan=False) + "\n")
@@ -348,6 +420,9 @@ def _cmd(args: argparse.Namespace) -> int:
             written.append(report["files"]["paper_figures"])
         n_plots = sum(1 for r in report["runs"] if r.get("plot_file"))
         print(f"wrote {', '.join(written)}" + (f" and {n_plots} run plots" if n_plots else "") + f" in {out_dir}")
+        if report.get("removed_stale"):
+            print(f"removed {len(report['removed_stale'])} files of the previous report in {out_dir}: "
+                  + ", ".join(report["removed_stale"]))
     return 0
 
 

@@ -33,7 +33,7 @@ from .main import CliError
 
 log = logging.getLogger(__name__)
 
-WIRE_QUANTISATION = {"position_m": 1e-9, "p1_p2_pa": 125.0, "ps_pa": 500.0, "valve_command_v": 1e-8}
+from ..results import WIRE_QUANTISATION  # noqa: E402 (one definition, shared with sensor_label)
 
 # frame timestamps further than this from time.time() are not on our clock (some
 # hardware interfaces count from power-up): use the time of recv instead
