@@ -166,3 +166,15 @@ def explain(scenario: str, metric: str, ours: dict, params: dict | None = None,
     if not parts:
         return ""
     return "; ".join(parts) + (": " + "; ".join(reasons) if reasons else "")
+
+
+def presliding_note(params: dict | None, scenario: dict | None) -> str:
+    """'presliding range Fs/sigma0 = 3.75 mm, 37.5 x the 0.1 mm travel: no break-away' (short, for a title)."""
+    fs, s0 = _get(params, "friction", "static_n"), _get(params, "friction", "sigma0_n_per_m")
+    rate, dur = _num((scenario or {}).get("ramp_rate_m_per_s")), _num((scenario or {}).get("duration_s"))
+    if fs is None or s0 is None or not s0:
+        return "see the report's notes"
+    text = f"presliding range Fs/σ0 = {fs / s0 * 1e3:.3g} mm"
+    if rate and dur:
+        text += f", {fs / s0 / (rate * dur):.3g} x the {rate * dur * 1e3:.3g} mm travel: no break-away"
+    return text

@@ -4,22 +4,33 @@
     plot_paper_figures({("step", "compensated"): r, ...}, "out/paper_figures.png")
 
 Both take `ehs_hil.results.Result` objects, so a simulated run, a CAN run or a decoded
-log plot the same way. Figures are drawn on matplotlib's Agg canvas directly (no pyplot,
-no global backend switch, safe in threads and under pytest). Trace columns that a result
-does not have are skipped; estimates are drawn only where the controller has them.
+log plot the same way; `run_figure` and `paper_figure` return the Figure unsaved (the
+tests inspect its artists). Figures are drawn on matplotlib's Agg canvas directly (no
+pyplot, no global backend switch, safe in threads and under pytest). Trace columns that a
+result does not have are skipped; estimates are drawn only where the controller has them.
+
+Rules every figure keeps: legends sit outside the axes, right of the data, so they never
+cover a trace; the raw setpoint and the reference are drawn above the position (dashed,
+so the position shows through); units are fixed per quantity and scenario
+(`results.metric_unit`); the sensor label is `results.sensor_label` of the result drawn;
+the paper's numbers are markers on our curves (gid "paper-...") next to ours ("ours-...").
 """
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from .paper import PAPER_CLAIMS
-from .results import VOLT_FACTORS, Result, format_metric, scale_volts
+from .metrics import SETTLING_BAND
+from .paper import PAPER_CLAIMS, agrees, presliding_note
+from .results import COMMAND_UNIT, VOLT_FACTORS, Result, format_metric, scale_volts, sensor_label
 
-STEP_WINDOW_S = 0.3  # the paper's Figures 1-2 show the first 0.3 s
+STEP_WINDOW_S = 0.3  # the paper's Figures 1-2 show the first 0.3 s: our window is at least that
+# z-order: the position under the setpoint lines (dashed), markers on top
+Z_POSITION, Z_REFERENCE, Z_SETPOINT, Z_MARKER = 2.0, 2.5, 3.0, 4.0
 
 _COLORS = {
     "setpoint": "0.55",
@@ -45,6 +56,12 @@ def _figure(width_in: float, height_in: float):
     fig = Figure(figsize=(width_in, height_in), layout="constrained")
     FigureCanvasAgg(fig)
     return fig
+
+
+def legend_outside(ax, **kwargs):
+    """A legend right of the axes, outside the data area (constrained layout makes room)."""
+    kwargs.setdefault("fontsize", 8)
+    return ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
 
 
 def _save(fig, out_png: str | Path) -> Path:
@@ -91,11 +108,7 @@ def _nominals(result: Result) -> dict[str, float]:
 
 
 def _sensor_note(result: Result) -> str:
-    s = result.params.get("sensors") if isinstance(result.params, dict) else None
-    if not isinstance(s, dict):
-        return ""
-    keys = ("position_quantum_m", "pressure_quantum_pa", "position_noise_std_m", "pressure_noise_std_pa")
-    return "ideal sensors" if all(not s.get(k) for k in keys) else "quantised, noisy sensors"
+    return sensor_label(result)
 
 
 def _length_unit(span_m: float) -> tuple[float, str]:
@@ -118,7 +131,7 @@ def _key_metrics_text(result: Result) -> str:
     for s, n in zip(short, names):
         if n not in m:
             continue
-        text = format_metric(n, m.get(n))
+        text = format_metric(n, m.get(n), result.scenario_name)
         if text == "not settled":
             dur = result.scenario.get("duration_s")
             text = f"not settled within {dur:g} s" if isinstance(dur, (int, float)) else "not settled"
@@ -153,10 +166,16 @@ def plot_run(result: Result, out_png: str | Path) -> Path:
     """One run, every signal it has, stacked over a common time axis; returns the PNG path.
 
     Panels: position against the prefiltered reference and the raw setpoint; tracking
-    error (µm); valve command (V, mV or µV, with a zoomed inset when the transient dwarfs
-    the rest); chamber pressures (MPa); friction, plant truth against the compensator's
-    estimate (N); observer states and adapted parameters normalised to their nominal.
+    error (µm); valve command (V for a step, µV for a ramp, with a zoomed inset when the
+    transient dwarfs the rest); chamber pressures (MPa); friction, plant truth against the
+    compensator's estimate (N); observer states and adapted parameters normalised to
+    their nominal.
     """
+    return _save(run_figure(result), out_png)
+
+
+def run_figure(result: Result):
+    """The Figure of `plot_run`, not saved."""
     t = _col(result, "time_s")
     x = _col(result, "position_m")
     if t is None or x is None:
@@ -188,19 +207,20 @@ def plot_run(result: Result, out_png: str | Path) -> Path:
     if have_p:
         panels.append("params")
 
-    fig = _figure(10.0, 1.85 * len(panels) + 1.0)
+    fig = _figure(12.0, 1.85 * len(panels) + 1.0)
     axes = fig.subplots(len(panels), 1, sharex=True)
     axes = np.atleast_1d(axes)
     ax_of = dict(zip(panels, axes))
 
     ax = ax_of["position"]
-    if sp is not None:
-        ax.plot(t, (sp - x0) * k_len, color=_COLORS["setpoint"], ls="--", lw=1.2, label="raw setpoint")
+    ax.plot(t, (x - x0) * k_len, color=_COLORS["position"], lw=1.6, label="position $x$", zorder=Z_POSITION)
     if ref is not None:
-        ax.plot(t, (ref - x0) * k_len, color=_COLORS["reference"], lw=1.2, label="reference $x_d$ (prefiltered)")
-    ax.plot(t, (x - x0) * k_len, color=_COLORS["position"], lw=1.4, label="position $x$")
+        ax.plot(t, (ref - x0) * k_len, color=_COLORS["reference"], lw=1.1, ls=(0, (5, 2)),
+                label="reference $x_d$ (prefiltered)", zorder=Z_REFERENCE)
+    if sp is not None:
+        ax.plot(t, (sp - x0) * k_len, color="0.25", ls=(0, (2, 2)), lw=1.1, label="raw setpoint", zorder=Z_SETPOINT)
     ax.set_ylabel(f"position from start\n[{len_unit}]")
-    ax.legend(loc="lower right", fontsize=8)
+    legend_outside(ax)
 
     ax = ax_of["error"]
     if sp is not None:
@@ -217,14 +237,14 @@ def plot_run(result: Result, out_png: str | Path) -> Path:
         full = float(np.nanmax(np.abs(x - sp))) * 1e6
         if lim < full:
             ax.set_ylim(-lim, lim)
-            ax.text(0.01, 0.95, "y axis clipped: the raw-step error starts at the full step", transform=ax.transAxes,
-                    fontsize=7, va="top", color="0.35")
-    ax.legend(loc="upper right", fontsize=8)
+            ax.set_title("y axis clipped: the raw-step error starts at the full step", fontsize=7, loc="left",
+                         color="0.35")
+    legend_outside(ax)
 
     if "command" in ax_of:
         ax = ax_of["command"]
         peak = float(np.nanmax(np.abs(u))) if np.any(np.isfinite(u)) else 0.0
-        _, cu = scale_volts(peak)
+        cu = COMMAND_UNIT.get(result.scenario_name) or scale_volts(peak)[1]
         k_u = VOLT_FACTORS[cu]
         ax.plot(t, u * k_u, color="tab:brown", lw=1.0)
         ax.set_ylabel(f"valve command\n[{cu}]")
@@ -251,7 +271,7 @@ def plot_run(result: Result, out_png: str | Path) -> Path:
             ax.plot(t, p2 * 1e-6, lw=1.0, label="$p_2$ (rod side)")
         ax.set_ylabel("chamber pressure\n[MPa]")
         ax.ticklabel_format(useOffset=False, axis="y")
-        ax.legend(loc="upper right", fontsize=8, ncols=2)
+        legend_outside(ax)
 
     if "friction" in ax_of:
         ax = ax_of["friction"]
@@ -260,7 +280,7 @@ def plot_run(result: Result, out_png: str | Path) -> Path:
         if _present(fe):
             ax.plot(t, fe, color="tab:red", lw=1.0, ls="--", label=r"estimate $\hat F_f$")
         ax.set_ylabel("friction\n[N]")
-        ax.legend(loc="best", fontsize=8)
+        legend_outside(ax)
 
     if "z" in ax_of:
         ax = ax_of["z"]
@@ -271,7 +291,7 @@ def plot_run(result: Result, out_png: str | Path) -> Path:
             if _present(zcols[name]):
                 ax.plot(t, zcols[name] / nom["z"], lw=1.0, ls=ls, label=label)
         ax.set_ylabel("bristle state\n" + r"[$F_s/\sigma_0$]")
-        ax.legend(loc="best", fontsize=8, ncols=3)
+        legend_outside(ax)
 
     if "params" in ax_of:
         ax = ax_of["params"]
@@ -291,14 +311,14 @@ def plot_run(result: Result, out_png: str | Path) -> Path:
         ax.axhline(0.0, color="0.7", lw=0.6)
         ax.set_ylabel(f"estimate / nominal − 1\n[{dev_unit}]")
         ax.ticklabel_format(useOffset=False, style="plain", axis="y")
-        ax.legend(loc="best", fontsize=8, ncols=3)
+        legend_outside(ax)
 
     for a in axes:
         a.grid(True, alpha=0.3)
     axes[-1].set_xlabel("time [s]")
     axes[-1].set_xlim(float(t[0]), float(t[-1]))
     fig.suptitle(f"{_describe(result)}\n{_key_metrics_text(result)}", fontsize=10)
-    return _save(fig, out_png)
+    return fig
 
 
 def _normalise_keys(results_by_key: Mapping[Any, Result]) -> dict[tuple[str, str], Result]:
@@ -310,30 +330,81 @@ def _normalise_keys(results_by_key: Mapping[Any, Result]) -> dict[tuple[str, str
     return out
 
 
-def _paper_text(scenario: str, controller: str) -> str:
-    claims = PAPER_CLAIMS.get(scenario, {}).get(controller, {})
-    if scenario == "step":
-        parts = [
-            f"{s} ≈ {format_metric(n, claims[n])}"
-            for s, n in (("settling", "settling_time_s"), ("overshoot", "overshoot_pct"), ("rise", "rise_time_s"))
-            if n in claims
-        ]
-        return "paper: " + ", ".join(parts)
-    return f"paper: {claims.get('stick_slip_events', '–')}"
+def step_window_s(results: list[Result]) -> float:
+    """Time shown in the step panels: at least the paper's 0.3 s, and long enough that every
+    curve drawn has settled (1.25 x the latest 2 % settling time); the whole record when one
+    of them never settles (the PID settles at 0.45 s: its panel must not end at 0.3 s)."""
+    ends, settle = [], []
+    for r in results:
+        t = _col(r, "time_s")
+        if t is None:
+            continue
+        ends.append(float(t[-1] - t[0]))
+        v = r.metrics.get("settling_time_s")
+        settle.append(float(v) if isinstance(v, (int, float)) and np.isfinite(v) else np.inf)
+    if not ends:
+        return STEP_WINDOW_S
+    want = max(STEP_WINDOW_S, 1.25 * max(settle))
+    return min(max(ends), want)
+
+
+def _peak(t: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    i = int(np.nanargmax(y))
+    return float(t[i]), float(y[i])
+
+
+def _step_markers(ax, r: Result, t, y, amp: float, ctl: str, window_end: float) -> None:
+    """The paper's settling time and overshoot as markers on our step panel, ours next to
+    them: agreement or disagreement is where the two sit."""
+    claims = PAPER_CLAIMS.get("step", {}).get(ctl, {})
+    t0 = float(t[0])
+    ax.axhspan(amp * (1 - SETTLING_BAND), amp * (1 + SETTLING_BAND), color="0.85", alpha=0.6, lw=0, zorder=1,
+               label="2 % band")
+    ts = claims.get("settling_time_s")
+    if isinstance(ts, (int, float)):
+        ax.plot([t0 + ts], [amp], marker="|", ms=22, mew=2.5, color="black", ls="none", zorder=Z_MARKER,
+                gid="paper-settling", label=f"paper: settled\n≈ {ts:g} s")
+    ov = claims.get("overshoot_pct")
+    if isinstance(ov, (int, float)):
+        level = amp * (1 + ov / 100.0)
+        ax.plot([t0, t0 + window_end], [level, level], color="black", ls=":", lw=1.2, zorder=Z_MARKER,
+                gid="paper-overshoot", label=f"paper: peak,\n{ov:g} % overshoot")
+    m = r.metrics
+    ours_ts = m.get("settling_time_s")
+    if isinstance(ours_ts, (int, float)) and np.isfinite(ours_ts):
+        k = int(np.searchsorted(t, t0 + ours_ts))
+        k = min(k, len(t) - 1)
+        ax.plot([t[k]], [y[k]], marker="o", ms=7, mfc="none", mew=1.8, color=_COLORS["position"], ls="none",
+                zorder=Z_MARKER, gid="ours-settling", label=f"ours: settled\n{ours_ts:.3g} s")
+    else:
+        ax.plot([], [], marker="o", mfc="none", color=_COLORS["position"], ls="none", gid="ours-settling",
+                label="ours: not settled\n(2 %) in the record")
+    tp, yp = _peak(t, y)
+    ours_ov = m.get("overshoot_pct")
+    ov_text = f"{ours_ov:.2g} %" if isinstance(ours_ov, (int, float)) and np.isfinite(ours_ov) else "n/a"
+    ax.plot([tp], [yp], marker="^", ms=8, color=_COLORS["position"], ls="none", zorder=Z_MARKER,
+            gid="ours-peak", label=f"ours: peak,\n{ov_text} overshoot")
 
 
 def plot_paper_figures(results_by_key: Mapping[Any, Result], out_png: str | Path) -> Path:
-    """The paper's Figures 1-4 side by side, from our runs (2 x 2).
+    """The paper's Figures 1-4 side by side, from our runs (2 x 2), saved as a PNG.
 
     Keys are (scenario, controller) tuples or 'step/compensated' strings. Top row: step
-    without and with compensation, position in mm over the first 0.3 s, a PID result
-    ('step', 'pid') overlaid if given. Bottom row: the 0.01 mm/s ramp, position in µm,
+    without and with compensation, position in mm, a PID result ('step', 'pid') overlaid
+    if given, over `step_window_s` (at least the paper's 0.3 s, until every curve has
+    settled); the paper's settling time and overshoot are markers on the panel, ours
+    beside them, the 2 % band shaded. Bottom row: the 0.01 mm/s ramp, position in µm,
     with its tracking error (µm) in a strip below (a 1 µm error is invisible on a 100 µm
-    axis). Each panel states our metrics next to the paper's. A missing run leaves its
-    panel with a note.
+    axis); the paper's qualitative claim and our count in the title. Legends right of each
+    panel. A missing run leaves its panel with a note.
     """
+    return _save(paper_figure(results_by_key), out_png)
+
+
+def paper_figure(results_by_key: Mapping[Any, Result]):
+    """The Figure of `plot_paper_figures`, not saved."""
     res = _normalise_keys(results_by_key)
-    fig = _figure(13.0, 9.6)
+    fig = _figure(16.0, 10.0)
     gs = fig.add_gridspec(3, 2, height_ratios=[3.0, 2.3, 1.0])
     layout = (
         ("step", "uncompensated", "Fig. 1: step, without compensation", gs[0, 0]),
@@ -342,6 +413,8 @@ def plot_paper_figures(results_by_key: Mapping[Any, Result], out_png: str | Path
         ("ramp", "compensated", "Fig. 4: 0.01 mm/s ramp, with compensation", gs[1, 1]),
     )
     pid = res.get(("step", "pid"))
+    steps = [r for (sc, _c), r in res.items() if sc == "step"]
+    window = step_window_s(steps)
     notes: list[str] = []
     ramp_err_axes = []
     for col, (scen, ctl, title, cell) in enumerate(layout):
@@ -367,45 +440,57 @@ def plot_paper_figures(results_by_key: Mapping[Any, Result], out_png: str | Path
                     a.set_xticks([])
                     a.set_yticks([])
             continue
-        if not notes:
-            notes += [_sensor_note(r), f"period {r.period_s * 1e3:g} ms"]
+        label = _sensor_note(r)
+        if label not in notes:
+            notes.append(label)
         t, x = _col(r, "time_s"), _col(r, "position_m")
         sp, ref = _col(r, "setpoint_m"), _col(r, "reference_m")
         x0 = float(x[0])
         k = 1e3 if scen == "step" else 1e6
-        sel = t <= t[0] + STEP_WINDOW_S if scen == "step" else np.ones_like(t, dtype=bool)
-        if sp is not None:
-            ax.plot(t[sel], (sp[sel] - x0) * k, color=_COLORS["setpoint"], ls="--", lw=1.2, label="raw setpoint")
+        sel = t <= t[0] + window + 1e-12 if scen == "step" else np.ones_like(t, dtype=bool)
+        ours = _key_metrics_text(r)
+        ax.plot(t[sel], (x[sel] - x0) * k, color=_COLORS["position"], lw=1.7, zorder=Z_POSITION,
+                label=f"position,\n{ctl}")
         if ref is not None:
-            ax.plot(t[sel], (ref[sel] - x0) * k, color=_COLORS["reference"], lw=1.0, label="reference $x_d$")
-        ax.plot(t[sel], (x[sel] - x0) * k, color=_COLORS["position"], lw=1.5, label=f"position, {ctl}")
-        ours = "ours: " + _key_metrics_text(r)
+            ax.plot(t[sel], (ref[sel] - x0) * k, color=_COLORS["reference"], lw=1.0, ls=(0, (5, 2)),
+                    zorder=Z_REFERENCE, label="reference $x_d$")
+        if sp is not None:
+            ax.plot(t[sel], (sp[sel] - x0) * k, color="0.25", ls=(0, (2, 2)), lw=1.1, zorder=Z_SETPOINT,
+                    label="raw setpoint")
         if scen == "step" and pid is not None and _col(pid, "position_m") is not None:
             tp, xp = _col(pid, "time_s"), _col(pid, "position_m")
-            psel = tp <= tp[0] + STEP_WINDOW_S
-            ax.plot(tp[psel], (xp[psel] - xp[0]) * k, color=_COLORS["pid"], lw=1.0, ls="-.", label="position, PID")
-            ours += "\nPID: " + _key_metrics_text(pid)
+            psel = tp <= tp[0] + window + 1e-12
+            ax.plot(tp[psel], (xp[psel] - xp[0]) * k, color=_COLORS["pid"], lw=1.0, ls="-.", zorder=Z_POSITION,
+                    label="position, PID")
         if scen == "step":
-            # Head room above the response for the annotation box.
-            top = float(np.nanmax((x[sel] - x0) * k))
-            if sp is not None:
-                top = max(top, float(np.nanmax((sp[sel] - x0) * k)))
-            ax.set_ylim(-0.05 * top, 1.5 * top)
+            amp = r.scenario.get("step_amplitude_m")
+            amp_k = float(amp) * k if isinstance(amp, (int, float)) else float(np.nanmax((x[sel] - x0) * k))
+            _step_markers(ax, r, t[sel], (x[sel] - x0) * k, amp_k, ctl, window)
+            ov = PAPER_CLAIMS.get("step", {}).get(ctl, {}).get("overshoot_pct", 0.0)
+            top = max(float(np.nanmax((x[sel] - x0) * k)), amp_k * (1 + float(ov) / 100.0))
+            ax.set_ylim(-0.05 * top, 1.12 * top)
+            lines = [f"ours: {ours}"] + ([f"PID: {_key_metrics_text(pid)}"] if pid is not None else [])
+            ax.set_title(title + "\n" + "\n".join(textwrap.fill(ln, 80) for ln in lines), fontsize=8.5)
+        else:
+            claim = PAPER_CLAIMS.get("ramp", {}).get(ctl, {}).get("stick_slip_events", "–")
+            text = f"paper: {claim}; ours: {ours}"
+            if agrees("stick_slip_events", r.metrics.get("stick_slip_events"), claim) is False:
+                text += f" ({presliding_note(r.params, r.scenario)})"
+            ax.set_title(f"{title}\n" + textwrap.fill(text, 95), fontsize=8.5)
         if ax_err is not None and sp is not None:
-            ax_err.plot(t, (x - sp) * 1e6, color=_COLORS["error_raw"], lw=0.9)
+            ax_err.plot(t, (x - sp) * 1e6, color=_COLORS["error_raw"], lw=0.9, label="$x$ − setpoint")
             ax_err.axhline(0.0, color="0.6", lw=0.6)
             ramp_err_axes.append(ax_err)
-        ax.legend(loc="lower right", fontsize=8)
+        legend_outside(ax)
         ax.set_xlim(float(t[sel][0]), float(t[sel][-1]))
-        text = f"{ours}\n{_paper_text(scen, ctl)}"
-        ax.text(0.02, 0.97, text, transform=ax.transAxes, va="top", fontsize=7.5,
-                bbox=dict(boxstyle="round", fc="white", ec="0.7", alpha=0.9))
     # One error scale for both ramp strips, so the two runs compare at a glance.
     if len(ramp_err_axes) == 2:
         lims = [a.get_ylim() for a in ramp_err_axes]
         lo, hi = min(l[0] for l in lims), max(l[1] for l in lims)
         for a in ramp_err_axes:
             a.set_ylim(lo, hi)
-    sub = ", ".join(n for n in notes if n)
-    fig.suptitle("The paper's Figures 1-4 from our plant and controller" + (f" ({sub})" if sub else ""), fontsize=11)
-    return _save(fig, out_png)
+    period = next((f"period {r.period_s * 1e3:g} ms" for r in res.values()), "")
+    sub = ", ".join(n for n in [*notes, period] if n)
+    fig.suptitle("The paper's Figures 1-4 from our plant and controller" + (f" ({sub})" if sub else "")
+                 + "\nblack: the paper's numbers as markers; blue: ours", fontsize=11)
+    return fig

@@ -451,13 +451,17 @@ def scale_volts(value_v: float) -> tuple[float, str]:
 VOLT_FACTORS = {"V": 1.0, "mV": 1e3, "µV": 1e6, "nV": 1e9}
 
 
-def format_metric(name: str, value: Any) -> str:
-    """'0.03 s', '0.3025 µm', '8.076 V', '100.1 µV', 'not settled' for a NaN settling time."""
+def format_metric(name: str, value: Any, scenario: str | None = None) -> str:
+    """'0.03 s', '0.3025 µm', '8.076 V', '100.1 µV', 'not settled' for a NaN settling time.
+    With `scenario`, in the fixed unit of `metric_unit` (reports and plots); without, a
+    voltage picks V, mV or µV by its size (one run's summary)."""
     _label, unit, factor = METRIC_DISPLAY.get(name, (name, "", 1.0))
+    if scenario is not None:
+        unit, factor = metric_unit(scenario, name)
     if value is None or (isinstance(value, (float, np.floating)) and not math.isfinite(value)):
         return "not settled" if name == "settling_time_s" else "n/a"
     if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
-        if unit == "V":
+        if unit == "V" and scenario is None:
             value, unit = scale_volts(float(value))
         elif factor != 1.0:
             value = float(value) * factor

@@ -50,9 +50,29 @@ def _hist(ax, values, color: str, label: str, step: bool) -> None:
 
 def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s: float | None = None) -> Path:
     """Loop period and latency over time and as histograms; returns the PNG path."""
+    fig = timing_figure(decoded, result, period_s)
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    return out
+
+
+def run_mode(decoded: DecodedLog, result=None) -> str | None:
+    """'realtime', 'lockstep' or None (unknown): from the result (its sidecar), else the log."""
+    mode = (result.extra.get("mode") if result is not None and isinstance(result.extra, dict) else None)
+    return mode if mode in ("realtime", "lockstep") else None
+
+
+def timing_figure(decoded: DecodedLog, result=None, period_s: float | None = None):
+    """The Figure of `plot_timing`, not saved. In lock step there is no deadline (the drive
+    waits for each command; a period is a round trip): no deadline line and no missed
+    deadlines, whatever ControllerDiagTiming counts."""
     import numpy as np
 
-    fig = _figure(11.0, 7.0)
+    from ..plotting import legend_outside
+
+    lockstep = run_mode(decoded, result) == "lockstep"
+    fig = _figure(13.0, 7.0)
     axes = fig.subplots(2, 2)
     (ax_p, ax_l), (ax_ph, ax_lh) = axes
     t0 = decoded.first_timestamp or 0.0
@@ -77,7 +97,7 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
             if np.any(sel_l):
                 _hist(ax_lh, la[sel_l], "tab:blue", "latency (diag)", step=True)
             missed = [c["MissedDeadlines"][i] for i in rows]
-            if missed:
+            if missed and not lockstep:
                 notes.append(f"missed deadlines: {int(missed[-1])}")
     if result is not None and "latency_s" in result.trace:
         lat = np.asarray(result.trace["latency_s"], dtype=float) * 1e6
@@ -92,8 +112,11 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
         if interval.size:
             ax_p.plot(tl[1:], interval, lw=0.6, color="tab:gray", alpha=0.7, label="sample interval from log timestamps")
             _hist(ax_ph, interval, "tab:gray", "sample interval from log", step=False)
-    ax_p.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"period {period_us:g} µs")
-    ax_l.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"deadline {period_us:g} µs")
+    if lockstep:
+        notes.insert(0, "lock step: no deadline (the drive waits for each command; a period is a round trip)")
+    else:
+        ax_p.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"period {period_us:g} µs")
+        ax_l.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"deadline {period_us:g} µs")
     for ax in (ax_p, ax_l):
         ax.set_xlabel("time from the first frame of the log [s]")
         ax.grid(True, alpha=0.3)
@@ -106,7 +129,7 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
         ax.grid(True, alpha=0.3)
     for ax in axes.flat:
         if ax.has_data():
-            ax.legend(fontsize=8, loc="best")
+            legend_outside(ax)
         else:
             ax.text(0.5, 0.5, "no timing data in this log", ha="center", va="center", transform=ax.transAxes, color="0.4")
     if not have_diag:
@@ -115,10 +138,7 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
     notes.append("E2E violations: " + (", ".join(f"{k} {n}" for k, n in v.items()) if v else "none"))
     name = decoded.path.name if decoded.path else "frames"
     fig.suptitle(f"Timing, {name}\n" + "; ".join(notes), fontsize=10)
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    return out
+    return fig
 
 
 def plot_log(log_path: str | Path, out_png: str | Path | None = None, *, dbc=None, scenario=None,
