@@ -490,7 +490,7 @@ def paper_figure(results_by_key: Mapping[Any, Result]):
         for a in ramp_err_axes:
             a.set_ylim(lo, hi)
     period = next((f"period {r.period_s * 1e3:g} ms" for r in res.values()), "")
-    sub = ", ".join(n for n in [*notes, period] if n)
+    sub = "; ".join(n for n in [*notes, period] if n)
     fig.suptitle("The paper's Figures 1-4 from our plant and controller" + (f" ({sub})" if sub else "")
                  + "\nblack: the paper's numbers as markers; blue: ours", fontsize=11)
     return fig
