@@ -191,17 +191,21 @@ def judge(stats: TickStats, timeouts_s: Mapping[str, float]) -> Verdict:
         if n:
             if level == "ok":
                 level = "marginal"
-            rate = n / stats.duration_s if stats.duration_s > 0 else math.inf
+            every = stats.duration_s / n
             lines.append(f"the {name} ({_ms(t * 1e6)}) cannot be held: {n} gap(s) longer than it in "
-                         f"{stats.duration_s:.2f} s (about {rate:.2g} per second); a run would fault on a host "
-                         f"stall, not on the bus or the drive")
+                         f"{stats.duration_s:.2f} s, one every {every:.2g} s on average: a run with this timeout "
+                         f"would fault on a host stall after about {every:.2g} s, not because of the bus or the drive")
         else:
             lines.append(f"the {name} ({_ms(t * 1e6)}) held: no gap longer than it")
+    missed = [name for name, ok in held.items() if not ok]
     if level == "ok":
         lines.append("verdict: this host holds the period and the supervision timeouts")
+    elif level == "marginal" and missed:
+        lines.append(f"verdict: the period is held, the {', '.join(missed)} not: expect faults from host stalls "
+                     "(raise the timeouts, use --rt-priority/--cpu, or a quieter machine)")
     elif level == "marginal":
-        lines.append("verdict: marginal: expect occasional faults from host stalls (raise the timeouts, "
-                     "use --rt-priority/--cpu, or a quieter machine)")
+        lines.append("verdict: marginal: the timeouts held, but the period leaves little time for the loop's work "
+                     "(use --rt-priority/--cpu or a longer --period-s)")
     else:
         lines.append("verdict: this host cannot hold the period (use a longer --period-s, --rt-priority/--cpu, "
                      "or a quieter machine)")
