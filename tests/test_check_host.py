@@ -252,3 +252,4 @@ def test_one_wake_up_in_fifty_a_period_late_is_marginal_not_cannot():
     assert stats.lateness_p99_us >= T * 1e6 > stats.lateness_p50_us
     v = judge(stats, {"long timeout": 1.0})
     assert v.level == "marginal" and v.period_held and any("more than 1 %" in ln for ln in v.lines)
+

@@ -28,12 +28,11 @@ from typing import Any
 
 from ..controller import CONTROLLER_KINDS
 from ..hostcheck import StallTracker, describe_stall, stall_near
+from ..results import WIRE_QUANTISATION  # one definition, shared with results.sensor_label
 from ..transport import add_bus_arguments
 from .main import CliError
 
 log = logging.getLogger(__name__)
-
-from ..results import WIRE_QUANTISATION  # noqa: E402 (one definition, shared with sensor_label)
 
 # frame timestamps further than this from time.time() are not on our clock (some
 # hardware interfaces count from power-up): use the time of recv instead
