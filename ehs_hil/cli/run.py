@@ -416,9 +416,14 @@ def _cmd(args: argparse.Namespace) -> int:
     if warning:
         print(f"ehs-hil run: warning: {warning}", file=sys.stderr)
     host_check = None
-    if args.mode == "realtime":  # after the priority and pinning: measured as the run will be scheduled
+    if args.mode == "realtime" and args.host_check_s:  # after priority and pinning: scheduled as the run
+        from ..transport import open_bus
         from .check_host import startup_check
 
+        try:  # a bus that cannot be opened is the one error line, before the check
+            open_bus(**bus_kwargs_from_args(args)).shutdown()
+        except TransportError as exc:
+            raise CliError(str(exc)) from None
         host_check = startup_check("run", args.period_s, {"sensor timeout": session.sensor_timeout_s,
                                                           "status timeout": session.status_timeout_s},
                                    args.spin_us * 1e-6, args.host_check_s, args.ignore_host_check)

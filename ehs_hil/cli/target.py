@@ -32,20 +32,32 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(f"--spin-us must be in [0, period), got {args.spin_us!r}")
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise CliError(f"--duration-s must be > 0, got {args.duration_s!r}")
-    if args.mode == "realtime":  # scheduled as the drive will be, before the bus opens
-        from sim_target.node import DEFAULT_COMMAND_TIMEOUT_CYCLES
-
-        from .check_host import startup_check
-        from .run import set_realtime_priority
-
-        set_realtime_priority(args.rt_priority, args.cpu)  # run_target warns if refused
-        timeout = args.command_timeout_s or DEFAULT_COMMAND_TIMEOUT_CYCLES * args.period_s
-        startup_check("target", args.period_s, {"command timeout": timeout}, args.spin_us * 1e-6,
-                      args.host_check_s, args.ignore_host_check)
     try:
+        if args.mode == "realtime" and args.host_check_s:
+            _host_check(args)
         return run_target(args)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
+
+
+def _host_check(args: argparse.Namespace) -> None:
+    """The start-up host check, scheduled as the drive will be; a bad parameter file, DBC
+    or bus is reported first (one line), as without the check."""
+    from sim_target.node import DEFAULT_COMMAND_TIMEOUT_CYCLES
+
+    from ..params import load_params
+    from ..protocol import Codec
+    from ..transport import bus_kwargs_from_args, open_bus
+    from .check_host import startup_check
+    from .run import set_realtime_priority
+
+    load_params(args.params)
+    Codec(args.dbc)
+    open_bus(**bus_kwargs_from_args(args)).shutdown()
+    set_realtime_priority(args.rt_priority, args.cpu)  # run_target warns if refused
+    timeout = args.command_timeout_s or DEFAULT_COMMAND_TIMEOUT_CYCLES * args.period_s
+    startup_check("target", args.period_s, {"command timeout": timeout}, args.spin_us * 1e-6,
+                  args.host_check_s, args.ignore_host_check)
 
 
 def register(subparsers) -> None:
