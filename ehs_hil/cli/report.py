@@ -421,8 +421,9 @@ def _cmd(args: argparse.Namespace) -> int:
         n_plots = sum(1 for r in report["runs"] if r.get("plot_file"))
         print(f"wrote {', '.join(written)}" + (f" and {n_plots} run plots" if n_plots else "") + f" in {out_dir}")
         if report.get("removed_stale"):
-            print(f"removed {len(report['removed_stale'])} files of the previous report in {out_dir}: "
-                  + ", ".join(report["removed_stale"]))
+            gone = report["removed_stale"]
+            print(f"removed {len(gone)} files of the previous report in {out_dir}: " + ", ".join(gone[:8])
+                  + (f" and {len(gone) - 8} more (report.json: removed_stale)" if len(gone) > 8 else ""))
     return 0
 
 
