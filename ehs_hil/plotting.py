@@ -166,7 +166,7 @@ def plot_run(result: Result, out_png: str | Path) -> Path:
     """One run, every signal it has, stacked over a common time axis; returns the PNG path.
 
     Panels: position against the prefiltered reference and the raw setpoint; tracking
-    error (µm); valve command (V for a step, µV for a ramp, with a zoomed inset when the
+    error (µm); valve command (V for a step, mV for a ramp, with a zoomed inset when the
     transient dwarfs the rest); chamber pressures (MPa); friction, plant truth against the
     compensator's estimate (N); observer states and adapted parameters normalised to
     their nominal.

@@ -389,8 +389,8 @@ def derived_metrics(result: "Result") -> dict[str, float]:
 
 # One display unit per quantity and scenario, whatever the values: tables and titles of
 # different reports compare without reading the unit again (a ramp's valve command is
-# tens of µV, a step's volts).
-COMMAND_UNIT = {"step": "V", "ramp": "µV", "trajectory": "V"}
+# from tens of µV (ideal sensors) to tens of mV (noisy ones), a step's volts).
+COMMAND_UNIT = {"step": "V", "ramp": "mV", "trajectory": "V"}
 
 
 def metric_unit(scenario: str, metric: str) -> tuple[str, float]:

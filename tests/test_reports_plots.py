@@ -196,14 +196,14 @@ def test_one_unit_per_quantity_whatever_the_values(runs):
     table2 = build_table(louder)
     units = {(r["scenario"], r["metric"]): r["unit"] for r in table["rows"]}
     assert units == {(r["scenario"], r["metric"]): r["unit"] for r in table2["rows"]}
-    assert units[("ramp", "peak_command_v")] == units[("ramp", "rms_command_v")] == "µV"
+    assert units[("ramp", "peak_command_v")] == units[("ramp", "rms_command_v")] == "mV"
     assert units[("step", "peak_command_v")] == units[("step", "rms_command_v")] == "V"
     for (scen, metric), unit in units.items():
         assert unit == metric_unit(scen, metric)[0]
     # and the run plots use the same command unit as the table
     fig = run_figure(runs[("ramp", "compensated")])
     cmd_ax = next(ax for ax in fig.axes if ax.get_ylabel().startswith("valve command"))
-    assert "[µV]" in cmd_ax.get_ylabel()
+    assert "[mV]" in cmd_ax.get_ylabel()
 
 
 def test_step_tracking_rows_carry_information(runs):
