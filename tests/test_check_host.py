@@ -170,7 +170,7 @@ def test_run_session_records_its_own_gaps_in_real_time():
     from ehs_hil.protocol import Codec
     from ehs_hil.session import ControllerSession, SessionLimits
 
-    session = ControllerSession(SystemParams(), "compensated", scenarios.step(0.1), T, "realtime", Codec(),
+    session = ControllerSession(SystemParams(), "compensated", scenarios.step(duration_s=0.1), T, "realtime", Codec(),
                                 SessionLimits(connect_timeout_s=0.15))
     stats = run_session(session, _StallingBus())
     assert session.fault is not None and session.fault.kind == "CONNECT_TIMEOUT"
@@ -253,3 +253,116 @@ def test_one_wake_up_in_fifty_a_period_late_is_marginal_not_cannot():
     v = judge(stats, {"long timeout": 1.0})
     assert v.level == "marginal" and v.period_held and any("more than 1 %" in ln for ln in v.lines)
 
+
+
+class _StallingDriveBus:
+    """The virtual drive (DriveNode, real time) behind a bus in this process, ticking on
+    the wall clock inside recv. Once the drive has been ACTIVE for `stall_after_s`, one
+    recv freezes for `stall_s` (a host stall of both sides) and the drive wakes after
+    this process, so the controller's supervision sees the gap first."""
+
+    channel_info = "virtual drive in this process"
+
+    def __init__(self, stall_after_s: float, stall_s: float) -> None:
+        from sim_target.node import DriveNode
+
+        self.node = DriveNode(None, T, "realtime")
+        self.queue: list = []
+        self.next_tick = None
+        self.stall_after_s, self.stall_s = stall_after_s, stall_s
+        self.active_since = None
+        self.stalled = False
+
+    def _push(self, frames):
+        import can
+
+        now = time.time()
+        self.queue += [can.Message(arbitration_id=a, data=d, is_extended_id=False, timestamp=now) for a, d in frames]
+
+    def _tick(self):
+        now = time.time()
+        if self.next_tick is None:
+            self.next_tick = now
+        if now >= self.next_tick:
+            self._push(self.node.on_tick(now))
+            self.next_tick += T
+            if now > self.next_tick:  # behind: skip the missed ticks, as the real drive does
+                self.next_tick = now + T
+
+    def recv(self, timeout=None):
+        end = time.time() + (timeout or 0.0)
+        while True:
+            self._tick()
+            if self.queue:
+                return self.queue.pop(0)
+            if self.node.state.name == "ACTIVE" and self.active_since is None:
+                self.active_since = time.time()
+            if (not self.stalled and self.active_since is not None
+                    and time.time() - self.active_since > self.stall_after_s):
+                self.stalled = True
+                time.sleep(self.stall_s)
+                self.next_tick = time.time() + T  # the drive wakes after us
+                return None
+            now = time.time()
+            if now >= end:
+                return None
+            time.sleep(min(end - now, max(0.0, self.next_tick - now), 2e-4))
+
+    def send(self, msg):
+        self._push(self.node.on_frame(msg.arbitration_id, bytes(msg.data), time.time()))
+
+    def fileno(self):
+        raise NotImplementedError
+
+    def shutdown(self):
+        pass
+
+
+def test_a_sensor_timeout_in_a_host_stall_is_named_in_the_result(monkeypatch, tmp_path):
+    """End to end through execute_run: a 25 ms stall of both sides during a real-time
+    run faults SENSOR_TIMEOUT, and the result names the host stall as its cause."""
+    import ehs_hil.transport as transport
+    from ehs_hil import scenarios
+    from ehs_hil.cli.run import execute_run
+    from ehs_hil.params import SystemParams
+    from ehs_hil.protocol import Codec
+    from ehs_hil.results import read_result
+    from ehs_hil.session import ControllerSession, SessionLimits
+
+    bus = _StallingDriveBus(stall_after_s=0.1, stall_s=0.025)
+    monkeypatch.setattr(transport, "open_bus", lambda **kw: bus)
+    session = ControllerSession(SystemParams(), "compensated", scenarios.step(duration_s=0.3), T, "realtime",
+                                Codec(), SessionLimits(sensor_timeout_cycles=3, status_timeout_cycles=10))
+    res = execute_run(session, SystemParams(), {}, json_path=tmp_path / "run.json", handle_signals=False)
+    assert session.fault is not None, "the run completed: the stall did not trip the sensor timeout"
+    # a stall of this machine before ours may end the run first; whichever it was, it is a timeout
+    assert session.fault.kind in ("SENSOR_TIMEOUT", "STATUS_TIMEOUT"), session.fault.message
+    stall = res.extra["host_stall"]
+    assert stall["named_host_stall"] and stall["loop_gap_s"] >= 0.5 * stall["timeout_s"], stall
+    assert res.extra["fault"]["cause"].startswith("host stall of")
+    if bus.stalled and session.fault.kind == "SENSOR_TIMEOUT":
+        assert stall["loop_gap_s"] >= 0.02  # ours: 25 ms in a wait asked for at most a period
+    saved = read_result(tmp_path / "run.json")
+    assert saved.extra["fault"]["cause"] == res.extra["fault"]["cause"]
+    assert "host stall of" not in session.fault.message  # the fault's own text is unchanged
+
+
+def test_without_a_stall_the_same_run_completes(monkeypatch, tmp_path):
+    """The control for the test above: the in-process drive itself is sound."""
+    import ehs_hil.transport as transport
+    from ehs_hil import scenarios
+    from ehs_hil.cli.run import execute_run
+    from ehs_hil.params import SystemParams
+    from ehs_hil.protocol import Codec
+    from ehs_hil.session import ControllerSession, SessionLimits
+
+    for attempt in range(3):  # a stall of this machine is a legitimate timeout: retried, reported
+        bus = _StallingDriveBus(stall_after_s=1e9, stall_s=0.0)
+        monkeypatch.setattr(transport, "open_bus", lambda **kw: bus)
+        session = ControllerSession(SystemParams(), "compensated", scenarios.step(duration_s=0.2), T, "realtime",
+                                    Codec(), SessionLimits(sensor_timeout_cycles=20, status_timeout_cycles=10))
+        res = execute_run(session, SystemParams(), {}, handle_signals=False)
+        if session.completed:
+            break
+        print(f"attempt {attempt}: {session.fault.message}; {res.extra.get('host_stall')}")
+    assert session.completed and "host_stall" not in res.extra

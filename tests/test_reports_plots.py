@@ -126,7 +126,7 @@ def test_step_panels_are_not_cut_while_the_pid_still_moves(runs):
 def test_sensor_label_is_the_results_own_sensor_parameters(runs, tmp_path):
     ideal = runs[("step", "pid")]
     assert sensor_label(ideal) == "ideal sensors"
-    noisy = run_one(scenarios.step(0.05), "pid", SystemParams(sensors=SensorParams.realistic()), T)
+    noisy = run_one(scenarios.step(duration_s=0.05), "pid", SystemParams(sensors=SensorParams.realistic()), T)
     s = noisy.params["sensors"]
     label = sensor_label(noisy)
     assert f"{s['position_noise_std_m'] * 1e9:.3g} nm" in label and f"{s['pressure_noise_std_pa'] / 1e3:.3g} kPa" in label
