@@ -120,6 +120,8 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(f"--period-s must be in [1e-05, 0.1] s, got {period!r}")
     if not (math.isfinite(args.seconds) and 0 < args.seconds <= 3600):
         raise CliError(f"--seconds must be in (0, 3600], got {args.seconds!r}")
+    if args.spin_us is None:  # as the drive spins, but never most of a short period
+        args.spin_us = min(200.0, 0.2 * period * 1e6) if (os.cpu_count() or 1) >= 2 else 0.0
     if not (math.isfinite(args.spin_us) and 0 <= args.spin_us * 1e-6 < period):
         raise CliError(f"--spin-us must be in [0, period), got {args.spin_us!r}")
     if args.sensor_timeout_cycles < 1:
@@ -182,9 +184,9 @@ def register(subparsers) -> None:
     p.add_argument("--period-s", type=float, required=True, metavar="S", help="the loop period to test, e.g. 0.001")
     p.add_argument("--seconds", type=float, default=2.0, metavar="N",
                    help="measurement time per configuration (default 2)")
-    p.add_argument("--spin-us", type=float, default=200.0 if (os.cpu_count() or 1) >= 2 else 0.0, metavar="US",
+    p.add_argument("--spin-us", type=float, default=None, metavar="US",
                    help="spin for the last US microseconds before each deadline, as the drive does "
-                        "(default 200 on two or more CPUs, else 0)")
+                        "(default 200, at most a fifth of the period, on two or more CPUs; else 0)")
     p.add_argument("--cpu", action="append", metavar="N|all",
                    help="pin to CPU N for a measurement (repeatable; 'all': each CPU this process may use in turn)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
