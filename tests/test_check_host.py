@@ -262,32 +262,38 @@ class _StallingDriveBus:
     this process, so the controller's supervision sees the gap first."""
 
     channel_info = "virtual drive in this process"
+    # (a stall of both sides: frames stop, and this process itself is not running)
 
     def __init__(self, stall_after_s: float, stall_s: float) -> None:
         from sim_target.node import DriveNode
 
-        self.node = DriveNode(None, T, "realtime")
+        # the drive's own supervision is not under test here: a generous command timeout
+        self.node = DriveNode(None, T, "realtime", command_timeout_s=1.0)
         self.queue: list = []
         self.next_tick = None
+        self.last_tick = None
         self.stall_after_s, self.stall_s = stall_after_s, stall_s
         self.active_since = None
         self.stalled = False
 
-    def _push(self, frames):
+    def _push(self, frames, stamp=None):
         import can
 
-        now = time.time()
-        self.queue += [can.Message(arbitration_id=a, data=d, is_extended_id=False, timestamp=now) for a, d in frames]
+        stamp = time.time() if stamp is None else stamp
+        self.queue += [can.Message(arbitration_id=a, data=d, is_extended_id=False, timestamp=stamp)
+                       for a, d in frames]
 
     def _tick(self):
+        # Ticks on an exact schedule, stamped with their deadline (as a kernel timestamps a
+        # frame when it arrives): a late recv of this loaded machine delays the frames but
+        # not their times, so only the stall below trips the supervision.
         now = time.time()
         if self.next_tick is None:
             self.next_tick = now
-        if now >= self.next_tick:
-            self._push(self.node.on_tick(now))
+        while now >= self.next_tick:
+            self.last_tick = self.next_tick
+            self._push(self.node.on_tick(self.next_tick), self.next_tick)
             self.next_tick += T
-            if now > self.next_tick:  # behind: skip the missed ticks, as the real drive does
-                self.next_tick = now + T
 
     def recv(self, timeout=None):
         end = time.time() + (timeout or 0.0)
@@ -308,8 +314,9 @@ class _StallingDriveBus:
                 return None
             time.sleep(min(end - now, max(0.0, self.next_tick - now), 2e-4))
 
-    def send(self, msg):
-        self._push(self.node.on_frame(msg.arbitration_id, bytes(msg.data), time.time()))
+    def send(self, msg):  # on the drive's clock: just after its last tick
+        t = (self.last_tick if self.last_tick is not None else time.time()) + 1e-5
+        self._push(self.node.on_frame(msg.arbitration_id, bytes(msg.data), t), t)
 
     def fileno(self):
         raise NotImplementedError
