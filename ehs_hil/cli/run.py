@@ -223,6 +223,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
 
 
 HOST_STALL_FAULTS = ("SENSOR_TIMEOUT", "STATUS_TIMEOUT")
+# faults a host that cannot keep time can cause (the drive's COMMAND_TIMEOUT/LATE arrive as DRIVE_FAULT)
+TIMING_FAULTS = (*HOST_STALL_FAULTS, "MODE_MISMATCH", "DRIVE_FAULT")
 
 
 def name_host_stall(session, shell: dict) -> dict | None:
@@ -440,6 +442,10 @@ def _cmd(args: argparse.Namespace) -> int:
         stall = saved.extra.get("host_stall") or {}
         if stall.get("named_host_stall"):
             print(f"ehs-hil run: {stall['text']}", file=sys.stderr)
+        elif host_check and host_check["level"] != "ok" and session.fault.kind in TIMING_FAULTS:
+            print(f"ehs-hil run: the start-up host check found this host {host_check['level']}: this timing fault "
+                  "may be the host's, not the bus's, the drive's or the configuration's (`ehs-hil check-host`)",
+                  file=sys.stderr)
         print(f"ehs-hil run: {session.fault.message}", file=sys.stderr)
     elif session.stop_signal is not None:
         confirmed = session.drive_status is not None and session.drive_status.drive_state.name in ("DISABLED", "INIT")
