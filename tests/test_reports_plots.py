@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +22,7 @@ from ehs_hil.cli.simulate import run_one  # noqa: E402
 from ehs_hil.paper import PAPER_CLAIMS  # noqa: E402
 from ehs_hil.params import SensorParams, SystemParams  # noqa: E402
 from ehs_hil.plotting import paper_figure, run_figure  # noqa: E402
-from ehs_hil.results import Result, metric_unit, save_result, sensor_label  # noqa: E402
+from ehs_hil.results import metric_unit, save_result, sensor_label  # noqa: E402
 
 T = 1e-3
 STEP_S, RAMP_S = 0.5, 2.0
