@@ -54,10 +54,12 @@ __all__ = [
     "replay",
 ]
 
-INPUT_MESSAGES = ("PositionFeedback", "PressureFeedback", "DriveStatus")
+INPUT_MESSAGES = ("PositionFeedback", "PressureFeedback", "DriveStatus", "SessionAnswer")
 OUTPUT_MESSAGES = ("DriveCommand", "ControllerDiagTracking", "ControllerDiagObserver",
-                   "ControllerDiagAdaptation", "ControllerDiagTiming")
-VERDICT_MESSAGES = OUTPUT_MESSAGES[:4]  # deterministic: the verdict; ControllerDiagTiming is reported only
+                   "ControllerDiagAdaptation", "ControllerDiagTiming", "SessionRequest")
+# deterministic: the verdict; ControllerDiagTiming (the shell's clock) and SessionRequest
+# (re-sent on wall time until answered) are reported only
+VERDICT_MESSAGES = OUTPUT_MESSAGES[:4]
 
 
 class ReplayError(Exception):
@@ -395,7 +397,7 @@ def _compare(name: str, rec: list[_Out], rep: list[_Out], codec, fid: int, t0: f
             if a is not None and b is not None:
                 lat.append(abs(a.latency_us - b.latency_us))
         out["max_abs_latency_diff_us"] = max(lat) if lat else None
-        out["in_verdict"] = False
+    out["in_verdict"] = name in VERDICT_MESSAGES
     out["first_divergence"] = first
     return out
 

@@ -86,7 +86,11 @@ from .protocol import (
     DriveStatus,
     E2ESession,
     FaultCode,
+    PlantState,
+    SessionRequest,
+    SessionResult,
     control_word,
+    describe_wire_identity,
     sample_echo_for,
 )
 from .scenarios import Scenario
@@ -103,6 +107,9 @@ ARM_RETRY_SAMPLES = 25  # > status gap (10) + cyclic status (10) + slack
 MAX_FAULT_RESETS = 3
 MODE_CHECK_SAMPLES = 32
 SAMPLE_MODULO = 65536
+SESSION_REQUEST_INTERVAL_S = 0.05  # re-send an unanswered SessionRequest (the DBC's GenMsgDelayTime)
+# faults that are bad input (the two sides do not speak the same protocol): exit 2
+USAGE_FAULTS = ("PROTOCOL_MISMATCH",)
 
 _DISABLE = control_word(Command.DISABLE)
 _HOLD = control_word(Command.HOLD)
@@ -200,6 +207,7 @@ class ControllerSession:
         mode: str = "realtime",
         codec: Codec | None = None,
         limits: SessionLimits | None = None,
+        session_id: int | None = None,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, not {mode!r}")
@@ -219,7 +227,19 @@ class ControllerSession:
         self._pos_id = codec.frame_id("PositionFeedback")
         self._press_id = codec.frame_id("PressureFeedback")
         self._status_id = codec.frame_id("DriveStatus")
+        self._answer_id = codec.frame_id("SessionAnswer")
         self.command_id = codec.frame_id("DriveCommand")
+        # session: id chosen when the drive's first DriveStatus shows which one it serves
+        # (a different one, so the drive resets); fixed when given (replay of a log)
+        if session_id is not None and not 1 <= int(session_id) <= 255:
+            raise ValueError(f"session_id must be in 1..255, got {session_id!r}")
+        self.session_id: int = 0 if session_id is None else int(session_id)
+        self._session_fixed = session_id is not None
+        self.identity = codec.identity
+        self.session_answer = None  # the drive's accepted SessionAnswer
+        self._request_s: float | None = None
+        self._bound = False  # a DriveStatus of our session arrived: its feedback is ours
+        self._wrong_session_run = 0
         # Receive timeouts from the DBC's cycle times (GenMsgCycleTime), which describe the
         # 1 ms design: at another loop period every frame's cycle scales with it.
         base = codec.cycle_time_s("DriveCommand") or 1e-3
@@ -271,6 +291,7 @@ class ControllerSession:
             "stale_samples": 0, "lost_samples": 0, "unpaired_frames": 0, "resent_commands": 0,
             "saturated_commands": 0, "rate_limited_commands": 0, "status_frames": 0,
             "fault_resets": 0, "rejected_frames": 0, "max_invalid_run": 0,
+            "session_requests": 0, "frames_before_session": 0, "wrong_session_frames": 0,
         }
         self._timing = _TimingRecorder(self.period_s, streaming=limit is not None)
         self._missed = 0
@@ -290,6 +311,8 @@ class ControllerSession:
 
     @property
     def exit_status(self) -> int:
+        if self.fault is not None and self.fault.kind in USAGE_FAULTS and self.stop_signal is None:
+            return 2
         if self.stop_signal == "SIGINT":
             return 130
         if self.stop_signal == "SIGTERM":
@@ -308,6 +331,10 @@ class ControllerSession:
         if self.finished:
             return []
         decoded = self.e2e.decode(arbitration_id, data)
+        if not self._bound and arbitration_id in (self._pos_id, self._press_id):
+            # feedback before the drive confirmed our session: the previous session's
+            self.counters["frames_before_session"] += 1
+            return []
         if arbitration_id == self._pos_id:
             if decoded.record is None:
                 return self._note_rejected(decoded, arbitration_id, arrival_s)
@@ -329,9 +356,84 @@ class ControllerSession:
             if decoded.record is None:
                 return self._note_rejected(decoded, arbitration_id, arrival_s)
             self._invalid_run[arbitration_id] = 0
+            st = decoded.record
+            if not self._bound:
+                return self._on_status_before_session(st, arrival_s)
+            if st.session_id != self.session_id:
+                return self._on_wrong_session(st, arrival_s)
+            self._wrong_session_run = 0
             self._last_status_s = arrival_s
-            return self._on_status(decoded.record, arrival_s)
+            return self._on_status(st, arrival_s)
+        if arbitration_id == self._answer_id and decoded.record is not None:
+            return self._on_answer(decoded.record, arrival_s)
         return []
+
+    # -- session handshake --------------------------------------------------------
+
+    def _request(self, now_s: float) -> list[tuple[int, bytes]]:
+        self._request_s = now_s
+        self.counters["session_requests"] += 1
+        kind, fingerprint = self.identity.wire
+        return [self.e2e.encode(SessionRequest(self.session_id, fingerprint, kind))]
+
+    def _on_status_before_session(self, st: DriveStatus, now_s: float) -> list[tuple[int, bytes]]:
+        if self.phase is not Phase.CONNECTING:
+            return []
+        if self.session_answer is not None and st.session_id == self.session_id:
+            self._bound = True
+            self._last_status_s = now_s
+            return self._on_status(st, now_s)
+        self.counters["frames_before_session"] += 1
+        if self._request_s is None:  # the drive is there: open a session it does not serve yet
+            if not self._session_fixed:
+                self.session_id = st.session_id % 255 + 1  # 1..255, never the drive's current one
+            return self._request(now_s)
+        return []
+
+    def _on_answer(self, answer, now_s: float) -> list[tuple[int, bytes]]:
+        if self.phase is not Phase.CONNECTING or self._request_s is None:
+            return []
+        if answer.session_id != self.session_id:
+            self.counters["wrong_session_frames"] += 1
+            return []
+        mine = self.identity
+        theirs = describe_wire_identity(answer.identity_kind, answer.fingerprint)
+        if answer.result == SessionResult.PROTOCOL_MISMATCH or not mine.matches(answer.identity_kind,
+                                                                               answer.fingerprint):
+            return self._fault("PROTOCOL_MISMATCH", f"the drive speaks protocol {theirs}, this controller "
+                               f"{mine.text} ({mine.source}): both sides need the same DBC; nothing was armed",
+                               now_s)
+        if answer.result == SessionResult.BUSY:
+            return self._fault("SESSION_BUSY", f"the drive refused session {self.session_id}: it is armed by "
+                               f"another controller", now_s)
+        if answer.result != SessionResult.ACCEPTED:
+            return self._fault("SESSION_REFUSED", f"the drive answered session {self.session_id} with result "
+                               f"{answer.result}", now_s)
+        if self.session_answer is None:
+            self.session_answer = answer
+            if answer.plant_state == PlantState.KEPT:
+                self.warnings.append("the drive kept its plant state from an earlier session (target "
+                                     "--keep-plant-state): this run does not start from the initial state")
+        return []
+
+    def _on_wrong_session(self, st: DriveStatus, now_s: float) -> list[tuple[int, bytes]]:
+        """A DriveStatus of another session after ours was confirmed: rejected and counted;
+        `max_invalid_frames` in a row: the drive serves someone else now."""
+        self.counters["wrong_session_frames"] += 1
+        self.e2e.violations["WRONG_SESSION"] += 1
+        self._rejected_since["WRONG_SESSION"] = self._rejected_since.get("WRONG_SESSION", 0) + 1
+        self._wrong_session_run += 1
+        if self._wrong_session_run >= self.limits.max_invalid_frames:
+            return self._fault("SESSION_LOST", f"the drive reports session {st.session_id}, not ours "
+                               f"({self.session_id}), {self._wrong_session_run} times in a row", now_s)
+        return []
+
+    def session_summary(self) -> dict[str, Any]:
+        a = self.session_answer
+        plant = None if a is None else ("kept" if a.plant_state == PlantState.KEPT else "fresh")
+        return {"id": self.session_id, "identity": self.identity.to_dict(),
+                "drive_identity": None if a is None else describe_wire_identity(a.identity_kind, a.fingerprint),
+                "accepted": a is not None, "plant": plant}
 
     def on_tick(self, now_s: float) -> list[tuple[int, bytes]]:
         if self._first_s is None:
@@ -342,9 +444,15 @@ class ControllerSession:
         lim = self.limits
         if phase is Phase.CONNECTING:
             if now_s - self._first_s > lim.connect_timeout_s:
+                if self._request_s is not None:
+                    return self._fault("CONNECT_TIMEOUT", f"the drive did not open session {self.session_id} "
+                                       f"within {lim.connect_timeout_s:g} s (no SessionAnswer, or no DriveStatus "
+                                       f"of the session after it): does it run this protocol version?")
                 return self._fault("CONNECT_TIMEOUT",
                                    f"no DriveStatus within {lim.connect_timeout_s:g} s: is `ehs-hil target` "
                                    f"running on this bus (same interface, channel and --mode)?")
+            if self._request_s is not None and now_s - self._request_s >= SESSION_REQUEST_INTERVAL_S:
+                return self._request(now_s)  # unanswered (lost, or the drive was busy): again
             return []
         ref = self._last_sample_s if self._last_sample_s is not None else self._phase_s
         elapsed = now_s - ref
@@ -439,7 +547,7 @@ class ControllerSession:
     def _command(self, word: int, valve_v: float, echo: int = 0) -> tuple[int, bytes]:
         """A DriveCommand; `echo`: sample_echo_for(the sample it answers), 0 for the null
         command of a fault or a stop (answers no sample, so the drive never rejects it as late)."""
-        cmd = DriveCommand(word, valve_v, echo)
+        cmd = DriveCommand(word, valve_v, echo, self.session_id)
         self._last_word = word
         self._last_command = cmd
         return self.e2e.encode(cmd)
@@ -692,6 +800,7 @@ class ControllerSession:
                 "trace_limit": self.limits.trace_limit,
             },
             "drive_rejected_frames": None if self.drive_status is None else self.drive_status.rejected_frames,
+            "session": self.session_summary(),
         }
 
 

@@ -41,6 +41,10 @@ class DriveStateMachine:
             raise ValueError("max_invalid_frames must be >= 1")
         self.command_timeout_s = command_timeout_s
         self.max_invalid_frames = max_invalid_frames
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to power-up (INIT, nothing counted): a new session on a drive not in FAULT."""
         self._state = DriveState.INIT
         self._fault_code = FaultCode.NONE
         self._valve_command_v = 0.0

@@ -69,15 +69,20 @@ from typing import Any
 
 from ehs_hil.params import SystemParams
 from ehs_hil.protocol import (
+    SESSION_NONE,
     Codec,
     DriveState,
     DriveStatus,
     E2ESession,
     E2EStatus,
     FaultCode,
-    echo_lag,
+    PlantState,
     PositionFeedback,
     PressureFeedback,
+    SessionAnswer,
+    SessionResult,
+    describe_wire_identity,
+    echo_lag,
     status_word,
 )
 from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
@@ -128,6 +133,7 @@ class DriveNode:
         status_min_gap: int = 10,
         resend_interval_s: float = DEFAULT_RESEND_INTERVAL_S,
         internal_dt_s: float | None = None,
+        keep_plant_state: bool = False,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, not {mode!r}")
@@ -141,7 +147,8 @@ class DriveNode:
             command_timeout_s = (DEFAULT_COMMAND_TIMEOUT_S["lockstep"] if self.lockstep
                                  else DEFAULT_COMMAND_TIMEOUT_CYCLES * self.period_s)
         self.command_timeout_s = float(command_timeout_s)
-        self.plant = CylinderPlant(self.params, internal_dt_s or DEFAULT_INTERNAL_DT_S)
+        self._internal_dt_s = internal_dt_s or DEFAULT_INTERNAL_DT_S
+        self.plant = CylinderPlant(self.params, self._internal_dt_s)
         self.machine = DriveStateMachine(self.command_timeout_s, max_invalid_frames)
         self.e2e = E2ESession.drive(codec or Codec(), max_delta_counter=max_delta_counter)
         self.status_every = int(status_every)
@@ -173,10 +180,22 @@ class DriveNode:
         self._first_command_offset_s: float | None = None
         self._reported_delay_s = 0.0 if self.lockstep else COMMAND_DELAY_MAX_S
         self._command_id = self.e2e.codec.frame_id("DriveCommand")
+        # sessions (SessionRequest / SessionAnswer, module docstring)
+        self._request_id = self.e2e.codec.frame_id("SessionRequest")
+        self.identity = self.e2e.codec.identity
+        self.keep_plant_state = bool(keep_plant_state)
+        self.session_id = SESSION_NONE
+        self.sessions_opened = 0
+        self.sessions_refused = {r.name: 0 for r in SessionResult if r is not SessionResult.ACCEPTED}
+        self.commands_wrong_session = 0  # valid frames of another session: ignored
+        self.session_history: list[dict[str, Any]] = []  # the last 100 sessions opened or refused
+        self.notices: list[str] = []  # one line each for the shell to print (refused sessions)
 
     # -- inputs -------------------------------------------------------------------
 
     def on_frame(self, arbitration_id: int, data: bytes, now_s: float) -> list[Frame]:
+        if arbitration_id == self._request_id and not self.stopped:
+            return self._on_session_request(data, now_s)
         if self.stopped or arbitration_id != self._command_id:
             if not self.stopped:
                 self.e2e.decode(arbitration_id, data)  # counts unknown IDs, ignores the rest
@@ -190,6 +209,12 @@ class DriveNode:
             self._note_state()
             return self._status(spontaneous_only=True)
         cmd = decoded.record
+        if cmd.session_id != self.session_id:
+            # a frame of an earlier session or of a second controller: not a command (no
+            # refresh of the command timeout), counted
+            self.commands_wrong_session += 1
+            self.e2e.violations["WRONG_SESSION"] += 1
+            return []
         lag = echo_lag(cmd.sample_echo, self.cycle % SAMPLE_INDEX_MODULO)
         if lag is not None and lag > self.max_command_lag:
             # it answers a sample too old: ignored, as if not received (no refresh of the
@@ -248,8 +273,78 @@ class DriveNode:
             return []
         self.stopped = True
         record = DriveStatus(status_word(DriveState.DISABLED), int(FaultCode.NONE), DriveState.DISABLED,
-                             0.0, min(15, self.machine.rejected_frames))
+                             0.0, min(15, self.machine.rejected_frames), self.session_id)
         return [self.e2e.encode(record)]
+
+    def _on_session_request(self, data: bytes, now_s: float) -> list[Frame]:
+        """SessionRequest: open the session (fresh plant), re-answer it, or refuse it."""
+        self.e2e.checkers[self._request_id].reset()  # idempotent request: any counter is fresh
+        decoded = self.e2e.decode(self._request_id, data)
+        req = decoded.record
+        if req is None:
+            return []
+        ident = self.identity
+        if req.session_id == SESSION_NONE:
+            self.e2e.violations["MALFORMED"] += 1
+            return []
+        if not ident.matches(req.identity_kind, req.fingerprint):
+            return self._refuse(req, SessionResult.PROTOCOL_MISMATCH, (
+                f"refused session {req.session_id}: the controller's protocol is "
+                f"{describe_wire_identity(req.identity_kind, req.fingerprint)}, this drive's {ident.text} "
+                f"({ident.source}); both sides need the same DBC. Valve stays null."))
+        if req.session_id == self.session_id:
+            return [self._answer(req.session_id, SessionResult.ACCEPTED)] + self._status(force=True)
+        if self.machine.state in (DriveState.HOLD, DriveState.ACTIVE):
+            return self._refuse(req, SessionResult.BUSY, (
+                f"refused session {req.session_id}: armed ({self.machine.state.name}) in session "
+                f"{self.session_id}"))
+        self._open_session(req.session_id)
+        out = [self._answer(req.session_id, SessionResult.ACCEPTED)] + self._status(force=True)
+        if self.lockstep:  # the first sample of the session right away (the controller arms on samples)
+            self._last_send_s = now_s
+            out += self._sensor_frames()
+        return out
+
+    def _refuse(self, req, result: SessionResult, text: str) -> list[Frame]:
+        self.sessions_refused[result.name] += 1
+        if not any(h["session_id"] == req.session_id and h["result"] == result.name
+                   for h in self.session_history[-3:]):
+            self.notices.append(text)  # once per refused session, not per re-sent request
+        self._history({"session_id": req.session_id, "result": result.name,
+                       "controller_identity": describe_wire_identity(req.identity_kind, req.fingerprint)})
+        return [self._answer(req.session_id, result)]
+
+    def _answer(self, session_id: int, result: SessionResult) -> Frame:
+        plant = PlantState.KEPT if self.keep_plant_state else PlantState.FRESH
+        return self.e2e.encode(SessionAnswer(session_id, int(result), int(plant), self.identity.fingerprint,
+                                             self.identity.code))
+
+    def _history(self, entry: dict[str, Any]) -> None:
+        self.session_history.append(entry)
+        del self.session_history[:-100]
+
+    def _open_session(self, session_id: int) -> None:
+        """A new session: the drive as at power-up (plant in its initial state unless
+        `keep_plant_state`, state machine back to INIT unless in FAULT, sample index 0,
+        command E2E reference forgotten). A latched FAULT stays: the controller resets it."""
+        self.session_id = session_id
+        self.sessions_opened += 1
+        if not self.keep_plant_state:
+            self.plant = CylinderPlant(self.params, self._internal_dt_s)
+            self.cycle = 0
+            self._integrated_s = 0.0
+            self._sample = self.plant.sample()
+        if self.machine.state is not DriveState.FAULT:
+            self.machine.reset()
+        self.e2e.checkers[self._command_id].reset()
+        self.late_run = 0
+        self._first_command_offset_s = None
+        self._last_state = self.machine.state
+        self._status_pending = True
+        self._last_spontaneous = -(10**9)
+        self._history({"session_id": session_id, "result": "ACCEPTED",
+                       "plant": "kept" if self.keep_plant_state else "fresh",
+                       "state": self.machine.state.name})
 
     # -- state --------------------------------------------------------------------
 
@@ -267,7 +362,8 @@ class DriveNode:
 
     def status_record(self) -> DriveStatus:
         m = self.machine
-        return DriveStatus(m.status_word, int(m.fault_code), m.state, m.valve_setpoint_v, min(15, m.rejected_frames))
+        return DriveStatus(m.status_word, int(m.fault_code), m.state, m.valve_setpoint_v, min(15, m.rejected_frames),
+                           self.session_id)
 
     # -- internals ----------------------------------------------------------------
 
@@ -333,6 +429,7 @@ def run_target(args: Any) -> int:
     import can
 
     from ehs_hil.params import load_params
+    from ehs_hil.protocol import DRIVE_RECEIVES
     from ehs_hil.recording import FrameRecorder, sidecar_base
     from ehs_hil.transport import bus_kwargs_from_args, open_bus, receive_filters
 
@@ -340,10 +437,11 @@ def run_target(args: Any) -> int:
     codec = Codec(getattr(args, "dbc", None))
     mode = args.mode
     node = DriveNode(params, args.period_s, mode, codec, args.command_timeout_s,
-                     max_late_commands=getattr(args, "max_late_commands", None) or 25)
+                     max_late_commands=getattr(args, "max_late_commands", None) or 25,
+                     keep_plant_state=bool(getattr(args, "keep_plant_state", False)))
     gc.collect()
     gc.freeze()  # keep collector pauses short in the loop
-    bus = open_bus(**bus_kwargs_from_args(args), can_filters=receive_filters(["DriveCommand"], codec))
+    bus = open_bus(**bus_kwargs_from_args(args), can_filters=receive_filters(list(DRIVE_RECEIVES), codec))
     recorder = FrameRecorder(  # writes after a command arrives, while both loops wait (recording.py)
         args.log, max_bytes=getattr(args, "log_max_bytes", 0), wake_on="rx", sidecar=sidecar_base(
             "target", mode=mode, period_s=args.period_s, params=params.to_dict(), params_file=args.params,
@@ -360,7 +458,8 @@ def run_target(args: Any) -> int:
     stop = _Stop()
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     print(f"ehs-hil target: virtual drive on {bus.channel_info}, mode {mode}, period "
-          f"{args.period_s * 1e3:g} ms, command timeout {node.command_timeout_s * 1e3:g} ms"
+          f"{args.period_s * 1e3:g} ms, command timeout {node.command_timeout_s * 1e3:g} ms, protocol "
+          f"{node.identity.text}, plant {'kept across sessions' if node.keep_plant_state else 'fresh per session'}"
           + (f", log {args.log}" if args.log else ""), file=sys.stderr, flush=True)
     from ehs_hil.session import StreamStats
 
@@ -387,6 +486,10 @@ def run_target(args: Any) -> int:
         if msg.is_error_frame or msg.is_remote_frame:
             return
         send(node.on_frame(msg.arbitration_id, msg.data, time.time()))
+        if node.notices:
+            for text in node.notices:
+                print(f"ehs-hil target: {text}", file=sys.stderr, flush=True)
+            node.notices.clear()
 
     end = time.perf_counter() + args.duration_s if args.duration_s else math.inf
     try:
@@ -409,7 +512,10 @@ def run_target(args: Any) -> int:
                     "duration" if time.perf_counter() >= end else "bus error"),
                 "cycles": node.cycle, "state": m.state.name, "fault_code": m.fault_code.name,
                 "commands_applied": node.commands_applied, "commands_rejected": node.commands_rejected,
-                "resends": node.resends, "e2e_violations": dict(node.e2e.violations)},
+                "resends": node.resends, "e2e_violations": dict(node.e2e.violations),
+                "session_id": node.session_id, "sessions_opened": node.sessions_opened,
+                "sessions_refused": dict(node.sessions_refused), "plant": "kept" if node.keep_plant_state else "fresh",
+                "commands_wrong_session": node.commands_wrong_session},
                 "shell": {k: v for k, v in stats.items() if k != "lateness_s"}})
         bus.shutdown()
         for s, handler in previous.items():
@@ -421,7 +527,11 @@ def run_target(args: Any) -> int:
                    + (f" fault {node.machine.fault_code.name}" if node.machine.fault_code else "")
                    + f"; commands {node.commands_applied} applied, {node.commands_rejected} rejected"
                    + (f", {node.commands_late} a period late" if node.commands_late else "")
-                   + (f", {node.commands_stale} stale (ignored)" if node.commands_stale else ""))
+                   + (f", {node.commands_stale} stale (ignored)" if node.commands_stale else "")
+                   + (f", {node.commands_wrong_session} of another session (ignored)"
+                      if node.commands_wrong_session else "")
+                   + f"; sessions {node.sessions_opened} opened"
+                   + "".join(f", {n} refused {k}" for k, n in node.sessions_refused.items() if n))
         if late.n:
             summary += (f"; tick lateness p50 {late.percentile(50):.0f} us, p99 "
                         f"{late.percentile(99):.0f} us, max {late.max:.0f} us, "
@@ -451,6 +561,11 @@ def drive_stats(node: DriveNode, stats: dict | None = None, stop: str | None = N
                 "ignored_frames": node.e2e.ignored,
                 "statuses": {s.name: n for c in node.e2e.checkers.values() for s, n in c.counters.items()}},
         "stopped_by": stop,
+        "session": {"id": node.session_id, "identity": node.identity.to_dict(),
+                    "plant": "kept" if node.keep_plant_state else "fresh",
+                    "sessions_opened": node.sessions_opened, "sessions_refused": dict(node.sessions_refused),
+                    "commands_wrong_session": node.commands_wrong_session,
+                    "history": list(node.session_history)},
     }
     if stats is not None:
         late = stats.get("lateness_us")

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from ehs_hil import scenarios
 from ehs_hil.controller import AdaptiveLuGreController, Measurement, PIDController
 from ehs_hil.params import SensorParams, SystemParams
-from ehs_hil.protocol import Codec, DriveState, DriveStatus, E2ESession, PositionFeedback, PressureFeedback
+from ehs_hil.protocol import SessionAnswer, Codec, DriveState, DriveStatus, E2ESession, PositionFeedback, PressureFeedback
 from ehs_hil.session import ControllerSession, Phase
 from sim_target.faultlab import run_lab
 
@@ -141,12 +141,18 @@ def _state(ctl: AdaptiveLuGreController):
 
 
 def _feed(session, drv, k, state, x, t):
-    frames = [drv.encode(DriveStatus(_word(state), 0, state, 0.0, 0))] if k % 10 == 0 else []
+    # a drive that opens the session the controller asks for (SessionRequest -> SessionAnswer)
+    sid = session.session_id if session.session_answer is not None else 0
+    frames = [drv.encode(DriveStatus(_word(state), 0, state, 0.0, 0, sid))] if k % 10 == 0 else []
     frames += [drv.encode(PositionFeedback(x, k % 65536)), drv.encode(PressureFeedback(1e7, 1e7, 2.1e7))]
     out = []
     for f in frames:
         out += session.on_frame(*f, t)
     out += session.on_tick(t)
+    for aid, data in out:
+        if aid == CODEC.frame_id("SessionRequest"):
+            req = CODEC.decode(aid, data).record
+            session.on_frame(*drv.encode(SessionAnswer(req.session_id, 0, 0, req.fingerprint, req.identity_kind)), t)
     return out
 
 

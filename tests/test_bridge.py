@@ -35,6 +35,7 @@ from ehs_hil.cli.run import run_session  # noqa: E402
 from ehs_hil.controller import Measurement, make_controller  # noqa: E402
 from ehs_hil.params import SystemParams  # noqa: E402
 from ehs_hil.protocol import (  # noqa: E402
+    DRIVE_SENDS,
     Codec,
     Command,
     DriveCommand,
@@ -120,7 +121,7 @@ def run_controller(bus_kwargs: dict, scenario, kind: str, mode: str, limits: Ses
     session = ControllerSession(params, kind, scenario, T, mode, CODEC, limits)
     bus = open_bus(**bus_kwargs, can_filters=[
         {"can_id": ID[n], "can_mask": 0x7FF, "extended": False}
-        for n in ("PositionFeedback", "PressureFeedback", "DriveStatus")])
+        for n in DRIVE_SENDS])
     try:
         run_session(session, bus, spin_s=spin_s, auto_delay=auto_delay)
     finally:
@@ -346,16 +347,17 @@ def test_controller_rejects_bad_sensor_frames_and_faults_within_three_cycles():
     session = ControllerSession(SystemParams(), "compensated", sc, T, "realtime", CODEC)
     now = 0.0
     corrupt_from = None
+    answers = []  # what the drive sent in answer to a frame (session handshake, status): next cycle
     for cycle in range(2000):
         now = cycle * T
-        frames = node.on_tick(now)
+        frames, answers = answers + node.on_tick(now), []
         if session.phase is Phase.RUNNING and session._k >= 50 and corrupt_from is None:
             corrupt_from = now
         for fid, data in frames:
             if corrupt_from is not None and fid == ID["PositionFeedback"]:
                 data = bytes([data[0] ^ 0xFF]) + data[1:]  # bad CRC from now on
             for f in session.on_frame(fid, data, now + 50e-6):
-                node.on_frame(*f, now + 100e-6)
+                answers += node.on_frame(*f, now + 100e-6)
         session.on_tick(now + 0.5 * T)
         if session.finished:
             break

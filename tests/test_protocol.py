@@ -19,6 +19,8 @@ from ehs_hil.protocol import (
     DriveCommand,
     DriveState,
     DriveStatus,
+    SessionAnswer,
+    SessionRequest,
     E2EChecker,
     E2EProtector,
     E2ESession,
@@ -165,6 +167,9 @@ SAMPLES = [
     ControllerDiagAdaptation(sigma0_hat_n_per_m=1.2e5, sigma1_hat_ns_per_m=759.3,
                              beta_hat_ns_per_m=783.8),
     ControllerDiagTiming(loop_period_us=1003, latency_us=210, missed_deadlines=2),
+    DriveCommand(control_word=0x0003, valve_command_v=1.0, sample_echo=4, session_id=200),
+    SessionRequest(session_id=17, fingerprint=0xDEADBEEF, identity_kind=1),
+    SessionAnswer(session_id=17, result=1, plant_state=0, fingerprint=0x01020304, identity_kind=1),
 ]
 
 
@@ -192,7 +197,7 @@ def test_round_trip_every_message(codec, record):
 
 def test_ids_order_command_feedback_status_diagnostics(codec):
     ids = [codec.frame_id(n) for n in (
-        "DriveCommand", "PositionFeedback", "PressureFeedback", "DriveStatus",
+        "DriveCommand", "SessionRequest", "PositionFeedback", "PressureFeedback", "DriveStatus", "SessionAnswer",
         "ControllerDiagTracking", "ControllerDiagObserver", "ControllerDiagAdaptation",
         "ControllerDiagTiming")]
     assert ids == sorted(ids) and len(set(ids)) == len(ids)
@@ -204,17 +209,20 @@ def _finite(lo, hi):
 
 
 RECORDS = st.one_of(
-    st.builds(DriveCommand, st.integers(0, 0xFFFF), _finite(-21.4, 21.4)),
+    st.builds(DriveCommand, st.integers(0, 0xFF), _finite(-21.4, 21.4), st.integers(0, 15), st.integers(0, 255)),
+    st.builds(SessionRequest, st.integers(0, 255), st.integers(0, 2**32 - 1), st.integers(0, 15)),
+    st.builds(SessionAnswer, st.integers(0, 255), st.integers(0, 15), st.integers(0, 15),
+              st.integers(0, 2**32 - 1), st.integers(0, 15)),
     st.builds(PositionFeedback, _finite(-2.1, 2.1), st.integers(0, 0xFFFF)),
     st.builds(PressureFeedback, _finite(0, 32.7e6), _finite(0, 32.7e6), _finite(0, 32.7e6)),
-    st.builds(DriveStatus, st.integers(0, 0xFFFF), st.integers(0, 15),
-              st.sampled_from(DriveState), _finite(-16.7, 16.7), st.integers(0, 15)),
+    st.builds(DriveStatus, st.integers(0, 0xFF), st.integers(0, 15),
+              st.sampled_from(DriveState), _finite(-16.7, 16.7), st.integers(0, 15), st.integers(0, 255)),
     st.builds(ControllerDiagTracking, _finite(-0.083, 0.083), _finite(-3276, 3276),
               st.integers(0, 4095)),
     st.builds(ControllerDiagObserver, _finite(-5.2e-3, 5.2e-3), _finite(-5.2e-3, 5.2e-3),
               st.integers(0, 4095)),
-    st.builds(ControllerDiagAdaptation, _finite(-1.04e6, 1.04e6), _finite(-3276, 3276),
-              _finite(-3276, 3276)),
+    st.builds(ControllerDiagAdaptation, _finite(-1.04e6, 1.04e6), _finite(-6553, 6553),
+              _finite(-6553, 6553)),
     st.builds(ControllerDiagTiming, st.integers(0, 65535), st.integers(0, 65535),
               st.integers(0, 2**20 - 1)),
 )

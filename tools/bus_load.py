@@ -10,7 +10,8 @@ unless --bitrate is given. Frame length with worst-case bit stuffing (classic CA
     extended ID:  67 + 8n + floor((54 + 8n - 1) / 4)  bits   (n = 8: 160)
 
 including the 3-bit intermission. Messages sent "CyclicAndSpontaneous" add at most one
-spontaneous frame per GenMsgDelayTime on top of their cycle. Exit status 1 when the
+spontaneous frame per GenMsgDelayTime on top of their cycle; "Spontaneous" ones (the
+session handshake) have no cycle and send at most one frame per GenMsgDelayTime. Exit status 1 when the
 worst case exceeds --limit-pct.
 """
 from __future__ import annotations
@@ -47,14 +48,14 @@ def bus_load(dbc_path: Path, bitrate: float | None = None) -> dict:
         db.dbc and "GenMsgSendType" in db.dbc.attribute_definitions) else []
     rows, cyclic_bps, event_bps = [], 0.0, 0.0
     for message in sorted(db.messages, key=lambda m: m.frame_id):
-        if not message.cycle_time:
-            raise SystemExit(f"{message.name}: no GenMsgCycleTime")
-        bits = frame_bits(message.length, message.is_extended_frame)
-        rate = 1000.0 / message.cycle_time
         send_type = _attribute(message, "GenMsgSendType", 0)
         send_type = send_types[send_type] if isinstance(send_type, int) and send_types else send_type
+        if not message.cycle_time and send_type != "Spontaneous":
+            raise SystemExit(f"{message.name}: no GenMsgCycleTime")
+        bits = frame_bits(message.length, message.is_extended_frame)
+        rate = 1000.0 / message.cycle_time if message.cycle_time else 0.0
         event_rate = 0.0
-        if send_type == "CyclicAndSpontaneous":
+        if send_type in ("CyclicAndSpontaneous", "Spontaneous"):
             delay_ms = _attribute(message, "GenMsgDelayTime", 0)
             if not delay_ms:
                 raise SystemExit(f"{message.name}: spontaneous without GenMsgDelayTime")

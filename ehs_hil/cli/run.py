@@ -285,7 +285,9 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
 
     gc.collect()
     gc.freeze()  # before the bus opens: a collection here would leave a backlog of stale frames
-    filters = receive_filters(("PositionFeedback", "PressureFeedback", "DriveStatus"), session.e2e.codec)
+    from ..protocol import DRIVE_SENDS
+
+    filters = receive_filters(DRIVE_SENDS, session.e2e.codec)  # sensors, status and the session answer
     bus = open_bus(**bus_kwargs, can_filters=filters)
     if faults:  # --fault: this process's frames pass a fault schedule (ehs_hil.faults), both directions
         from ..faults import FaultyBus

@@ -66,6 +66,9 @@ def register(subparsers) -> None:
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc); must hold the ehs-hil messages")
     p.add_argument("--max-late-commands", type=int, default=25, metavar="N",
                    help="FAULT COMMAND_LATE after N commands in a row applied a period late (default 25)")
+    p.add_argument("--keep-plant-state", action="store_true",
+                   help="keep the plant's state when a controller opens a new session (default: every session "
+                        "starts from the initial state); the run's result and --stats-json say which")
     p.add_argument("--stats-json", metavar="FILE",
                    help="at exit, write what the drive did as JSON (state, fault, commands, E2E counts, tick timing)")
     # spinning only pays where the controller has a CPU of its own

@@ -40,7 +40,10 @@ from .messages import (
     PositionFeedback,
     PressureFeedback,
     Record,
+    SessionAnswer,
+    SessionRequest,
 )
+from .identity import ProtocolIdentity, dbc_identity
 
 __all__ = [
     "DEFAULT_DBC_PATH",
@@ -50,6 +53,7 @@ __all__ = [
     "E2ESession",
     "CONTROLLER_SENDS",
     "DRIVE_SENDS",
+    "DRIVE_RECEIVES",
 ]
 
 log = logging.getLogger(__name__)
@@ -70,7 +74,8 @@ class _SignalSpec:
     length: int
     signed: bool
     bits: bool = False  # bit field: out of range encodes as 0 instead of saturating
-    max_scale: float | None = None  # resolution the physics needs (equations.md section 5)
+    max_scale: float | None = None  # resolution the physics needs (docs/protocol.md, Signals)
+    start: int | None = None  # pinned start bit (the session handshake: read before identities are compared)
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,9 +95,24 @@ _E2E_START_BITS = {"CRC": 8 * e2e.CRC_BYTE, "AliveCounter": 8 * e2e.COUNTER_BYTE
 _S = _SignalSpec
 _SPECS: tuple[_MessageSpec, ...] = (
     _MessageSpec("DriveCommand", DriveCommand, (
-        _S("control_word", "ControlWord", 16, False, bits=True),
+        _S("control_word", "ControlWord", 8, False, bits=True),
         _S("valve_command_v", "ValveCommand", 32, True, max_scale=1e-7),
         _S("sample_echo", "SampleEcho", 4, False),
+        _S("session_id", "SessionId", 8, False),
+    )),
+    # The handshake is pinned (start bits, scale 1, offset 0): both sides must read it
+    # alike before they compare their protocol identities.
+    _MessageSpec("SessionRequest", SessionRequest, (
+        _S("session_id", "SessionId", 8, False, start=16),
+        _S("fingerprint", "Fingerprint", 32, False, start=32),
+        _S("identity_kind", "IdentityKind", 4, False, start=12),
+    )),
+    _MessageSpec("SessionAnswer", SessionAnswer, (
+        _S("session_id", "SessionId", 8, False, start=16),
+        _S("result", "Result", 4, False, start=24),
+        _S("plant_state", "PlantState", 4, False, start=28),
+        _S("fingerprint", "Fingerprint", 32, False, start=32),
+        _S("identity_kind", "IdentityKind", 4, False, start=12),
     )),
     _MessageSpec("PositionFeedback", PositionFeedback, (
         _S("position_m", "Position", 32, True, max_scale=1e-8),
@@ -105,11 +125,12 @@ _SPECS: tuple[_MessageSpec, ...] = (
         _S("ps_pa", "PS", 16, False),
     )),
     _MessageSpec("DriveStatus", DriveStatus, (
-        _S("status_word", "StatusWord", 16, False, bits=True),
+        _S("status_word", "StatusWord", 8, False, bits=True),
         _S("fault_code", "FaultCode", 4, False),
         _S("drive_state", "DriveState", 4, False),
         _S("valve_actual_v", "ValveActual", 24, True, max_scale=1e-5),
         _S("rejected_frames", "RejectedFrames", 4, False),
+        _S("session_id", "SessionId", 8, False),
     )),
     _MessageSpec("ControllerDiagTracking", ControllerDiagTracking, (
         _S("tracking_error_m", "TrackingError", 24, True, max_scale=1e-8),
@@ -137,12 +158,14 @@ del _S
 # Which node sends what (the DBC senders must agree; checked at load).
 CONTROLLER_SENDS = (
     "DriveCommand",
+    "SessionRequest",
     "ControllerDiagTracking",
     "ControllerDiagObserver",
     "ControllerDiagAdaptation",
     "ControllerDiagTiming",
 )
-DRIVE_SENDS = ("PositionFeedback", "PressureFeedback", "DriveStatus")
+DRIVE_SENDS = ("PositionFeedback", "PressureFeedback", "DriveStatus", "SessionAnswer")
+DRIVE_RECEIVES = ("DriveCommand", "SessionRequest")
 
 # Fields decoded into an enum; a raw value outside it makes the frame malformed.
 _ENUM_FIELDS = {"drive_state": {int(s): s for s in DriveState}}
@@ -296,7 +319,9 @@ class Codec:
                 raise ProtocolError(
                     f"DBC {self.dbc_path.name}: {DATA_ID_ATTRIBUTE} {packer.data_id:#06x} is used "
                     f"by both {other} and {packer.name}")
-        log.debug("loaded %s: %d messages", self.dbc_path, len(self._by_name))
+        # what this side means by the frames: announced in the session handshake
+        self.identity: ProtocolIdentity = dbc_identity(self.database, str(self.dbc_path))
+        log.debug("loaded %s: %d messages, identity %s", self.dbc_path, len(self._by_name), self.identity.text)
 
     def _compile(self, spec: _MessageSpec) -> _Packer:
         try:
@@ -332,6 +357,10 @@ class Codec:
             e2e_start = _E2E_START_BITS.get(sig_spec.signal)
             if e2e_start is not None and signal.start != e2e_start:
                 raise ProtocolError(f"{here}: must start at bit {e2e_start} (E2E layout)")
+            if sig_spec.start is not None and (signal.start != sig_spec.start or signal.scale != 1
+                                               or signal.offset != 0):
+                raise ProtocolError(f"{here}: must start at bit {sig_spec.start} with scale 1 and "
+                                    f"offset 0 (session handshake layout)")
             if sig_spec.max_scale is not None and signal.scale > sig_spec.max_scale:
                 raise ProtocolError(
                     f"{here}: resolution {signal.scale:g} is coarser than the required "
@@ -411,7 +440,7 @@ class Codec:
 
 _VIOLATION_KINDS = tuple(
     s.name for s in E2EStatus if s not in (E2EStatus.OK, E2EStatus.INITIAL)
-) + ("UNKNOWN_ID", "MALFORMED")
+) + ("UNKNOWN_ID", "MALFORMED", "WRONG_SESSION")  # WRONG_SESSION: counted by the node (session id)
 
 
 class E2ESession:
@@ -438,7 +467,7 @@ class E2ESession:
 
     @classmethod
     def drive(cls, codec: Codec | None = None, **kwargs) -> "E2ESession":
-        return cls(codec or Codec(), DRIVE_SENDS, ("DriveCommand",), **kwargs)
+        return cls(codec or Codec(), DRIVE_SENDS, DRIVE_RECEIVES, **kwargs)
 
     @property
     def lost_frames(self) -> int:

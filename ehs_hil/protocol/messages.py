@@ -16,7 +16,12 @@ __all__ = [
     "echo_lag",
     "DriveState",
     "FaultCode",
+    "SESSION_NONE",
+    "SessionResult",
+    "PlantState",
     "DriveCommand",
+    "SessionRequest",
+    "SessionAnswer",
     "PositionFeedback",
     "PressureFeedback",
     "DriveStatus",
@@ -55,6 +60,24 @@ class FaultCode(enum.IntEnum):
     COMMAND_LATE = 11  # commands answering samples too old (DriveCommand.SampleEcho)
 
 
+SESSION_NONE = 0  # DriveCommand / DriveStatus of no session (a drive nobody opened yet)
+
+
+class SessionResult(enum.IntEnum):
+    """SessionAnswer.Result (DBC VAL_ table)."""
+
+    ACCEPTED = 0
+    PROTOCOL_MISMATCH = 1  # the fingerprints differ: the drive stays as it was, valve null
+    BUSY = 2  # the drive is armed (HOLD/ACTIVE) in another session
+
+
+class PlantState(enum.IntEnum):
+    """SessionAnswer.PlantState: what the new session starts from."""
+
+    FRESH = 0  # reset to the initial state when the session opened
+    KEPT = 1  # kept from the previous session (`ehs-hil target --keep-plant-state`)
+
+
 @dataclass(frozen=True, slots=True)
 class DriveCommand:
     """Controller -> Drive, every cycle. `control_word`: see cia408.ControlBit.
@@ -62,11 +85,37 @@ class DriveCommand:
     `sample_echo`: which sample the command answers, `sample_echo_for(SampleIndex)` (1..15);
     0 (ECHO_NONE) for a command that answers no sample (the null command of a fault or a
     stop). The drive rejects an answer to a sample too old (docs/faults.md).
+    `session_id`: the session the command belongs to (SessionRequest); the drive ignores
+    and counts a command of another session (SESSION_NONE only while it has none).
     """
 
     control_word: int
     valve_command_v: float
     sample_echo: int = 0
+    session_id: int = SESSION_NONE
+
+
+@dataclass(frozen=True, slots=True)
+class SessionRequest:
+    """Controller -> Drive, until answered: open session `session_id` (1..255) with a
+    controller whose protocol identity is (`identity_kind`, `fingerprint`)
+    (ehs_hil.protocol.identity). A new id resets the drive to its initial state."""
+
+    session_id: int
+    fingerprint: int
+    identity_kind: int
+
+
+@dataclass(frozen=True, slots=True)
+class SessionAnswer:
+    """Drive -> Controller: the answer to a SessionRequest, with the drive's own identity.
+    `result` and `plant_state` stay ints so a value unknown to this side keeps the frame."""
+
+    session_id: int
+    result: int
+    plant_state: int
+    fingerprint: int
+    identity_kind: int
 
 
 ECHO_NONE = 0
@@ -119,6 +168,7 @@ class DriveStatus:
     drive_state: DriveState
     valve_actual_v: float
     rejected_frames: int
+    session_id: int = SESSION_NONE  # the session the drive serves; sensor frames after it belong to it
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,6 +208,8 @@ class ControllerDiagTiming:
 
 Record = (
     DriveCommand
+    | SessionRequest
+    | SessionAnswer
     | PositionFeedback
     | PressureFeedback
     | DriveStatus
