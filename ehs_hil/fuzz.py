@@ -65,6 +65,10 @@ class ReferenceReceiver:
         self.max_delta = max_delta_counter
         self.reference: int | None = None
 
+    def reset(self) -> None:
+        """Forget the reference (the drive does at a new session)."""
+        self.reference = None
+
     def verdict(self, frame) -> bool:
         """Advance the model by one frame; True if it must be accepted."""
         if not isinstance(frame, (bytes, bytearray, memoryview)):
@@ -323,7 +327,16 @@ class _Pair:
             return machine_on_command(word, valve)
 
         n.machine.on_command = checked_on_command
+        open_session = n._open_session
+
+        def checked_open_session(session_id):
+            pair.drv_oracle[cmd_id].reset()  # a new session forgets the command counter reference
+            return open_session(session_id)
+
+        n._open_session = checked_open_session
+        cmd_id = self.codec.frame_id("DriveCommand")
         self._keep: list = []
+        self.answers: list = []
 
     def deliver_to_controller(self, aid: int, data) -> list:
         st = self.st_ctl
@@ -389,7 +402,8 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
             pairs += 1
         # one period: drive tick, frames to the controller (mutated / junk), commands back
         pair.t += period
-        to_ctl = pair.node.on_tick(pair.t)
+        to_ctl = pair.answers + pair.node.on_tick(pair.t)  # the drive's answers to last period's frames first
+        pair.answers = []
         to_drv = []
         for aid, data in to_ctl:
             mut.remember(aid, data)
@@ -402,7 +416,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
                 st_ctl.mutated += 1
             for a, d in deliveries:
                 to_drv += pair.deliver_to_controller(a, d)
-        pair.session.on_tick(pair.t + 0.3 * period)
+        to_drv += pair.session.on_tick(pair.t + 0.3 * period)  # session requests, null commands
         for aid, data in to_drv:
             if aid == pair.session.command_id:
                 pair.session.command_sent(pair.t)
@@ -415,7 +429,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
                 deliveries.append(mut.mutate(rng.choice(ids), rng.randbytes(8))[:2])
                 st_drv.mutated += 1
             for a, d in deliveries:
-                pair.deliver_to_drive(a, d)
+                pair.answers += pair.deliver_to_drive(a, d)
     return {"controller": st_ctl.as_dict(), "drive": st_drv.as_dict(), "pairs": pairs,
             "pair_outcomes": dict(sorted(outcomes.items()))}
 

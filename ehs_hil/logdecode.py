@@ -839,6 +839,7 @@ def trace_from_log(
     pending = None
     last_index = None
     status_frames = 0
+    last_session = None
     active_seen = False
     running = False
     done = False
@@ -914,6 +915,10 @@ def trace_from_log(
             k += 1
         elif name == "DriveStatus":
             status_frames += 1
+            session = st["SessionId"][i] if "SessionId" in st else 0
+            if not running and session != last_session:
+                # a new session (the drive reset: SampleIndex starts again), as ControllerSession
+                last_session, last_index, pending = session, None, None
             drive_state = st["DriveState"][i]
             valve_actual = st["ValveActual"][i]
             if status_frames > 1 and int(drive_state) == 3:  # DriveState.ACTIVE

@@ -500,7 +500,7 @@ def test_sigint_on_run_sends_null_and_disable_and_exits_130(tmp_path):
     assert res.kind == "run" and res.extra["status"] == "stopped" and res.extra["exit_status"] == 130
     logged = [CODEC.decode(m.arbitration_id, m.data).record for m in can.LogReader(str(tmp_path / "run.csv"))
               if m.arbitration_id == ID["DriveCommand"]]
-    assert logged[-1] == DriveCommand(DISABLE, 0.0)
+    assert (logged[-1].control_word, logged[-1].valve_command_v, logged[-1].sample_echo) == (DISABLE, 0.0, 0)
     assert res.extra["log"]["dropped"] == 0 and res.extra["log"]["written"] == res.extra["log"]["sent"] + \
         res.extra["log"]["received"]
 

@@ -255,7 +255,7 @@ def test_sensor_loss_null_command_and_fault_within_three_cycles():
     assert 3 * T < run.controller_fault_s - last_sample <= 3 * T + 2 * HOP
     # the null command went out at once, and the drive applied it one hop later
     t_last, last = run.commands_sent()[-1]
-    assert last == DriveCommand(DISABLE, 0.0) and t_last == pytest.approx(run.controller_fault_s)
+    assert last == DriveCommand(DISABLE, 0.0, 0, run.session.session_id) and t_last == pytest.approx(run.controller_fault_s)
     assert run.valve_null_s - run.controller_fault_s <= HOP + 1e-5
 
 
@@ -673,7 +673,7 @@ def test_process_killed_drive_and_sigint_through_the_bridge(tmp_path):
         stop_process(bridge)
         stop_process(target)
     assert rc == 130, err
-    nulls = [r for t, r in observer.of("DriveCommand") if t > t_sig and r == DriveCommand(DISABLE, 0.0)]
+    nulls = [r for t, r in observer.of("DriveCommand") if t > t_sig and (r.control_word, r.valve_command_v, r.sample_echo) == (DISABLE, 0.0, 0)]
     assert nulls and "drive confirmed DISABLED" in err
 
 

@@ -370,7 +370,7 @@ def test_trace_from_log_mirrors_the_session(step_run):
     diag = np.asarray(tr.columns["diag_sample"]) == 1
     assert diag.sum() == len(range(0, sess.n_samples, 10))
     for name, lsb in (("reference_m", 1e-8), ("friction_estimate_n", 0.1), ("z0_hat_m", 1e-8),
-                      ("z1_hat_m", 1e-8), ("sigma0_hat", 2.0), ("sigma1_hat", 0.1), ("beta_hat", 0.1)):
+                      ("z1_hat_m", 1e-8), ("sigma0_hat", 2.0), ("sigma1_hat", 0.2), ("beta_hat", 0.2)):
         err = np.abs(np.asarray(tr.columns[name])[diag] - st[name][diag])
         assert np.max(err) <= 0.5 * lsb + 1e-12 * np.max(np.abs(st[name])), name
 

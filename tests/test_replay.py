@@ -217,7 +217,9 @@ def test_to_bus_plays_the_recorded_frames_with_their_timing(recorded, tmp_path):
         observer.shutdown()
     out, err = proc.communicate(10)
     assert proc.returncode == 0, err
-    inputs = {ID[n] for n in ("PositionFeedback", "PressureFeedback", "DriveStatus")}
+    from ehs_hil.replay import INPUT_MESSAGES
+
+    inputs = {ID[n] for n in INPUT_MESSAGES}  # what the controller receives, the session answer included
     ref = [m for m in can.LogReader(str(log)) if m.arbitration_id in inputs]
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in ref]
     played = json.loads((tmp_path / "played.json").read_text())
