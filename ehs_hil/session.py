@@ -238,6 +238,7 @@ class ControllerSession:
         self.identity = codec.identity
         self.session_answer = None  # the drive's accepted SessionAnswer
         self._request_s: float | None = None
+        self._drive_seen_s: float | None = None  # the drive's first DriveStatus
         self._bound = False  # a DriveStatus of our session arrived: its feedback is ours
         self._wrong_session_run = 0
         # Receive timeouts from the DBC's cycle times (GenMsgCycleTime), which describe the
@@ -334,6 +335,9 @@ class ControllerSession:
         if not self._bound and arbitration_id in (self._pos_id, self._press_id):
             # feedback before the drive confirmed our session: the previous session's
             self.counters["frames_before_session"] += 1
+            if (arbitration_id == self._press_id and self._drive_seen_s is not None and self._request_s is None
+                    and self.phase is Phase.CONNECTING):
+                return self._request(arrival_s)  # after the drive's batch (status, sensors), as commands are
             return []
         if arbitration_id == self._pos_id:
             if decoded.record is None:
@@ -384,10 +388,12 @@ class ControllerSession:
             self._last_status_s = now_s
             return self._on_status(st, now_s)
         self.counters["frames_before_session"] += 1
-        if self._request_s is None:  # the drive is there: open a session it does not serve yet
+        if self._request_s is None and self._drive_seen_s is None:
+            # the drive is there: open a session it does not serve yet, with the next
+            # PressureFeedback (or the next tick)
+            self._drive_seen_s = now_s
             if not self._session_fixed:
                 self.session_id = st.session_id % 255 + 1  # 1..255, never the drive's current one
-            return self._request(now_s)
         return []
 
     def _on_answer(self, answer, now_s: float) -> list[tuple[int, bytes]]:
@@ -453,6 +459,9 @@ class ControllerSession:
                                    f"running on this bus (same interface, channel and --mode)?")
             if self._request_s is not None and now_s - self._request_s >= SESSION_REQUEST_INTERVAL_S:
                 return self._request(now_s)  # unanswered (lost, or the drive was busy): again
+            if (self._request_s is None and self._drive_seen_s is not None
+                    and now_s - self._drive_seen_s >= self.sensor_cycle_s):
+                return self._request(now_s)  # no sensor frame after the drive's status: ask anyway
             return []
         ref = self._last_sample_s if self._last_sample_s is not None else self._phase_s
         elapsed = now_s - ref
