@@ -28,6 +28,7 @@ as `ehs_hil.results.Result` and the metrics expect. docs/logs.md describes the c
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import gzip
 import heapq
@@ -214,6 +215,90 @@ class DecodedLog:
             "complete": self.complete,
             "problem": self.problem,
         }
+
+
+@dataclass(frozen=True)
+class LogCompleteness:
+    """Whether a log holds the whole run, and if not, why (one sentence per reason).
+
+    Built by `log_completeness` from what the file, its sidecar and the rebuilt trace
+    show: a file cut short (a BLF whose header says more bytes, a text log whose last
+    line is cut, an ASC without its end line), fewer frames than the sidecar says were
+    written, a recorder that never closed or dropped frames, a run that ends in the log
+    while it was still running (no disarm), samples without their DriveCommand, fewer
+    samples than the sidecar's run had. `report`, `plot` and `replay` print INCOMPLETE
+    and exit non-zero on it unless told `--allow-incomplete`.
+    """
+
+    reasons: tuple[str, ...] = ()
+    frames_read: int | None = None
+    frames_recorded: int | None = None  # the sidecar's count of frames written
+    samples: int | None = None  # samples of the run rebuilt from the log
+    samples_expected: int | None = None  # what the run had (sidecar) or planned
+
+    @property
+    def complete(self) -> bool:
+        return not self.reasons
+
+    @property
+    def verdict(self) -> str:
+        return "COMPLETE" if self.complete else "INCOMPLETE"
+
+    def merged(self, *reasons: str, **fields) -> "LogCompleteness":
+        extra = tuple(r for r in reasons if r and r not in self.reasons)
+        return dataclasses.replace(self, reasons=self.reasons + extra, **fields)
+
+    def line(self, what: str) -> str:
+        """The one console line: `INCOMPLETE: <what>: reason; reason`."""
+        return f"{self.verdict}: {what}" + (f": {'; '.join(self.reasons)}" if self.reasons else "")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"complete": self.complete, "verdict": self.verdict, "reasons": list(self.reasons),
+                "frames_read": self.frames_read, "frames_recorded": self.frames_recorded,
+                "samples": self.samples, "samples_expected": self.samples_expected}
+
+
+def _sidecar_log(side: dict | None) -> dict:
+    section = side.get("log") if isinstance(side, dict) else None
+    return section if isinstance(section, dict) else {}
+
+
+def log_completeness(decoded: "DecodedLog", side: dict | None = None, trace: "LogTrace | None" = None, *,
+                     samples_expected: int | None = None) -> LogCompleteness:
+    """The completeness record of a decoded log (with its sidecar and trace when known)."""
+    reasons: list[str] = []
+    if decoded.problem:
+        reasons.append(decoded.problem)
+    section = _sidecar_log(side)
+    frames = section.get("frames") if isinstance(section.get("frames"), dict) else {}
+    written = frames.get("written") if isinstance(frames.get("written"), int) else None
+    files = section.get("files") if isinstance(section.get("files"), list) else []
+    recorded = written if len(files) <= 1 else None  # rotated: this file is the newest part only
+    if section.get("complete") is False:
+        reasons.append("the sidecar says the recorder never closed this log (its process was killed or the "
+                       "disk failed)")
+    if recorded is not None and decoded.frames_read < recorded:
+        reasons.append(f"the sidecar says {recorded} frames were written, the file holds {decoded.frames_read}")
+    if frames.get("dropped"):
+        reasons.append(f"the recorder dropped {frames['dropped']} frames")
+    n = None
+    if trace is not None:
+        n = len(trace)
+        exit_doc = side.get("exit") if isinstance(side, dict) and isinstance(side.get("exit"), dict) else {}
+        ran = exit_doc.get("samples_run")
+        slack = 0
+        if isinstance(ran, int):  # what the run did (a fault ends it early) over what was planned
+            samples_expected = ran
+            slack = 0 if exit_doc.get("status") == "completed" else 1  # the faulted sample may have no command
+        if trace.t0_sample_index is not None and trace.ended_by == "end of log":
+            reasons.append(f"the log ends while the run was still running (sample {n}"
+                           + (f" of {samples_expected}" if samples_expected else "") + ", no disarm command)")
+        elif samples_expected is not None and n < samples_expected - slack:
+            reasons.append(f"the log holds {n} samples of the run, the run had {samples_expected}")
+        missing = trace.counters.get("missing_commands", 0)
+        if missing:
+            reasons.append(f"{missing} samples have no DriveCommand in the log")
+    return LogCompleteness(tuple(reasons), decoded.frames_read, recorded, n, samples_expected)
 
 
 def _utc(ts: float | None) -> str | None:
@@ -487,7 +572,15 @@ def _direction_recorded(path: Path, suffix: str, gz: bool) -> bool:
     return False
 
 
-def _completeness(path: Path, suffix: str, gz: bool, reader, decoded: DecodedLog) -> str | None:
+def file_end_problem(path: str | Path, reader, frames_read: int) -> str | None:
+    """Signs in the file that it was cut or never closed (the reader that read it to its
+    end, for a BLF's header), None when there are none. For `replay`, which reads frames itself."""
+    path = Path(path)
+    suffix, gz = _log_suffix(path)
+    return _completeness(path, suffix, gz, reader, frames_read)
+
+
+def _completeness(path: Path, suffix: str, gz: bool, reader, frames_read: int) -> str | None:
     """Signs that a log was not closed properly, which a reader silently accepts."""
     if suffix == ".blf" and not gz:
         header_size = getattr(reader, "file_size", None)
@@ -498,7 +591,7 @@ def _completeness(path: Path, suffix: str, gz: bool, reader, decoded: DecodedLog
                 why = "its header was never finalised (the writer was not closed)"
             else:
                 why = f"its header says {header_size} bytes and {objects} objects but the file has {actual} bytes"
-            return f"incomplete BLF: {why}; read {decoded.frames_read} frames up to where the file ends"
+            return f"incomplete BLF: {why}; read {frames_read} frames up to where the file ends"
     if suffix in _TEXT_SUFFIXES and not gz:
         try:
             size = path.stat().st_size
@@ -506,12 +599,12 @@ def _completeness(path: Path, suffix: str, gz: bool, reader, decoded: DecodedLog
                 with path.open("rb") as fh:
                     fh.seek(-1, os.SEEK_END)
                     if fh.read(1) not in (b"\n", b"\r"):
-                        return f"the last line is cut (no newline at the end of the file); read {decoded.frames_read} frames"
+                        return f"the last line is cut (no newline at the end of the file); read {frames_read} frames"
             if suffix == ".asc":
                 with path.open("rb") as fh:
                     fh.seek(max(0, size - 256))
                     if b"end triggerblock" not in fh.read().lower():
-                        return f"incomplete ASC: no 'End TriggerBlock' line (the writer was not closed); read {decoded.frames_read} frames"
+                        return f"incomplete ASC: no 'End TriggerBlock' line (the writer was not closed); read {frames_read} frames"
         except OSError:
             pass
     return None
@@ -573,7 +666,7 @@ def decode_log(
         why = f": {decoded.problem}" if decoded.problem else ""
         raise LogError(f"{path}: no CAN frame could be read as {fmt_name}{why}")
     if decoded.problem is None:
-        decoded.problem = _completeness(path, suffix, gz, reader, decoded)
+        decoded.problem = _completeness(path, suffix, gz, reader, decoded.frames_read)
     if decoded.problem:
         log.warning("%s: %s", path, decoded.problem)
     return decoded
@@ -1181,6 +1274,7 @@ def result_from_log(
         "frames": decoded.frames_read,
         "log_complete": decoded.complete,
         "log_problem": decoded.problem,
+        "completeness": log_completeness(decoded, side, tr, samples_expected=planned_n).to_dict(),
         "e2e_violations": decoded.violations(),
         "samples": n,
         "samples_planned": planned_n,

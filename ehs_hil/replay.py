@@ -196,7 +196,8 @@ class _Out(NamedTuple):
 
 
 def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
-           on_command: Callable[[Any, float, float | None], None] | None = None) -> dict[str, Any]:
+           on_command: Callable[[Any, float, float | None], None] | None = None,
+           sidecar: dict | None = None, file_problem: str | None = None) -> dict[str, Any]:
     """Feed the log's inputs to a fresh ControllerSession; compare outputs (module docstring).
 
     `on_command(session, sent_s, last_pressure_arrival_s)`: called after each replayed
@@ -286,8 +287,10 @@ def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
     t0 = frames[0].timestamp if frames else 0.0
     messages = {name: _compare(name, recorded[name], replayed[name], codec, ids[name], t0, setup.period_s)
                 for name in OUTPUT_MESSAGES}
-    identical = all(messages[n]["identical"] for n in VERDICT_MESSAGES)
     res = session.result()
+    completeness = replay_completeness(len(frames), res, session.finished, sidecar, file_problem)
+    compared_identical = all(messages[n]["identical"] for n in VERDICT_MESSAGES)
+    identical = compared_identical and completeness.complete  # a partial replay is never identical
     first = messages["DriveCommand"]["first_divergence"]
     if first is None:  # a diagnostic may diverge while the commands agree
         firsts = [(m["first_divergence"]["log_time_s"], n) for n, m in messages.items()
@@ -298,7 +301,11 @@ def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
         first = dict(first, message="DriveCommand")
     return {
         "identical": identical,
-        "verdict": "identical" if identical else "diverged",
+        "compared_identical": compared_identical,  # what the log holds matches (complete or not)
+        "verdict": ("identical" if identical else "diverged") if completeness.complete else (
+            "incomplete" if compared_identical else "incomplete, diverged"),
+        "complete": completeness.complete,
+        "completeness": completeness.to_dict(),
         "mode": setup.mode,
         "scenario": setup.scenario.describe(),
         "controller": setup.controller,
@@ -314,6 +321,35 @@ def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
                                         "samples_planned", "t0_sample_index")},
         "note": _NOTES[setup.mode],
     }
+
+
+def replay_completeness(n_frames: int, result: dict, finished: bool, sidecar: dict | None = None,
+                        file_problem: str | None = None):
+    """Whether the replay saw the whole run (logdecode.LogCompleteness): the file was
+    not cut (`file_problem`), it holds the frames its sidecar says were written, the
+    replayed session finished within the log and ran as many samples as the recorded one."""
+    from .logdecode import LogCompleteness, _sidecar_log
+
+    reasons = [file_problem] if file_problem else []
+    section = _sidecar_log(sidecar)
+    frames = section.get("frames") if isinstance(section.get("frames"), dict) else {}
+    written = frames.get("written") if isinstance(frames.get("written"), int) else None
+    files = section.get("files") if isinstance(section.get("files"), list) else []
+    recorded = written if len(files) <= 1 else None
+    if section.get("complete") is False:
+        reasons.append("the sidecar says the recorder never closed this log (its process was killed)")
+    if recorded is not None and n_frames < recorded:
+        reasons.append(f"the sidecar says {recorded} frames were written, the file holds {n_frames}")
+    if frames.get("dropped"):
+        reasons.append(f"the recorder dropped {frames['dropped']} frames")
+    run, planned = result.get("samples_run"), result.get("samples_planned")
+    if not finished:
+        reasons.append(f"the log ends before the replayed session finished ({run} of {planned} samples)")
+    exit_doc = sidecar.get("exit") if isinstance(sidecar, dict) and isinstance(sidecar.get("exit"), dict) else {}
+    ran = exit_doc.get("samples_run")
+    if isinstance(ran, int) and isinstance(run, int) and run < ran:
+        reasons.append(f"the recorded run had {ran} samples, the replay {run}")
+    return LogCompleteness(tuple(reasons), n_frames, recorded, run, ran if isinstance(ran, int) else planned)
 
 
 _NOTES = {

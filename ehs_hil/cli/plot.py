@@ -15,10 +15,12 @@ PositionFeedback received) when the log holds both directions.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from ..logdecode import DecodedLog, LogError, decode_log, result_from_log
 from .main import CliError
+from .replay import EXIT_INCOMPLETE
 
 
 def _figure(width_in: float, height_in: float):
@@ -124,6 +126,13 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
 def plot_log(log_path: str | Path, out_png: str | Path | None = None, *, dbc=None, scenario=None,
              controller: str | None = None, period_s: float | None = None) -> tuple[Path, Path]:
     """Both figures of a log; returns (run PNG, timing PNG)."""
+    return plot_log_result(log_path, out_png, dbc=dbc, scenario=scenario, controller=controller,
+                           period_s=period_s)[:2]
+
+
+def plot_log_result(log_path: str | Path, out_png: str | Path | None = None, *, dbc=None, scenario=None,
+                    controller: str | None = None, period_s: float | None = None):
+    """(run PNG, timing PNG, the Result rebuilt from the log: its extra["completeness"])."""
     from ..plotting import plot_run
 
     log_path = Path(log_path)
@@ -136,19 +145,37 @@ def plot_log(log_path: str | Path, out_png: str | Path | None = None, *, dbc=Non
                              require_scenario=False)
     run_png = plot_run(result, out)
     timing_png = plot_timing(decoded, timing_path(out), result, result.period_s)
-    return run_png, timing_png
+    return run_png, timing_png, result
 
 
 def _cmd(args: argparse.Namespace) -> int:
     if args.out and not args.out.lower().endswith(".png"):
         raise CliError(f"-o {args.out}: the figure is a PNG, use a .png file name")
+    if args.json and not args.json.lower().endswith(".json"):
+        raise CliError(f"--json {args.json}: use a .json file name")
     try:
-        run_png, timing_png = plot_log(args.log, args.out, dbc=args.dbc, scenario=args.scenario,
-                                       controller=args.controller, period_s=args.period_s)
+        run_png, timing_png, result = plot_log_result(args.log, args.out, dbc=args.dbc, scenario=args.scenario,
+                                                      controller=args.controller, period_s=args.period_s)
     except LogError as exc:
         raise CliError(str(exc)) from None
+    completeness = result.extra.get("completeness") or {"complete": True, "reasons": []}
+    if args.json:
+        import json
+
+        from ..metrics import json_safe
+
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(json_safe({"log": str(args.log), "run_png": str(run_png),
+                                             "timing_png": str(timing_png), "completeness": completeness,
+                                             "samples": result.extra.get("samples"),
+                                             "metrics": result.metrics}), indent=1) + "\n")
+    if not completeness["complete"]:
+        print(f"INCOMPLETE: {args.log}: " + "; ".join(completeness["reasons"]), file=sys.stderr)
     if not args.quiet:
-        print(f"wrote {run_png} and {timing_png}")
+        print(f"wrote {run_png} and {timing_png}" + ("" if completeness["complete"] else " (INCOMPLETE log)"))
+    if not completeness["complete"] and not args.allow_incomplete:
+        return EXIT_INCOMPLETE
     return 0
 
 
@@ -172,5 +199,9 @@ def register(subparsers) -> None:
     p.add_argument("--scenario", metavar="NAME", help="step, ramp or a CSV trajectory, when the log has no sidecar")
     p.add_argument("--controller", metavar="NAME", help="controller name for the title, when the log has no sidecar")
     p.add_argument("--period-s", type=float, metavar="S", help="control period (default: sidecar, else the DBC cycle time)")
+    p.add_argument("--json", metavar="OUT.json", help="write what was drawn and the log's completeness as JSON")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="exit 0 for an INCOMPLETE log (cut, never closed, ends mid-run) instead of 3; it is still "
+                        "reported as INCOMPLETE")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=_cmd)

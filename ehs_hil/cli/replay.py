@@ -33,9 +33,15 @@ from .main import CliError
 def read_log_frames(path: str | Path) -> list:
     """Every frame of a log as `replay.LogFrame`, in log order. CliError (one line) when
     the file is missing, not a log, or cannot be read to its end."""
+    return read_log_frames_checked(path)[0]
+
+
+def read_log_frames_checked(path: str | Path) -> tuple[list, str | None]:
+    """(frames, problem): as `read_log_frames`, with what the file's end says
+    (`logdecode.file_end_problem`: cut, never closed), None when nothing."""
     import can
 
-    from ..logdecode import LOG_SUFFIXES, _log_suffix, is_log_file
+    from ..logdecode import LOG_SUFFIXES, _log_suffix, file_end_problem, is_log_file
     from ..replay import LogFrame
 
     path = Path(path)
@@ -73,7 +79,7 @@ def read_log_frames(path: str | Path) -> list:
         break
     if not frames:
         raise CliError(f"{path}: no CAN frame in the log")
-    return frames
+    return frames, file_end_problem(path, reader, len(frames))
 
 
 def _delay_hook(setup):
@@ -107,7 +113,7 @@ def run_replay(log_path: str | Path, *, params_file=None, controller=None, scena
     from ..replay import ReplayError, replay, setup_from_sidecar
 
     log_path = Path(log_path)
-    frames = read_log_frames(log_path)
+    frames, file_problem = read_log_frames_checked(log_path)
     try:
         side = read_sidecar(log_path)
         params = (lambda base: load_params(params_file, base=base)) if params_file else None
@@ -116,15 +122,11 @@ def run_replay(log_path: str | Path, *, params_file=None, controller=None, scena
     except (LogError, ReplayError, ParameterError) as exc:
         raise CliError(str(exc)) from None
     hook, hook_note = _delay_hook(setup)
-    report = replay(frames, setup, on_command=hook)
+    report = replay(frames, setup, on_command=hook, sidecar=side, file_problem=file_problem)
     report["log"] = str(log_path)
     report["sidecar"] = None if side is None else str(log_path.with_name(log_path.name + ".json"))
     report["params_file"] = params_file
-    warnings = []
-    if side is not None and isinstance(side.get("log"), dict) and side["log"].get("complete") is False:
-        warnings.append("the sidecar says this log was never closed (its process was killed): replaying what is there")
-    if side is not None and isinstance(side.get("log"), dict) and (side["log"].get("frames") or {}).get("dropped"):
-        warnings.append(f"the recorder dropped {side['log']['frames']['dropped']} frames: the log is not the whole run")
+    warnings = []  # an unclosed log or dropped frames: in report["completeness"]
     if hook_note:
         warnings.append(hook_note)
     report["warnings"] = warnings
@@ -235,7 +237,13 @@ def render(report: dict) -> list[str]:
     if report["mode"] == "realtime":
         lines.append("note: real time: supervision, delay estimate and timing diagnostics depend on when the shell "
                      "ran; a divergence at a fault or a stop can be timing (docs/logs.md)")
-    lines.append("verdict: " + ("IDENTICAL (bit-exact)" if report["identical"] else "DIVERGED"))
+    comp = report.get("completeness") or {"complete": True, "reasons": []}
+    if not comp["complete"]:
+        lines.append("INCOMPLETE: " + "; ".join(comp["reasons"]))
+        lines.append("verdict: INCOMPLETE (" + ("what the log holds is identical" if report.get("compared_identical")
+                                                 else "and DIVERGED") + "; a partial replay is never IDENTICAL)")
+    else:
+        lines.append("verdict: " + ("IDENTICAL (bit-exact)" if report["identical"] else "DIVERGED"))
     return lines
 
 
@@ -271,7 +279,14 @@ def _cmd(args: argparse.Namespace) -> int:
             print(line)
         if args.json:
             print(f"wrote {args.json}")
+    if not report.get("complete", True):
+        if not args.allow_incomplete:
+            return EXIT_INCOMPLETE
+        return 0 if report.get("compared_identical") else 1
     return 0 if report["identical"] else 1
+
+
+EXIT_INCOMPLETE = 3  # report, plot and replay: the log does not hold the whole run
 
 
 def register(subparsers) -> None:
@@ -284,7 +299,8 @@ def register(subparsers) -> None:
             "controller, period, mode, parameters, unless overridden); every frame it sends is compared "
             "with the recorded one (payload bytes; DriveCommand also in V). A lock-step log replays "
             "bit-exactly with the same code and parameters. Exit 0: identical; 1: they diverge (first "
-            "divergence, max and RMS command difference, frames that differ); 2: bad input."
+            "divergence, max and RMS command difference, frames that differ); 2: bad input; 3: the log is "
+            "INCOMPLETE (cut, never closed, shorter than its sidecar says, ends mid-run): never IDENTICAL."
         ),
         epilog="Onto a bus with the original timing: --to-bus, or python -m can.player on other buses (docs/logs.md).",
     )
@@ -296,6 +312,9 @@ def register(subparsers) -> None:
     p.add_argument("--period-s", type=float, metavar="S", help="control period (default: sidecar, else 0.001)")
     p.add_argument("--json", metavar="OUT.json", help="write the full report as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing; the exit status says it")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="an INCOMPLETE log exits 0 when what it holds is identical (1 when not) instead of 3; "
+                        "the verdict still says INCOMPLETE")
     g = p.add_argument_group("onto a bus (instead of comparing)")
     g.add_argument("--to-bus", action="store_true",
                    help="send the log's frames onto the bus (-i/-c/...; default ehs-hil's udp_multicast on loopback) "

@@ -274,6 +274,7 @@ def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = Tr
             "created_utc": r.created_utc,
             "versions": r.versions,
             "metrics": r.metrics,
+            "completeness": r.extra.get("completeness"),  # logs: LogCompleteness.to_dict()
         }
         for i, r in enumerate(results)
     ]
@@ -284,6 +285,9 @@ def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = Tr
         "table": table,
         "runs": runs,
         "files": files,
+        # runs rebuilt from logs that do not hold the whole run (INCOMPLETE)
+        "incomplete": [{"label": r["label"], "reasons": r["completeness"]["reasons"]} for r in runs
+                       if r.get("completeness") and not r["completeness"]["complete"]],
     }
     report = json_safe(report)
     (out / "report.json").write_text(json.dumps(report, indent=2, ensure_ascii=False, allow_nan=False) + "\n")
@@ -348,6 +352,12 @@ def _cmd(args: argparse.Namespace) -> int:
             written.append(report["files"]["paper_figures"])
         n_plots = sum(1 for r in report["runs"] if r.get("plot_file"))
         print(f"wrote {', '.join(written)}" + (f" and {n_plots} run plots" if n_plots else "") + f" in {out_dir}")
+    for item in report.get("incomplete", []):
+        print(f"INCOMPLETE: {item['label']}: {'; '.join(item['reasons'])}")
+    if report.get("incomplete") and not args.allow_incomplete:
+        from .replay import EXIT_INCOMPLETE
+
+        return EXIT_INCOMPLETE
     return 0
 
 
@@ -378,5 +388,8 @@ def register(subparsers) -> None:
     # None = not given, so giving it together with RESULT files can be refused.
     p.set_defaults(period_s=None)
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs (no matplotlib needed)")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="exit 0 when a log is INCOMPLETE (cut, never closed, ends mid-run) instead of 3; the report "
+                        "still marks it")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=_cmd)
