@@ -68,7 +68,7 @@ class LabRun:
     controller_fault_s: float | None = None
     commands_applied_at: list[float] = field(default_factory=list)  # DriveCommands the drive accepted
     running_s: float | None = None  # first RUNNING
-    killed: dict[str, float] = field(default_factory=dict)
+    killed: dict[str, float] = field(default_factory=dict)  # process events (and injected frames) by time
     sent: list[tuple[float, int, bytes]] = field(default_factory=list)  # every frame the controller(s) sent
     ended: list[float] = field(default_factory=list)  # when each session finished (DONE / FAULT) or was killed
 
@@ -168,8 +168,15 @@ def run_lab(
     linger_s: float = 0.05,
     max_s: float = 5.0,
     codec: Codec | None = None,
+    controller_codec: Codec | None = None,
+    foreign_command_s: float | None = None,
 ) -> LabRun:
-    """Run the closed loop with `faults` (module docstring) and return what happened."""
+    """Run the closed loop with `faults` (module docstring) and return what happened.
+
+    `controller_codec`: the controller's own DBC (another protocol than the drive's: the
+    session handshake refuses it). `foreign_command_s`: at that time a DriveCommand of
+    another session (ENABLE_ACTIVE, 5 V, answering the current sample, its E2E counter in
+    step with the controller's so only the session id tells) reaches the drive once."""
     codec = codec or _codec()
     scenario = scenario or DEFAULT_SCENARIO
     plant_params = params or SystemParams()
@@ -181,9 +188,11 @@ def run_lab(
     wire: deque = deque()  # (due step, direction, arbitration id, data)
 
     def new_session() -> ControllerSession:
-        return ControllerSession(ctl_params, controller, scenario, period_s, mode, codec, limits)
+        return ControllerSession(ctl_params, controller, scenario, period_s, mode, controller_codec or codec, limits)
 
     run = LabRun([new_session()], node, injector, period_s, 0.0)
+    if controller_codec is not None:
+        run.killed["protocol"] = 0.0  # the "fault" is there from the start
     session = run.sessions[0]
     command_id = session.command_id
     controller_alive, drive_alive = True, True
@@ -229,6 +238,14 @@ def run_lab(
                 if node.commands_applied != applied:
                     applied = node.commands_applied
                     run.commands_applied_at.append(t)
+        if foreign_command_s is not None and t >= foreign_command_s and "foreign_command" not in run.killed:
+            run.killed["foreign_command"] = t
+            from ehs_hil.protocol import Command, DriveCommand, control_word, sample_echo_for
+
+            other = session.session_id % 255 + 1
+            aid, data = session.e2e.encode(DriveCommand(control_word(Command.ENABLE_ACTIVE), 5.0,
+                                                        sample_echo_for(node.sample_index), other))
+            injector.push("to_drive", aid, data, t)
         if controller_alive:
             if sigint_s is not None and t >= sigint_s and session.stop_signal is None and not session.finished:
                 from_controller(session.stop("SIGINT", t), t)

@@ -251,3 +251,27 @@ def test_run_with_a_doubled_position_scale_exits_2_with_one_line(tmp_path):
     assert result["extra"]["fault"]["kind"] == "PROTOCOL_MISMATCH" and result["extra"]["samples_run"] == 0
     assert "refused session" in log.read_text()
     assert "state INIT" in log.read_text().splitlines()[-1]  # never armed
+
+
+# --- the fault table's rows for these (tools/fault_table.py, docs/faults.md) -------------
+
+
+def test_lab_a_stale_session_command_is_counted_not_applied():
+    from sim_target.faultlab import run_lab
+
+    run = run_lab(foreign_command_s=0.15)
+    # the drive's COMMAND_TIMEOUT after the run ended is the controller leaving, not this frame
+    assert run.session.completed and (run.drive_fault is None or run.drive_fault[0] > run.session_end_s())
+    assert run.node.commands_wrong_session == 1 and run.node.e2e.violations["WRONG_SESSION"] == 1
+    assert all(v != 5.0 for _, v in run.valve)  # never on the valve
+
+
+def test_lab_protocol_mismatch_is_refused_at_the_handshake(tmp_path):
+    from sim_target.faultlab import run_lab
+
+    doubled = Codec(_dbc_variant(tmp_path, "doubled.dbc", _doubled_position_scale))
+    run = run_lab(controller_codec=doubled)
+    s = run.session
+    assert s.fault.kind == "PROTOCOL_MISMATCH" and s.exit_status == 2 and s._k == 0
+    assert {st for _, st, _ in run.drive_states} <= {DriveState.INIT} and run.commands_applied_at == []
+    assert all(v == 0.0 for _, v in run.valve)

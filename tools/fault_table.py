@@ -131,6 +131,13 @@ LAB_ROWS = [
     ("light random faults", "tools/soak.py's set: 0.005-0.05 % each of drop, flip, duplicate, cut, stale, reorder, delay, unknown ID",
      dict(faults=["light"], seed=12, scenario=scenarios.step(duration_s=2.0)),
      "test_light_random_faults_cost_frames_not_the_run"),
+    ("stale-session frame", "one DriveCommand of another session (ENABLE_ACTIVE, 5 V, E2E counter in step) at 0.15 s",
+     dict(foreign_command_s=ONSET), "tests/test_session_identity.py::test_lab_a_stale_session_command_is_counted_not_applied",
+     "the session id alone rejects it (the drive counts WRONG_SESSION)"),
+    ("protocol mismatch", "the controller's DBC scales Position twice as coarse (another fingerprint)",
+     dict(controller_dbc="doubled_position"),
+     "tests/test_session_identity.py::test_lab_protocol_mismatch_is_refused_at_the_handshake",
+     "refused at the session handshake, nothing armed; `ehs-hil run` exits 2"),
     ("killed controller", "the controller stops at 0.15 s (as SIGKILL)", dict(kill_controller_s=ONSET),
      "test_killed_controller_drive_at_null_within_its_timeout"),
     ("killed drive", "the drive stops at 0.15 s", dict(kill_drive_s=ONSET),
@@ -151,7 +158,26 @@ def _cycles(x: float | None) -> str:
     return "-" if x is None else f"{x / T:.1f}"
 
 
+def doubled_position_dbc() -> Path:
+    """The project's DBC with Position scaled 2e-9 m instead of 1e-9 m (a temporary file)."""
+    import tempfile
+
+    text = (ROOT / "dbc" / "ehs_hil.dbc").read_text().replace(
+        'SG_ Position : 32|32@1- (1e-09,0) [-2.147483648|2.147483647] "m"',
+        'SG_ Position : 32|32@1- (2e-09,0) [-4.294967296|4.294967294] "m"')
+    path = Path(tempfile.gettempdir()) / f"ehs_hil_doubled_position_{os.getpid()}.dbc"
+    path.write_text(text)
+    return path
+
+
 def lab_row(name: str, fault: str, kwargs: dict, test: str, note: str | None = None) -> dict:
+    if kwargs.get("controller_dbc") == "doubled_position":
+        from ehs_hil.protocol import Codec
+
+        path = doubled_position_dbc()
+        kwargs = {k: v for k, v in kwargs.items() if k != "controller_dbc"}
+        kwargs["controller_codec"] = Codec(path)
+        path.unlink()
     run = run_lab(**kwargs)
     s = run.session
     onset = run.onset_s()
