@@ -11,7 +11,13 @@ the shell (`ehs_hil.cli.run` uses `time.time()` and the frames' kernel timestamp
 recorded log can drive it too. It never sees a `can.Message`, only IDs and bytes.
 
 Phases:
-    CONNECTING  wait for a DriveStatus (connect timeout -> FAULT CONNECT_TIMEOUT)
+    CONNECTING  wait for a DriveStatus, then open a session (docs/protocol.md, "Sessions
+                and protocol identity"): SessionRequest(id, this DBC's fingerprint) after
+                the next PressureFeedback, again every 50 ms until a SessionAnswer; a
+                fingerprint mismatch -> FAULT PROTOCOL_MISMATCH (exit status 2), BUSY ->
+                FAULT SESSION_BUSY; ACCEPTED -> ARMING at the first DriveStatus carrying
+                the id (feedback before it belongs to the previous session: dropped).
+                Every DriveCommand carries the id. Connect timeout -> FAULT CONNECT_TIMEOUT.
     ARMING      one command per sensor sample, walking the drive's state machine with
                 rising edges, one step per frame: INIT -> DISABLE; DISABLED -> HOLD;
                 HOLD -> ENABLE_ACTIVE (valve 0 V). A drive in FAULT gets one FAULT_RESET

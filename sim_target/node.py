@@ -49,6 +49,14 @@ a jump of up to `max_delta_counter` (3: two frames lost, one fewer than the inva
 limit, so two corrupted frames in a row cost two frames, not the run). Frames of other IDs (unknown IDs,
 a babbling node) are counted and never touch the state machine or its timeout.
 
+Sessions (docs/protocol.md, "Sessions and protocol identity"): a SessionRequest whose
+fingerprint differs from this DBC's is refused (PROTOCOL_MISMATCH, nothing changes, one
+line in `notices`); one while armed in another session is refused BUSY; a new session id
+resets the drive to its initial state (a new plant unless `keep_plant_state`, the state
+machine to INIT unless in FAULT, SampleIndex 0, the command E2E reference) and is
+answered before the DriveStatus of the session. A DriveCommand of another session is
+ignored and counted (`commands_wrong_session`, `e2e.violations["WRONG_SESSION"]`).
+
 Shell, `run_target(args)` (`ehs-hil target`): opens the bus with a kernel receive filter
 for DriveCommand, runs the core on a fixed-rate clock (absolute deadlines on
 `time.perf_counter`, sleep in `recv` until ~200 us before the deadline, then spin; no spin
