@@ -453,7 +453,8 @@ def run_target(args: Any) -> int:
     recorder = FrameRecorder(  # writes after a command arrives, while both loops wait (recording.py)
         args.log, max_bytes=getattr(args, "log_max_bytes", 0), wake_on="rx", sidecar=sidecar_base(
             "target", mode=mode, period_s=args.period_s, params=params.to_dict(), params_file=args.params,
-            command_timeout_s=node.command_timeout_s, bus=bus.channel_info,
+            command_timeout_s=node.command_timeout_s, bus=bus.channel_info, protocol=node.identity.text,
+            keep_plant_state=node.keep_plant_state,
             bus_config={k: v for k, v in bus_kwargs_from_args(args).items() if v is not None})) if args.log else None
     if recorder is not None:
         sys.setswitchinterval(2e-4)  # the writer thread must not hold the GIL for 5 ms

@@ -252,7 +252,8 @@ def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, **mo
     return sidecar_base(
         "controller", scenario=session.scenario.describe(), controller=session.controller_kind,
         period_s=session.period_s, mode=session.mode, params=session.params.to_dict(), params_file=params_file,
-        limits=dataclasses.asdict(session.limits), dbc=str(session.e2e.codec.dbc_path), bus=bus_text,
+        limits=dataclasses.asdict(session.limits), dbc=str(session.e2e.codec.dbc_path),
+        protocol=session.e2e.codec.identity.text, bus=bus_text,
         bus_config={k: v for k, v in bus_kwargs.items() if v is not None}, t0_sample_index=None, **more)
 
 
@@ -265,6 +266,7 @@ def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
         "exit": {k: res[k] for k in ("status", "exit_status", "fault", "stop_signal", "samples_run",
                                      "samples_planned", "warnings", "drive_fault_at_connect")},
         "metrics": res["metrics"], "timing": res["timing"], "e2e": res["e2e"], "counters": res["counters"],
+        "session": res["session"],
         "shell": {k: v for k, v in shell.items() if k != "stop"},
     }
 
