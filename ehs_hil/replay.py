@@ -289,7 +289,11 @@ def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
                 for name in OUTPUT_MESSAGES}
     res = session.result()
     completeness = replay_completeness(len(frames), res, session.finished, sidecar, file_problem)
-    compared_identical = all(messages[n]["identical"] for n in VERDICT_MESSAGES)
+    if completeness.complete:
+        compared_identical = all(messages[n]["identical"] for n in VERDICT_MESSAGES)
+    else:  # the log stops somewhere: replayed frames past its end are expected, not a divergence
+        compared_identical = all(messages[n]["differing_frames"] == 0 and messages[n]["missing"] == 0
+                                 for n in VERDICT_MESSAGES)
     identical = compared_identical and completeness.complete  # a partial replay is never identical
     first = messages["DriveCommand"]["first_divergence"]
     if first is None:  # a diagnostic may diverge while the commands agree
