@@ -342,6 +342,7 @@ def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = Tr
             "created_utc": r.created_utc,
             "versions": r.versions,
             "metrics": r.metrics,
+            "completeness": r.extra.get("completeness"),  # logs: LogCompleteness.to_dict()
         }
         for i, r in enumerate(results)
     ]
@@ -356,6 +357,9 @@ def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = Tr
         "outputs": sorted(str(k.relative_to(out.resolve())) for k in keep if _inside(k, out) is not None and k.exists()
                           or k.name in ("report.md", "report.json")),
         "removed_stale": removed,
+        # runs rebuilt from logs that do not hold the whole run (INCOMPLETE)
+        "incomplete": [{"label": r["label"], "reasons": r["completeness"]["reasons"]} for r in runs
+                       if r.get("completeness") and not r["completeness"]["complete"]],
     }
     report = json_safe(report)
     (out / "report.json").write_text(json.dumps(report, indent=2, ensure_ascii=False, allow_nan=False) + "\n")
@@ -424,6 +428,12 @@ def _cmd(args: argparse.Namespace) -> int:
             gone = report["removed_stale"]
             print(f"removed {len(gone)} files of the previous report in {out_dir}: " + ", ".join(gone[:8])
                   + (f" and {len(gone) - 8} more (report.json: removed_stale)" if len(gone) > 8 else ""))
+    for item in report.get("incomplete", []):
+        print(f"INCOMPLETE: {item['label']}: {'; '.join(item['reasons'])}")
+    if report.get("incomplete") and not args.allow_incomplete:
+        from .replay import EXIT_INCOMPLETE
+
+        return EXIT_INCOMPLETE
     return 0
 
 
@@ -454,5 +464,8 @@ def register(subparsers) -> None:
     # None = not given, so giving it together with RESULT files can be refused.
     p.set_defaults(period_s=None)
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs (no matplotlib needed)")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="exit 0 when a log is INCOMPLETE (cut, never closed, ends mid-run) instead of 3; the report "
+                        "still marks it")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=_cmd)

@@ -288,7 +288,8 @@ def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, **mo
     return sidecar_base(
         "controller", scenario=session.scenario.describe(), controller=session.controller_kind,
         period_s=session.period_s, mode=session.mode, params=session.params.to_dict(), params_file=params_file,
-        limits=dataclasses.asdict(session.limits), dbc=str(session.e2e.codec.dbc_path), bus=bus_text,
+        limits=dataclasses.asdict(session.limits), dbc=str(session.e2e.codec.dbc_path),
+        protocol=session.e2e.codec.identity.text, bus=bus_text,
         bus_config={k: v for k, v in bus_kwargs.items() if v is not None}, t0_sample_index=None, **more)
 
 
@@ -301,6 +302,7 @@ def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
         "exit": {k: res[k] for k in ("status", "exit_status", "fault", "stop_signal", "samples_run",
                                      "samples_planned", "warnings", "drive_fault_at_connect")},
         "metrics": res["metrics"], "timing": res["timing"], "e2e": res["e2e"], "counters": res["counters"],
+        "session": res["session"],
         "shell": {k: v for k, v in shell.items() if k != "stop"},
     }
 
@@ -322,7 +324,9 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
 
     gc.collect()
     gc.freeze()  # before the bus opens: a collection here would leave a backlog of stale frames
-    filters = receive_filters(("PositionFeedback", "PressureFeedback", "DriveStatus"), session.e2e.codec)
+    from ..protocol import DRIVE_SENDS
+
+    filters = receive_filters(DRIVE_SENDS, session.e2e.codec)  # sensors, status and the session answer
     bus = open_bus(**bus_kwargs, can_filters=filters)
     if faults:  # --fault: this process's frames pass a fault schedule (ehs_hil.faults), both directions
         from ..faults import FaultyBus
