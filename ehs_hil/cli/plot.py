@@ -15,10 +15,12 @@ PositionFeedback received) when the log holds both directions.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from ..logdecode import DecodedLog, LogError, decode_log, result_from_log
 from .main import CliError
+from .replay import EXIT_INCOMPLETE
 
 
 def _figure(width_in: float, height_in: float):
@@ -50,9 +52,29 @@ def _hist(ax, values, color: str, label: str, step: bool) -> None:
 
 def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s: float | None = None) -> Path:
     """Loop period and latency over time and as histograms; returns the PNG path."""
+    fig = timing_figure(decoded, result, period_s)
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    return out
+
+
+def run_mode(decoded: DecodedLog, result=None) -> str | None:
+    """'realtime', 'lockstep' or None (unknown): from the result (its sidecar), else the log."""
+    mode = (result.extra.get("mode") if result is not None and isinstance(result.extra, dict) else None)
+    return mode if mode in ("realtime", "lockstep") else None
+
+
+def timing_figure(decoded: DecodedLog, result=None, period_s: float | None = None):
+    """The Figure of `plot_timing`, not saved. In lock step there is no deadline (the drive
+    waits for each command; a period is a round trip): no deadline line and no missed
+    deadlines, whatever ControllerDiagTiming counts."""
     import numpy as np
 
-    fig = _figure(11.0, 7.0)
+    from ..plotting import legend_outside
+
+    lockstep = run_mode(decoded, result) == "lockstep"
+    fig = _figure(13.0, 7.0)
     axes = fig.subplots(2, 2)
     (ax_p, ax_l), (ax_ph, ax_lh) = axes
     t0 = decoded.first_timestamp or 0.0
@@ -77,7 +99,7 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
             if np.any(sel_l):
                 _hist(ax_lh, la[sel_l], "tab:blue", "latency (diag)", step=True)
             missed = [c["MissedDeadlines"][i] for i in rows]
-            if missed:
+            if missed and not lockstep:
                 notes.append(f"missed deadlines: {int(missed[-1])}")
     if result is not None and "latency_s" in result.trace:
         lat = np.asarray(result.trace["latency_s"], dtype=float) * 1e6
@@ -92,8 +114,11 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
         if interval.size:
             ax_p.plot(tl[1:], interval, lw=0.6, color="tab:gray", alpha=0.7, label="sample interval from log timestamps")
             _hist(ax_ph, interval, "tab:gray", "sample interval from log", step=False)
-    ax_p.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"period {period_us:g} µs")
-    ax_l.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"deadline {period_us:g} µs")
+    if lockstep:
+        notes.insert(0, "lock step: no deadline (the drive waits for each command; a period is a round trip)")
+    else:
+        ax_p.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"period {period_us:g} µs")
+        ax_l.axhline(period_us, color="tab:red", lw=0.8, ls="--", label=f"deadline {period_us:g} µs")
     for ax in (ax_p, ax_l):
         ax.set_xlabel("time from the first frame of the log [s]")
         ax.grid(True, alpha=0.3)
@@ -106,7 +131,7 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
         ax.grid(True, alpha=0.3)
     for ax in axes.flat:
         if ax.has_data():
-            ax.legend(fontsize=8, loc="best")
+            legend_outside(ax)
         else:
             ax.text(0.5, 0.5, "no timing data in this log", ha="center", va="center", transform=ax.transAxes, color="0.4")
     if not have_diag:
@@ -115,15 +140,19 @@ def plot_timing(decoded: DecodedLog, out_png: str | Path, result=None, period_s:
     notes.append("E2E violations: " + (", ".join(f"{k} {n}" for k, n in v.items()) if v else "none"))
     name = decoded.path.name if decoded.path else "frames"
     fig.suptitle(f"Timing, {name}\n" + "; ".join(notes), fontsize=10)
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    return out
+    return fig
 
 
 def plot_log(log_path: str | Path, out_png: str | Path | None = None, *, dbc=None, scenario=None,
              controller: str | None = None, period_s: float | None = None) -> tuple[Path, Path]:
     """Both figures of a log; returns (run PNG, timing PNG)."""
+    return plot_log_result(log_path, out_png, dbc=dbc, scenario=scenario, controller=controller,
+                           period_s=period_s)[:2]
+
+
+def plot_log_result(log_path: str | Path, out_png: str | Path | None = None, *, dbc=None, scenario=None,
+                    controller: str | None = None, period_s: float | None = None):
+    """(run PNG, timing PNG, the Result rebuilt from the log: its extra["completeness"])."""
     from ..plotting import plot_run
 
     log_path = Path(log_path)
@@ -136,19 +165,37 @@ def plot_log(log_path: str | Path, out_png: str | Path | None = None, *, dbc=Non
                              require_scenario=False)
     run_png = plot_run(result, out)
     timing_png = plot_timing(decoded, timing_path(out), result, result.period_s)
-    return run_png, timing_png
+    return run_png, timing_png, result
 
 
 def _cmd(args: argparse.Namespace) -> int:
     if args.out and not args.out.lower().endswith(".png"):
         raise CliError(f"-o {args.out}: the figure is a PNG, use a .png file name")
+    if args.json and not args.json.lower().endswith(".json"):
+        raise CliError(f"--json {args.json}: use a .json file name")
     try:
-        run_png, timing_png = plot_log(args.log, args.out, dbc=args.dbc, scenario=args.scenario,
-                                       controller=args.controller, period_s=args.period_s)
+        run_png, timing_png, result = plot_log_result(args.log, args.out, dbc=args.dbc, scenario=args.scenario,
+                                                      controller=args.controller, period_s=args.period_s)
     except LogError as exc:
         raise CliError(str(exc)) from None
+    completeness = result.extra.get("completeness") or {"complete": True, "reasons": []}
+    if args.json:
+        import json
+
+        from ..metrics import json_safe
+
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(json_safe({"log": str(args.log), "run_png": str(run_png),
+                                             "timing_png": str(timing_png), "completeness": completeness,
+                                             "samples": result.extra.get("samples"),
+                                             "metrics": result.metrics}), indent=1) + "\n")
+    if not completeness["complete"]:
+        print(f"INCOMPLETE: {args.log}: " + "; ".join(completeness["reasons"]), file=sys.stderr)
     if not args.quiet:
-        print(f"wrote {run_png} and {timing_png}")
+        print(f"wrote {run_png} and {timing_png}" + ("" if completeness["complete"] else " (INCOMPLETE log)"))
+    if not completeness["complete"] and not args.allow_incomplete:
+        return EXIT_INCOMPLETE
     return 0
 
 
@@ -172,5 +219,9 @@ def register(subparsers) -> None:
     p.add_argument("--scenario", metavar="NAME", help="step, ramp or a CSV trajectory, when the log has no sidecar")
     p.add_argument("--controller", metavar="NAME", help="controller name for the title, when the log has no sidecar")
     p.add_argument("--period-s", type=float, metavar="S", help="control period (default: sidecar, else the DBC cycle time)")
+    p.add_argument("--json", metavar="OUT.json", help="write what was drawn and the log's completeness as JSON")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="exit 0 for an INCOMPLETE log (cut, never closed, ends mid-run) instead of 3; it is still "
+                        "reported as INCOMPLETE")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=_cmd)

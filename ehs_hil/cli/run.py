@@ -28,12 +28,12 @@ from pathlib import Path
 from typing import Any
 
 from ..controller import CONTROLLER_KINDS
+from ..hostcheck import StallTracker, describe_stall, stall_near
+from ..results import WIRE_QUANTISATION  # one definition, shared with results.sensor_label
 from ..transport import add_bus_arguments
 from .main import CliError
 
 log = logging.getLogger(__name__)
-
-WIRE_QUANTISATION = {"position_m": 1e-9, "p1_p2_pa": 125.0, "ps_pa": 500.0, "valve_command_v": 1e-8}
 
 # frame timestamps further than this from time.time() are not on our clock (some
 # hardware interfaces count from power-up): use the time of recv instead
@@ -134,6 +134,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
     delay = TransportDelayEstimator(period) if auto_delay and not session.lockstep and set_delay else None
     idle_timeout = period if not session.lockstep else 0.02
     clock = time.time
+    # real time: how much longer than asked this loop's waits took, so a fault can be named a host stall
+    stalls = None if session.lockstep else StallTracker(min_gap_s=period)
 
     def send(frames) -> None:
         for arbitration_id, data in frames:
@@ -187,6 +189,8 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
                         timeout = 0.0
                 else:
                     timeout = min(timeout, expected - spin_s - now)
+        if stalls is not None:
+            stalls.note(now, timeout)
         msg = bus.recv(timeout=timeout)
         # Frames first, supervision after: after a stall of this process, the frames waiting
         # in the socket carry their arrival times; judging the drive before reading them
@@ -211,11 +215,43 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
                 if session.finished:
                     break
         send(session.on_tick(clock()))
+    if stalls is not None:
+        stalls.note(clock())
+        stats["loop_max_gap_s"] = stalls.max_gap_s
+        stats["loop_gaps"] = [list(g) for g in stalls.gaps]
+        if session.fault is not None:  # the loop ends right after the fault
+            stats["fault_wall_s"] = clock()
     if delay is not None:
         stats["command_delay_estimate_s"] = delay.estimate_s
         stats["command_delay_updates"] = delay.updates
         stats["command_delay_late_reports"] = delay.late_reports
     return stats
+
+
+HOST_STALL_FAULTS = ("SENSOR_TIMEOUT", "STATUS_TIMEOUT")
+# faults a host that cannot keep time can cause (the drive's COMMAND_TIMEOUT/LATE arrive as DRIVE_FAULT)
+TIMING_FAULTS = (*HOST_STALL_FAULTS, "MODE_MISMATCH", "DRIVE_FAULT")
+
+
+def name_host_stall(session, shell: dict) -> dict | None:
+    """A timeout fault in real time: the loop's largest own stall around it (`host_stall` in
+    the result: how much longer than asked a wait of this loop took). When that stall is at
+    least half the timeout that tripped, the host, not the bus or the drive, stalled: `text`
+    says so ("host stall of 17.0 ms") and becomes the fault's `cause` in the result."""
+    fault = session.fault
+    if fault is None or fault.kind not in HOST_STALL_FAULTS or "fault_wall_s" not in shell:
+        return None
+    timeout = session.sensor_timeout_s if fault.kind == "SENSOR_TIMEOUT" else session.status_timeout_s
+    near = stall_near(shell.get("loop_gaps") or [], shell["fault_wall_s"], timeout + session.period_s)
+    gap = near[1] if near else 0.0
+    named = gap >= 0.5 * timeout
+    if named:
+        text = describe_stall(gap, timeout)
+    else:  # this loop ran: the frames stopped at the sender's end
+        text = (f"this process ran on time around the fault (largest stall {gap * 1e3:.1f} ms): the frames "
+                "stopped at the sender (the drive process or its host stalled, or the bus)")
+    return {"text": text, "loop_gap_s": gap, "gap_end_wall_s": near[0] if near else None, "timeout_s": timeout,
+            "named_host_stall": named, "loop_max_gap_s": shell.get("loop_max_gap_s")}
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -313,7 +349,8 @@ def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, **mo
     return sidecar_base(
         "controller", scenario=session.scenario.describe(), controller=session.controller_kind,
         period_s=session.period_s, mode=session.mode, params=session.params.to_dict(), params_file=params_file,
-        limits=dataclasses.asdict(session.limits), dbc=str(session.e2e.codec.dbc_path), bus=bus_text,
+        limits=dataclasses.asdict(session.limits), dbc=str(session.e2e.codec.dbc_path),
+        protocol=session.e2e.codec.identity.text, bus=bus_text,
         bus_config={k: v for k, v in bus_kwargs.items() if v is not None}, t0_sample_index=None, **more)
 
 
@@ -326,13 +363,14 @@ def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
         "exit": {k: res[k] for k in ("status", "exit_status", "fault", "stop_signal", "samples_run",
                                      "samples_planned", "warnings", "drive_fault_at_connect")},
         "metrics": res["metrics"], "timing": res["timing"], "e2e": res["e2e"], "counters": res["counters"],
+        "session": res["session"],
         "shell": {k: v for k, v in shell.items() if k != "stop"},
     }
 
 
 def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=None, plot_path=None,
                 spin_s: float = 0.0, handle_signals: bool = True, params_file=None, auto_delay: bool = False,
-                log_max_bytes: int = 0, faults=None, fault_seed: int = 0, quiet: bool = True,
+                log_max_bytes: int = 0, faults=None, fault_seed: int = 0, host_check=None, quiet: bool = True,
                 progress_label: str = ""):
     """Open the bus, drive `session` to its end, write the result files; returns the Result.
 
@@ -340,6 +378,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     timing, e2e, counters, bus). Raises TransportError / RecorderError before anything was
     sent. A bus that fails mid-run ends the session as FAULT BUS_ERROR. `log_path`: every
     frame to that log (rotated at `log_max_bytes` > 0) and its sidecar `<log>.json`.
+    `host_check`: the start-up host check (cli.check_host.startup_check), kept in the result.
     """
     from ..recording import FrameRecorder
     from ..session import Phase, SessionFault
@@ -347,7 +386,9 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
 
     gc.collect()
     gc.freeze()  # before the bus opens: a collection here would leave a backlog of stale frames
-    filters = receive_filters(("PositionFeedback", "PressureFeedback", "DriveStatus"), session.e2e.codec)
+    from ..protocol import DRIVE_SENDS
+
+    filters = receive_filters(DRIVE_SENDS, session.e2e.codec)  # sensors, status and the session answer
     bus = open_bus(**bus_kwargs, can_filters=filters)
     if faults:  # --fault: this process's frames pass a fault schedule (ehs_hil.faults), both directions
         from ..faults import FaultyBus
@@ -367,6 +408,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     log.info("controller on %s, mode %s, %s / %s", bus_text, session.mode, session.scenario.name,
              session.controller_kind)
     shell: dict[str, Any] = {}
+    host_stall = None
     from ..progress import Progress
 
     bar = Progress(session.n_samples, progress_label or f"{session.scenario.name} {session.controller_kind}",
@@ -374,6 +416,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     try:
         shell = run_session(session, bus, recorder, stop, spin_s=spin_s, auto_delay=auto_delay,
                             progress=bar if bar.enabled else None)
+        host_stall = name_host_stall(session, shell)  # before the log's sidecar takes the fault text
     except Exception as exc:  # the bus went away: still try the null command
         import can
 
@@ -399,6 +442,12 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
             signal.signal(s, handler)
     result = session.result()
     result["bus"] = bus_text
+    if host_check is not None:
+        result["host_check"] = host_check
+    if host_stall is not None:
+        result["host_stall"] = host_stall
+        if host_stall["named_host_stall"] and result.get("fault"):
+            result["fault"]["cause"] = host_stall["text"]
     result["shell"] = shell
     if faults:
         result["faults"] = bus.injector.summary()
@@ -440,16 +489,36 @@ def _cmd(args: argparse.Namespace) -> int:
     warning = set_realtime_priority(args.rt_priority, args.cpu)
     if warning:
         print(f"ehs-hil run: warning: {warning}", file=sys.stderr)
+    host_check = None
+    if args.mode == "realtime" and args.host_check_s:  # after priority and pinning: scheduled as the run
+        from ..transport import open_bus
+        from .check_host import startup_check
+
+        try:  # a bus that cannot be opened is the one error line, before the check
+            open_bus(**bus_kwargs_from_args(args)).shutdown()
+        except TransportError as exc:
+            raise CliError(str(exc)) from None
+        host_check = startup_check("run", args.period_s, {"sensor timeout": session.sensor_timeout_s,
+                                                          "status timeout": session.status_timeout_s},
+                                   args.spin_us * 1e-6, args.host_check_s, args.ignore_host_check)
     try:
         saved = execute_run(session, params, bus_kwargs_from_args(args), log_path=args.log, json_path=args.json,
                             plot_path=args.plot, spin_s=args.spin_us * 1e-6, params_file=args.params,
                             log_max_bytes=args.log_max_bytes,
-                            auto_delay=auto_delay, faults=faults, fault_seed=args.fault_seed, quiet=args.quiet)
+                            auto_delay=auto_delay, faults=faults, fault_seed=args.fault_seed,
+                            host_check=host_check, quiet=args.quiet)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
     bus_text = saved.extra.get("bus", "")
     if session.fault is not None and session.stop_signal is None:
-        print(f"ehs-hil run: {session.fault.message}", file=sys.stderr)  # one line; the JSON has the rest
+        stall = saved.extra.get("host_stall") or {}
+        if stall.get("named_host_stall"):
+            print(f"ehs-hil run: {stall['text']}", file=sys.stderr)
+        elif host_check and host_check["level"] != "ok" and session.fault.kind in TIMING_FAULTS:
+            print(f"ehs-hil run: the start-up host check found this host {host_check['level']}: this timing fault "
+                  "may be the host's, not the bus's, the drive's or the configuration's (`ehs-hil check-host`)",
+                  file=sys.stderr)
+        print(f"ehs-hil run: {session.fault.message}", file=sys.stderr)
     elif session.stop_signal is not None:
         confirmed = session.drive_status is not None and session.drive_status.drive_state.name in ("DISABLED", "INIT")
         print(f"ehs-hil run: stopped by {session.stop_signal}: null command and DISABLE sent"
@@ -541,6 +610,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-fault-reset", action="store_true",
                    help="refuse to start when the drive is in FAULT instead of sending a fault reset")
     add_realtime_arguments(p)
+    from .check_host import add_startup_check_arguments
+
+    add_startup_check_arguments(p)
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc); must hold the ehs-hil messages")
     p.add_argument("--fault", action="append", metavar="SPEC",
                    help="inject faults into this process's frames, e.g. drop:rate=0.01 or 'light' (repeatable; "

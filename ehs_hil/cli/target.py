@@ -38,9 +38,31 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise CliError(f"--duration-s must be > 0, got {args.duration_s!r}")
     try:
+        if args.mode == "realtime" and args.host_check_s:
+            _host_check(args)
         return run_target(args)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
+
+
+def _host_check(args: argparse.Namespace) -> None:
+    """The start-up host check, scheduled as the drive will be; a bad parameter file, DBC
+    or bus is reported first (one line), as without the check."""
+    from sim_target.node import DEFAULT_COMMAND_TIMEOUT_CYCLES
+
+    from ..params import load_params
+    from ..protocol import Codec
+    from ..transport import bus_kwargs_from_args, open_bus
+    from .check_host import startup_check
+    from .run import set_realtime_priority
+
+    load_params(args.params)
+    Codec(args.dbc)
+    open_bus(**bus_kwargs_from_args(args)).shutdown()
+    set_realtime_priority(args.rt_priority, args.cpu)  # run_target warns if refused
+    timeout = args.command_timeout_s or DEFAULT_COMMAND_TIMEOUT_CYCLES * args.period_s
+    startup_check("target", args.period_s, {"command timeout": timeout}, args.spin_us * 1e-6,
+                  args.host_check_s, args.ignore_host_check)
 
 
 def register(subparsers) -> None:
@@ -71,8 +93,14 @@ def register(subparsers) -> None:
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc); must hold the ehs-hil messages")
     p.add_argument("--max-late-commands", type=int, default=25, metavar="N",
                    help="FAULT COMMAND_LATE after N commands in a row applied a period late (default 25)")
+    p.add_argument("--keep-plant-state", action="store_true",
+                   help="keep the plant's state when a controller opens a new session (default: every session "
+                        "starts from the initial state); the run's result and --stats-json say which")
     p.add_argument("--stats-json", metavar="FILE",
                    help="at exit, write what the drive did as JSON (state, fault, commands, E2E counts, tick timing)")
     # spinning only pays where the controller has a CPU of its own
     add_realtime_arguments(p, spin_default_us=200.0 if (os.cpu_count() or 1) >= 2 else 0.0)
+    from .check_host import add_startup_check_arguments
+
+    add_startup_check_arguments(p)
     p.set_defaults(func=_cmd)
