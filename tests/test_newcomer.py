@@ -144,6 +144,7 @@ def test_every_command_words_the_period_limit_the_same(tmp_path, capsys, monkeyp
         "target": ["target"],
         "demo": ["demo", "--out", "demo"],
         "replay": ["replay", str(log)],
+        "check-host": ["check-host", "--seconds", "0.1"],
     }
     texts = {}
     for name, argv in commands.items():

@@ -116,8 +116,9 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..hostcheck import worst
 
     period = args.period_s
-    if not (math.isfinite(period) and 1e-5 <= period <= 0.1):
-        raise CliError(f"--period-s must be in [1e-05, 0.1] s, got {period!r}")
+    from ..params import check_period_s
+
+    check_period_s(period)  # the bound and the words of every command
     if not (math.isfinite(args.seconds) and 0 < args.seconds <= 3600):
         raise CliError(f"--seconds must be in (0, 3600], got {args.seconds!r}")
     if args.spin_us is None:  # as the drive spins, but never most of a short period
