@@ -485,11 +485,13 @@ SUPERVISION_FAULTS = r"(SENSOR_TIMEOUT|STATUS_TIMEOUT|MODE_MISMATCH|DRIVE_FAULT)
 
 def assert_supervision_stop(rc: int, err: str, sent_commands) -> None:
     """A run stopped by its supervision, safely: exit 1, its last stderr line one FAULT line
-    of a supervision kind, and the last DriveCommand it sent the null command (DISABLE, 0 V)."""
+    of a supervision kind, and the last DriveCommand it sent (if it sent any: a fault while
+    connecting commands nothing) the null command (DISABLE, 0 V)."""
     assert rc == 1, err
     line = err.strip().splitlines()[-1]
     assert re.match(rf"ehs-hil run: FAULT {SUPERVISION_FAULTS}: ", line), err
-    assert sent_commands, "the controller sent no command at all"
+    if not sent_commands:
+        return
     last = CODEC.decode(sent_commands[-1].arbitration_id, sent_commands[-1].data).record
     assert (last.control_word, last.valve_command_v) == (DISABLE, 0.0), last
 
