@@ -66,8 +66,10 @@ def build_params(args: argparse.Namespace) -> SystemParams:
 
 
 # simulate keeps every sample of the trace in memory (19 float columns, 152 bytes a sample)
-# and steps about 20 000 samples a second on one core: 1e6 samples is about 150 MB and
-# a minute of work. Beyond that it refuses, saying why, instead of running silently for long.
+# and steps about 30 000 samples a second on one core (`time ehs-hil simulate --scenario ramp
+# --duration-s 100 -q`: 3.5 s for 100 001 samples on a loaded 2-CPU machine): 1e6 samples
+# is about 150 MB and half a minute of work, with a progress bar. Beyond that it refuses,
+# saying why, instead of running for minutes.
 MAX_SIMULATE_SAMPLES = 1_000_000
 
 
