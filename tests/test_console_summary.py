@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -62,3 +63,36 @@ def test_a_clean_run_says_so(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "NOT CLEAN" not in proc.stdout
     assert "link: clean" in proc.stdout, proc.stdout
+
+
+def test_faultbridge_says_how_many_frames_its_faults_hit(tmp_path):
+    """The bridge's exit line totals what the faults did, not only the JSON."""
+    import can
+
+    from ehs_hil.protocol import Codec
+    from ehs_hil.transport import open_bus
+
+    ga, gb = unique_group(), unique_group()
+    log = tmp_path / "bridge.stderr"
+    with log.open("w") as fh:
+        bridge = subprocess.Popen([sys.executable, "-m", "ehs_hil", "faultbridge", "-A", ga, "-B", gb,
+                                   "--fault", "drop:rate=1", "--duration-s", "3"], stdout=fh, stderr=fh,
+                                  stdin=subprocess.DEVNULL, env=env(), cwd=ROOT)
+    try:
+        end = time.monotonic() + 30
+        while "controller side" not in log.read_text():
+            assert bridge.poll() is None and time.monotonic() < end, log.read_text()
+            time.sleep(0.02)
+        bus = open_bus(channel=ga)
+        try:
+            command = Codec().frame_id("DriveCommand")
+            for _ in range(20):
+                bus.send(can.Message(arbitration_id=command, data=bytes(8), is_extended_id=False))
+                time.sleep(0.005)
+        finally:
+            bus.shutdown()
+        bridge.wait(30)
+    finally:
+        stop_process(bridge)
+    last = log.read_text().strip().splitlines()[-1]
+    assert "stopped" in last and "20 frames affected by faults" in last and "20 dropped" in last, last
