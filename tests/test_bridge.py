@@ -539,7 +539,13 @@ def test_sigint_on_run_sends_null_and_disable_and_exits_130(tmp_path_factory):
     assert res.kind == "run" and res.extra["status"] == "stopped" and res.extra["exit_status"] == 130
     logged = [CODEC.decode(m.arbitration_id, m.data).record for m in can.LogReader(str(tmp_path / "run.csv"))
               if m.arbitration_id == ID["DriveCommand"]]
-    assert (logged[-1].control_word, logged[-1].valve_command_v, logged[-1].sample_echo) == (DISABLE, 0.0, 0)
+    # from the stop on, only null commands: the stop's own answers no sample (echo 0); while
+    # the drive has not yet confirmed DISABLED, the disarming DISABLEs answer the samples
+    # still arriving (echo != 0), so which one is last depends on timing: both are null
+    last_active = max(i for i, r in enumerate(logged) if r.control_word == ACTIVE)
+    tail = logged[last_active + 1:]
+    assert tail and all((r.control_word, r.valve_command_v) == (DISABLE, 0.0) for r in tail), tail[:5]
+    assert tail[0].sample_echo == 0, tail[0]
     assert res.extra["log"]["dropped"] == 0 and res.extra["log"]["written"] == res.extra["log"]["sent"] + \
         res.extra["log"]["received"]
 

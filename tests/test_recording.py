@@ -417,8 +417,12 @@ def test_rotation_splits_the_drives_log_and_loses_nothing(lockstep_logs):
         assert 20000 <= (tmp / f).stat().st_size < 20000 + 200
     msgs = [m for part in parts for m in part]
     assert len(msgs) == side["log"]["frames"]["written"]
-    times = [m.timestamp for m in msgs]
-    assert times == sorted(times)  # the parts are consecutive
+    # the parts are consecutive: in each direction the times only grow. (Not across both:
+    # a received frame keeps its kernel arrival stamp, which on a loaded host can be older
+    # than the stamp of a frame the drive sent before it got round to reading that one.)
+    for rx in (False, True):
+        times = [m.timestamp for m in msgs if m.is_rx is rx]
+        assert times and times == sorted(times), "rx" if rx else "tx"
     # every frame the drive sent or received, as python-can's can.logger saw the bus
     logger = log_frames(tmp / "canlogger.asc")
     assert by_id(msgs, DRIVE_IDS, rx=False) == by_id(logger, DRIVE_IDS, rx=None)
