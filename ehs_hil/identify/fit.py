@@ -1,0 +1,434 @@
+"""Fits of an identification recording: pure functions, arrays in, typed results out.
+
+Two nonlinear least-squares problems (scipy.optimize.least_squares, trust-region
+reflective with bounds), both on the physics the plant and the controller share:
+
+1. Valve and chambers (`fit_valve`), on every sample: the continuity equation of each
+   chamber over one period,
+
+       (V1(x)/beta) dp1 + Ap dx =  c(dir) * R1(p) * integral of (spool - u0) dt
+      -(V2(x)/beta) dp2 + Ah dx =  c(dir) * R2(p) * integral of (spool - u0) dt
+
+   with R the orifice law of ehs_hil.hydraulics (regularised sqrt of the pressure drop of
+   the branch the opening selects), the spool a first-order lag of time constant tau on
+   the command delayed by d (held over each period, as the drive holds it). Unknowns:
+   flow coefficient per direction c+ and c-, 1/beta (with the nominal chamber volumes),
+   tau, d, null offset u0. The constant-command and constant-speed parts fix c (there
+   the flow is Ap*v); the pulses and the loop's command changes fix tau and d.
+
+2. Friction and mass (`fit_friction`): Fg - m a - F_load = Ff, with Ff the LuGre model
+   integrated along the measured motion (blocks of `BLOCK` samples, velocity = block
+   displacement / block time, exact exponential update of the bristle state), for
+   m, Fc, Fs, vs, sigma2, sigma0, sigma1, F_load. Both sides are low-pass filtered
+   (zero phase, `FILTER_HZ`) before they are compared: the acceleration comes from
+   differenced positions. Started from a steady-state fit of the Stribeck curve to the
+   constant-speed segments and a grid over sigma0.
+
+Confidence intervals: 95 %, from the Jacobian at the solution, cov = s^2 (J^T J)^-1,
+with s^2 the residual variance corrected for the residuals' correlation (filtered or
+differenced data carry fewer independent samples than rows: N_eff = N * bandwidth
+ratio). They assume the model is right; on a real axis they are a lower bound.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize, signal
+
+from ..hydraulics import regularised_sqrt
+from ..params import SystemParams
+from .sequencer import Recording
+
+BLOCK = 4
+VALVE_WINDOW = 50
+FILTER_HZ = 25.0
+Z95 = 1.96
+
+
+@dataclass(frozen=True)
+class Estimate:
+    value: float
+    ci95: float  # half width; nan when not available
+
+    def rel(self) -> float:
+        return self.ci95 / abs(self.value) if self.value else math.nan
+
+
+@dataclass(frozen=True)
+class ValveFit:
+    flow_coeff_pos: Estimate  # c+, m^3/(s V sqrt(Pa))
+    flow_coeff_neg: Estimate
+    flow_gain_m3_per_s_v: Estimate  # c * sqrt((ps - pt)/2), mean of the two directions
+    flow_gain_pos: Estimate
+    flow_gain_neg: Estimate
+    bulk_modulus_pa: Estimate
+    spool_time_constant_s: Estimate
+    transport_delay_s: Estimate
+    null_offset_v: Estimate
+    rms_residual_m3: float
+    samples: int
+
+
+@dataclass(frozen=True)
+class StribeckPoint:
+    velocity_m_per_s: float
+    force_n: float
+    std_n: float
+    travel_m: float
+
+
+@dataclass(frozen=True)
+class FrictionFit:
+    mass_kg: Estimate
+    coulomb_n: Estimate
+    static_n: Estimate
+    stribeck_velocity_m_per_s: Estimate
+    sigma2_ns_per_m: Estimate
+    sigma0_n_per_m: Estimate
+    sigma1_ns_per_m: Estimate
+    load_n: Estimate
+    covariance: np.ndarray = field(repr=False)  # over (Fc, Fs, vs, sigma2)
+    points: tuple[StribeckPoint, ...] = ()
+    rms_residual_n: float = math.nan
+    residual_n: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    residual_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+
+
+@dataclass(frozen=True)
+class IdentifyFit:
+    valve: ValveFit
+    friction: FrictionFit
+    axis_time_s: float
+    stroke_used_m: tuple[float, float]
+    warnings: tuple[str, ...] = ()
+
+
+# --- 1. valve -------------------------------------------------------------------------
+
+def spool_average(u: np.ndarray, period_s: float, tau_s: float, delay_s: float) -> np.ndarray:
+    """Average spool opening over each period for commands u[k] held over [k, k+1) T and
+    applied `delay_s` late through a first-order lag tau (spool at rest at k = 0)."""
+    T = period_s
+    n_shift = int(delay_s // T)
+    f = delay_s - n_shift * T
+    w = np.concatenate([np.zeros(n_shift), u[: u.size - n_shift]]) if n_shift else u.astype(float)
+    w_prev = np.concatenate([[0.0], w[:-1]])
+    if tau_s < 1e-7:
+        return (w_prev * f + w * (T - f)) / T
+    e1, e2 = math.exp(-f / tau_s), math.exp(-(T - f) / tau_s)
+    a = e1 * e2
+    b = w * (1 - e2) + w_prev * (1 - e1) * e2
+    s_next = signal.lfilter([1.0], [1.0, -a], b)
+    s = np.concatenate([[0.0], s_next[:-1]])  # spool at the start of each period
+    part1 = w_prev * f + (s - w_prev) * tau_s * (1 - e1)
+    s_mid = w_prev + (s - w_prev) * e1
+    part2 = w * (T - f) + (s_mid - w) * tau_s * (1 - e2)
+    return (part1 + part2) / T
+
+
+def _rsqrt(dp: np.ndarray, lam: float) -> np.ndarray:
+    inv = 1.0 / math.sqrt(lam)
+    return np.array([regularised_sqrt(float(v), lam, inv) for v in dp]) if dp.size < 64 else _rsqrt_vec(dp, lam)
+
+
+def _rsqrt_vec(dp: np.ndarray, lam: float) -> np.ndarray:
+    """Vectorised ehs_hil.hydraulics.regularised_sqrt (same formula, tested equal)."""
+    out = np.sign(dp) * np.sqrt(np.abs(dp))
+    inside = np.abs(dp) < lam
+    r = dp[inside] / lam
+    out[inside] = dp[inside] / math.sqrt(lam) * (1.25 - 0.25 * r * r)
+    return out
+
+
+def fit_valve(rec: Recording, params: SystemParams) -> ValveFit:
+    cyl, val = params.cylinder, params.valve
+    T = rec.period_s
+    x = rec.position_m + rec.x_start_m
+    p1, p2, ps, u = rec.p1_pa, rec.p2_pa, rec.ps_pa, rec.command_v
+    n = x.size - 1
+    ap, ah = cyl.area_cap_m2, cyl.area_rod_m2
+    v1 = cyl.chamber1_dead_volume_m3 + ap * x[:-1]
+    v2 = cyl.chamber2_dead_volume_m3 - ah * x[:-1]
+    dp1, dp2, dx = np.diff(p1), np.diff(p2), np.diff(x)
+    m1 = 0.5 * (p1[1:] + p1[:-1])
+    m2 = 0.5 * (p2[1:] + p2[:-1])
+    mps = 0.5 * (ps[1:] + ps[:-1])
+    pt, lam = cyl.tank_pressure_pa, val.laminar_dp_pa
+    r1_pos, r1_neg = _rsqrt_vec(mps - m1, lam), _rsqrt_vec(m1 - pt, lam)
+    r2_pos, r2_neg = _rsqrt_vec(m2 - pt, lam), _rsqrt_vec(mps - m2, lam)
+    uu = u[:n]
+    scale = 1e-9
+    c_nom = val.orifice_coefficient(cyl)
+
+    # Windows of W periods: the pressure noise then enters once per window, not once per
+    # period, so the pressure term (a regressor for 1/beta) is not diluted by it.
+    W = VALVE_WINDOW
+
+    def win(a):
+        c = np.concatenate([[0.0], np.cumsum(a)])
+        return c[W:] - c[:-W]
+
+    lhs1_p, lhs1_x = win(v1 * 1e-9 * dp1), win(ap * dx)
+    lhs2_p, lhs2_x = win(-v2 * 1e-9 * dp2), win(ah * dx)
+    rhs_x = np.concatenate([lhs1_x, lhs2_x]) / scale
+    col_beta = np.concatenate([lhs1_p, lhs2_p]) / scale
+
+    def columns(tau, d, u0):
+        o = spool_average(uu, T, tau, d) - u0
+        pos = o >= 0
+        q1 = c_nom * o * np.where(pos, r1_pos, r1_neg) * T
+        q2 = c_nom * o * np.where(pos, r2_pos, r2_neg) * T
+        qp = np.concatenate([win(np.where(pos, q1, 0.0)), win(np.where(pos, q2, 0.0))]) / scale
+        qn = np.concatenate([win(np.where(pos, 0.0, q1)), win(np.where(pos, 0.0, q2))]) / scale
+        return qp, qn
+
+    def linear(nl):
+        # for given (tau, d, u0) the rest is linear: inv_beta * col_beta + rhs_x = cp*qp + cn*qn
+        qp, qn = columns(*nl)
+        A = np.column_stack([-col_beta, qp, qn])
+        coef, *_ = np.linalg.lstsq(A, rhs_x, rcond=None)
+        return coef
+
+    def model(th):
+        inv_beta, cp, cn, tau, d, u0 = th
+        qp, qn = columns(tau, d, u0)
+        return col_beta * inv_beta + rhs_x - cp * qp - cn * qn
+
+    def projected(nl):
+        coef = linear(nl)
+        return model([coef[0], coef[1], coef[2], *nl])
+
+    # coarse grid first (the cost has local minima in tau and d), then a local refinement
+    grid = [(tau, d) for tau in np.arange(0.0, 10.01e-3, 0.5e-3) for d in (0.0, 0.5 * T, T, 2 * T)]
+    costs = [float(np.sum(projected([tau, d, 0.0]) ** 2)) for tau, d in grid]
+    tau0, d0 = grid[int(np.argmin(costs))]
+    lo3, hi3 = [0.0, 0.0, -0.05], [0.02, 3 * T * 0.999, 0.05]
+    best = optimize.least_squares(projected, [tau0, min(max(d0, 1e-6), hi3[1] - 1e-6), 0.0], bounds=(lo3, hi3),
+                                  x_scale=[1e-3, 1e-4, 1e-3], method="trf")
+    coef = linear(best.x)
+    th = np.array([coef[0], coef[1], coef[2], *best.x])
+    res = model(th)
+    jac = _num_jac(model, th, [1e-3 * abs(coef[0]) + 1e-12, 1e-4, 1e-4, 1e-6, 1e-6, 1e-5])
+    ci = _ci(jac, res, len(th), eff_ratio=1.0 / W)
+    inv_beta, cp, cn, tau, d, u0 = th
+    half = math.sqrt(0.5 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa))
+    gain_scale = c_nom * half
+    g_pos, g_neg = cp * gain_scale, cn * gain_scale
+    g_mean = 0.5 * (g_pos + g_neg)
+    g_ci = 0.5 * math.hypot(ci[1], ci[2]) * gain_scale
+    beta = 1e9 / inv_beta
+    beta_ci = beta * ci[0] / inv_beta
+    return ValveFit(
+        flow_coeff_pos=Estimate(cp * c_nom, ci[1] * c_nom), flow_coeff_neg=Estimate(cn * c_nom, ci[2] * c_nom),
+        flow_gain_m3_per_s_v=Estimate(g_mean, g_ci), flow_gain_pos=Estimate(g_pos, ci[1] * gain_scale),
+        flow_gain_neg=Estimate(g_neg, ci[2] * gain_scale), bulk_modulus_pa=Estimate(beta, beta_ci),
+        spool_time_constant_s=Estimate(tau, ci[3]), transport_delay_s=Estimate(d, ci[4]),
+        null_offset_v=Estimate(u0, ci[5]), rms_residual_m3=float(np.sqrt(np.mean(res**2))) * scale,
+        samples=int(n))
+
+
+def _num_jac(f, th, steps) -> np.ndarray:
+    th = np.asarray(th, dtype=float)
+    f0 = f(th)
+    cols = []
+    for i, h in enumerate(steps):
+        t = th.copy()
+        t[i] += h
+        cols.append((f(t) - f0) / h)
+    return np.column_stack(cols)
+
+
+def _ci(jac, res, p: int, eff_ratio: float = 1.0) -> np.ndarray:
+    """95 % half widths from the Jacobian (module docstring); eff_ratio = N_eff / N."""
+    jac = np.asarray(jac, dtype=float)
+    n = res.size
+    dof = max(1.0, n * eff_ratio - p)
+    s2 = float(np.sum(res**2)) / max(1, n - p) * (n / max(1.0, n * eff_ratio)) if n > p else math.nan
+    try:
+        cov = np.linalg.pinv(jac.T @ jac) * s2
+    except np.linalg.LinAlgError:
+        return np.full(p, math.nan)
+    del dof
+    return Z95 * np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
+
+# --- 2. friction and mass --------------------------------------------------------------
+
+def lugre_blocks(v: np.ndarray, dt: float, sigma0: float, sigma1: float, sigma2: float, fc: float, fs: float,
+                 vs: float, z0: float = 0.0) -> np.ndarray:
+    """Block-average LuGre friction for block velocities v (held over dt each)."""
+    out = np.empty(v.size)
+    z = z0
+    inv_vs2 = 1.0 / (vs * vs)
+    dfs = fs - fc
+    exp = math.exp
+    for j, vj in enumerate(v.tolist()):
+        g = (fc + dfs * exp(-vj * vj * inv_vs2)) / sigma0
+        av = vj if vj >= 0 else -vj
+        r = av / g
+        rdt = r * dt
+        if rdt < 1e-12:
+            z_new = z + vj * dt
+            z_avg = z + 0.5 * vj * dt
+        else:
+            zss = vj / r
+            e = exp(-rdt) if rdt < 700 else 0.0
+            z_new = zss + (z - zss) * e
+            z_avg = zss + (z - zss) * (1.0 - e) / rdt
+        out[j] = sigma0 * z_avg + sigma1 * (z_new - z) / dt + sigma2 * vj
+        z = z_new
+    return out
+
+
+def stribeck_curve(v, fc, fs, vs, sigma2):
+    v = np.asarray(v, dtype=float)
+    return np.sign(v) * (fc + (fs - fc) * np.exp(-(v / vs) ** 2)) + sigma2 * v
+
+
+def stribeck_points(rec: Recording) -> list[StribeckPoint]:
+    """Mean force and speed over the last quarter of every constant-speed segment."""
+    fg = _fg(rec)
+    pts = []
+    T = rec.period_s
+    for i, s in enumerate(rec.segments):
+        if s.kind != "ramp":
+            continue
+        idx = np.flatnonzero(rec.segment == i)
+        if idx.size < 20:
+            continue
+        last = idx[int(0.75 * idx.size):]
+        v = np.diff(rec.position_m[last]) / T
+        pts.append(StribeckPoint(float(np.mean(v)), float(np.mean(fg[last])), float(np.std(fg[last])),
+                                 float(abs(rec.position_m[idx[-1]] - rec.position_m[idx[0]]))))
+    return pts
+
+
+def _fg(rec: Recording, params: SystemParams | None = None) -> np.ndarray:
+    ap = 3.1e-4 if params is None else params.cylinder.area_cap_m2
+    ah = ap * 0.5 if params is None else params.cylinder.area_rod_m2
+    return ap * rec.p1_pa - ah * rec.p2_pa
+
+
+def _blocks(rec: Recording, params: SystemParams):
+    T = rec.period_s
+    D = BLOCK
+    x = rec.position_m
+    fg = params.cylinder.area_cap_m2 * rec.p1_pa - params.cylinder.area_rod_m2 * rec.p2_pa
+    J = (x.size - 1) // D
+    xe = x[: J * D + 1 : D]
+    vb = np.diff(xe) / (D * T)
+    w = np.ones(D + 1)
+    w[0] = w[-1] = 0.5
+    w /= w.sum()
+    fb = np.array([np.dot(w, fg[j * D: j * D + D + 1]) for j in range(J)])
+    ab = np.zeros(J)
+    ab[1:-1] = (vb[2:] - vb[:-2]) / (2 * D * T)
+    seg = rec.segment[: J * D : D]
+    return vb, fb, ab, seg, D * T
+
+
+def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
+    vb, fb, ab, seg, dt = _blocks(rec, params)
+    fs_block = 1.0 / dt
+    bb, ba = signal.butter(2, FILTER_HZ / (0.5 * fs_block))
+    use = np.ones(vb.size, dtype=bool)
+    use[: int(0.3 / dt)] = False
+    use[:4] = use[-4:] = False
+    # the first experiment (valve pulses) moves open loop: its transients are fitted too,
+    # but they start from an unknown bristle state, so the rest periods only
+    pts = stribeck_points(rec)
+    fc0, fs0, vs0, s20 = _steady_guess(pts, params)
+
+    def resid_raw(th):
+        m, fc, dfs, vs, s2, ls0, s1, load = th
+        ff = lugre_blocks(vb, dt, 10.0**ls0, s1, s2, fc, fc + dfs, vs)
+        return fb - m * ab - load - ff
+
+    def resid(th):
+        r = signal.filtfilt(bb, ba, resid_raw(th))
+        return r[use]
+
+    m0 = params.cylinder.mass_kg
+    s10 = params.friction.sigma1_ns_per_m
+    base = [m0, fc0, max(fs0 - fc0, 1.0), vs0, s20, 5.0, s10, 0.0]
+    best_s0, best_cost = 5.0, math.inf
+    for ls0 in np.arange(4.0, 9.01, 0.5):
+        th = list(base)
+        th[5] = ls0
+        c = float(np.sum(resid(th) ** 2))
+        if c < best_cost:
+            best_s0, best_cost = ls0, c
+    base[5] = best_s0
+    lo = [1.0, 1.0, 0.0, 1e-4, 0.0, 3.0, 0.0, -1e5]
+    hi = [1e4, 1e5, 1e5, 0.5, 1e5, 10.0, 1e6, 1e5]
+    base = [min(max(b, l + 1e-9 * (abs(l) + 1)), h - 1e-9 * (abs(h) + 1)) for b, l, h in zip(base, lo, hi)]
+    sol = optimize.least_squares(resid, base, bounds=(lo, hi),
+                                 x_scale=[m0, fc0, max(fs0 - fc0, 10.0), vs0, max(s20, 10.0), 0.3, s10, 10.0],
+                                 method="trf", max_nfev=200)
+    th = sol.x
+    # residuals are low-passed at FILTER_HZ of a block rate fs_block: independent samples
+    # come at about 2 * FILTER_HZ
+    eff = min(1.0, 2 * FILTER_HZ / fs_block)
+    ci = _ci(sol.jac, sol.fun, len(th), eff_ratio=eff)
+    m, fc, dfs, vs, s2, ls0, s1, load = th
+    s0 = 10.0**ls0
+    s0_ci = s0 * (10.0 ** ci[5] - 1.0)
+    # Fs = Fc + dFs: its CI from the covariance of (fc, dfs)
+    jac = np.asarray(sol.jac)
+    res = sol.fun
+    n = res.size
+    s2_res = float(np.sum(res**2)) / max(1, n - len(th)) / eff
+    cov = np.linalg.pinv(jac.T @ jac) * s2_res
+    tr = np.array([[1, 0, 0, 0], [1, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+    cov4 = tr @ cov[1:5, 1:5] @ tr.T  # (Fc, Fs, vs, sigma2)
+    fs_ci = Z95 * math.sqrt(max(cov4[1, 1], 0.0))
+    raw = resid_raw(th)
+    filt = signal.filtfilt(bb, ba, raw)
+    t = np.arange(vb.size) * dt
+    return FrictionFit(
+        mass_kg=Estimate(m, ci[0]), coulomb_n=Estimate(fc, ci[1]), static_n=Estimate(fc + dfs, fs_ci),
+        stribeck_velocity_m_per_s=Estimate(vs, ci[3]), sigma2_ns_per_m=Estimate(s2, ci[4]),
+        sigma0_n_per_m=Estimate(s0, s0_ci), sigma1_ns_per_m=Estimate(s1, ci[6]), load_n=Estimate(load, ci[7]),
+        covariance=cov4, points=tuple(pts), rms_residual_n=float(np.sqrt(np.mean(filt[use] ** 2))),
+        residual_n=filt, residual_t_s=t)
+
+
+def _steady_guess(pts: list[StribeckPoint], params: SystemParams) -> tuple[float, float, float, float]:
+    f = params.friction
+    if len(pts) < 4:
+        return f.coulomb_n, f.static_n, f.stribeck_velocity_m_per_s, f.sigma2_ns_per_m
+    v = np.array([p.velocity_m_per_s for p in pts])
+    F = np.array([p.force_n for p in pts])
+    ok = np.abs(v) > 0
+    v, F = v[ok], F[ok]
+    fmax = float(np.max(np.abs(F)))
+
+    def r(th):
+        return (stribeck_curve(v, *th) - F) / max(fmax, 1.0)
+
+    guess = [0.8 * fmax, fmax, 0.01, 10.0]
+    try:
+        sol = optimize.least_squares(r, guess, bounds=([0.1, 0.1, 1e-4, 0.0], [1e5, 1e5, 0.5, 1e5]))
+        fc, fs, vs, s2 = sol.x
+    except ValueError:
+        return f.coulomb_n, f.static_n, f.stribeck_velocity_m_per_s, f.sigma2_ns_per_m
+    return float(fc), float(max(fs, fc * 1.01)), float(vs), float(s2)
+
+
+# --- everything ------------------------------------------------------------------------
+
+def fit_identification(rec: Recording, params: SystemParams) -> IdentifyFit:
+    """Both fits on one recording; `params` are the start parameters (areas, volumes)."""
+    if rec.n < 100:
+        raise ValueError(f"identification recording too short ({rec.n} samples)")
+    warnings = []
+    if rec.aborted:
+        warnings.append(f"the run was aborted: {rec.aborted}; the fit uses the samples before it")
+    valve = fit_valve(rec, params)
+    friction = fit_friction(rec, params)
+    x = rec.position_m
+    return IdentifyFit(valve, friction, axis_time_s=rec.n * rec.period_s,
+                       stroke_used_m=(float(x.min()), float(x.max())), warnings=tuple(warnings))
