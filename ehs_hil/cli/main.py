@@ -16,7 +16,7 @@ import sys
 
 from .. import __version__
 
-SUBCOMMANDS = ("simulate", "report", "target", "run", "demo", "decode", "plot", "replay", "faultbridge")
+SUBCOMMANDS = ("simulate", "report", "target", "run", "demo", "decode", "plot", "replay", "faultbridge", "identify")
 
 
 class CliError(Exception):

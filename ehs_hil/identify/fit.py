@@ -42,10 +42,13 @@ from ..hydraulics import regularised_sqrt
 from ..params import SystemParams
 from .sequencer import Recording
 
-BLOCK = 4
+STEADY_TRAVEL_G = 20.0
+BLOCK = int(__import__("os").environ.get("BLK", "1"))
 VALVE_WINDOW = 50
-FILTER_HZ = 25.0
+FILTER_HZ = float(__import__("os").environ.get("FHZ", "25"))
 Z95 = 1.96
+LOSS = __import__("os").environ.get("LOSS", "soft_l1")
+F_SCALE_N = float(__import__("os").environ.get("FSC", "2.0"))
 
 
 @dataclass(frozen=True)
@@ -77,7 +80,10 @@ class StribeckPoint:
     velocity_m_per_s: float
     force_n: float
     std_n: float
-    travel_m: float
+    travel_m: float  # travel of the whole segment
+    travel_before_m: float = 0.0  # travel from the segment start to the averaging window
+    accel_m_per_s2: float = 0.0  # mean acceleration over the window
+    samples: int = 0
 
 
 @dataclass(frozen=True)
@@ -300,9 +306,16 @@ def stribeck_points(rec: Recording) -> list[StribeckPoint]:
         if idx.size < 20:
             continue
         last = idx[int(0.75 * idx.size):]
-        v = np.diff(rec.position_m[last]) / T
-        pts.append(StribeckPoint(float(np.mean(v)), float(np.mean(fg[last])), float(np.std(fg[last])),
-                                 float(abs(rec.position_m[idx[-1]] - rec.position_m[idx[0]]))))
+        x = rec.position_m
+        dur = (last[-1] - last[0]) * T
+        v_mean = (x[last[-1]] - x[last[0]]) / dur
+        # mean acceleration over the window from the speeds of its first and last 10 ms
+        k = max(2, int(0.01 / T))
+        v0 = (x[last[0] + k] - x[last[0]]) / (k * T)
+        v1 = (x[last[-1]] - x[last[-1] - k]) / (k * T)
+        pts.append(StribeckPoint(float(v_mean), float(np.mean(fg[last])), float(np.std(fg[last])),
+                                 float(abs(x[idx[-1]] - x[idx[0]])), float(abs(x[last[0]] - x[idx[0]])),
+                                 float((v1 - v0) / max(dur - k * T, T)), int(last.size)))
     return pts
 
 
@@ -347,9 +360,19 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
         ff = lugre_blocks(vb, dt, 10.0**ls0, s1, s2, fc, fc + dfs, vs)
         return fb - m * ab - load - ff
 
+    steady: list[StribeckPoint] = []  # chosen after the sigma0 grid below
+
     def resid(th):
-        r = signal.filtfilt(bb, ba, resid_raw(th))
-        return r[use]
+        r = signal.filtfilt(bb, ba, resid_raw(th))[use]
+        if not steady:
+            return r
+        m, fc, dfs, vs, s2, _, _, load = th
+        v = np.array([p.velocity_m_per_s for p in steady])
+        model = stribeck_curve(v, fc, fc + dfs, vs, s2) + m * np.array([p.accel_m_per_s2 for p in steady]) + load
+        meas = np.array([p.force_n for p in steady])
+        # each point stands for the independent samples of its window (2 FILTER_HZ per second)
+        w = np.sqrt(np.array([p.samples for p in steady]) * 2 * FILTER_HZ * rec.period_s)
+        return np.concatenate([r, (meas - model) * w])
 
     m0 = params.cylinder.mass_kg
     s10 = params.friction.sigma1_ns_per_m
@@ -362,12 +385,17 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
         if c < best_cost:
             best_s0, best_cost = ls0, c
     base[5] = best_s0
+    # constant-speed windows the bristles have surely reached steady state in: a travel
+    # before the window of STEADY_TRAVEL_G times g = Fs/sigma0 at a sigma0 three times below
+    # the grid's best (softer = longer presliding: the safe side)
+    g_long = 3.0 * fs0 / 10.0**best_s0
+    steady.extend(p for p in pts if p.travel_before_m >= STEADY_TRAVEL_G * g_long)
     lo = [1.0, 1.0, 0.0, 1e-4, 0.0, 3.0, 0.0, -1e5]
     hi = [1e4, 1e5, 1e5, 0.5, 1e5, 10.0, 1e6, 1e5]
     base = [min(max(b, l + 1e-9 * (abs(l) + 1)), h - 1e-9 * (abs(h) + 1)) for b, l, h in zip(base, lo, hi)]
     sol = optimize.least_squares(resid, base, bounds=(lo, hi),
                                  x_scale=[m0, fc0, max(fs0 - fc0, 10.0), vs0, max(s20, 10.0), 0.3, s10, 10.0],
-                                 method="trf", max_nfev=200)
+                                 method="trf", max_nfev=200, loss=LOSS, f_scale=F_SCALE_N)
     th = sol.x
     # residuals are low-passed at FILTER_HZ of a block rate fs_block: independent samples
     # come at about 2 * FILTER_HZ

@@ -23,12 +23,13 @@ def _q(value: float, quantum: float) -> float:
 
 
 def run_in_process(plant_params: SystemParams, start_params: SystemParams, plan: Plan,
-                   on_experiment=None) -> Recording:
-    """Play `plan` on a plant built from `plant_params`; the sequencer only knows
-    `start_params`. Stops at an abort (the valve then stays at null)."""
-    from sim_target.plant import CylinderPlant
+                   on_experiment=None, plant=None) -> Recording:
+    """Play `plan` on a plant built from `plant_params` (or the given plant object); the
+    sequencer only knows `start_params`. Stops at an abort (the valve then stays at null)."""
+    if plant is None:
+        from sim_target.plant import CylinderPlant
 
-    plant = CylinderPlant(plant_params)
+        plant = CylinderPlant(plant_params)
     seq = ExperimentSequencer(start_params, plan, on_experiment=on_experiment)
     period = plan.period_s
     first = True

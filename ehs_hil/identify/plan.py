@@ -45,7 +45,7 @@ class IdentifyLimits:
     max_velocity_m_per_s: float = 0.1
     min_velocity_m_per_s: float = 5e-5
     max_force_n: float = 5000.0
-    velocity_abort_factor: float = 1.5
+    velocity_abort_factor: float = 3.0
     speeds: int = 12
     segment_max_s: float = 1.2
     pulse_v: tuple[float, ...] = (0.02, -0.02, 0.05, -0.05)

@@ -32,7 +32,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..controller import AdaptiveLuGreController, ControlOutput, Measurement
+from ..controller import ControlOutput, Measurement
+from ..controller import _Base as _ValveModel  # the controllers' velocity observer and valve inversion
 from ..params import SystemParams
 from .plan import Plan, Segment, seg_samples
 
@@ -44,11 +45,16 @@ LOOP_PREFILTER_RAD_PER_S = 100.0
 # speed loop of bandwidth kp * Kq (about 7 rad/s): slow, and stable whatever the spool lag
 # (0-5 ms) and mass (20-200 kg), unlike the fast model-based law.
 LOOP_KP_V_PER_M = 4.0
-RAMP_SMOOTHING_S = 0.02
+LOOP_KV = 1.0
+RAMP_SMOOTHING_S = 0.05
 SINE_RAMP_S = 0.25
 # Force loop (presliding): valve inversion of the start parameters, bandwidth 50 rad/s,
 # far below the slowest spool (200 rad/s at 5 ms).
 FORCE_LOOP_RAD_PER_S = 50.0
+FORCE_BLEND_S = 0.25
+# In the force segment the piston may move at most this far (presliding is micrometres to
+# a few millimetres); beyond it the segment ends as a position hold where the piston is.
+PRESLIDING_GUARD_M = 2e-3
 
 
 @dataclass(frozen=True)
@@ -77,12 +83,13 @@ class ExperimentSequencer:
     kind = "identify"
 
     def __init__(self, params: SystemParams, plan: Plan,
-                 on_experiment: Callable[[int, int], None] | None = None) -> None:
+                 on_experiment: Callable[[int, int], None] | None = None,
+                 on_progress: Callable[[int], None] | None = None) -> None:
         self.params = params
         self.plan = plan
         self.period_s = plan.period_s
         lp = params.replace(controller__prefilter_rad_per_s=LOOP_PREFILTER_RAD_PER_S, controller__command_delay_s=0.0)
-        self._loop = AdaptiveLuGreController(lp, plan.period_s, compensate=False)
+        self._loop = _ValveModel(lp, plan.period_s)
         self._ap, self._ah = params.cylinder.area_cap_m2, params.cylinder.area_rod_m2
         self._usat = params.valve.saturation_v
         self._kf = FORCE_LOOP_RAD_PER_S
@@ -93,6 +100,7 @@ class ExperimentSequencer:
         self._vmax = lim.velocity_abort_factor * lim.max_velocity_m_per_s
         self._fmax = lim.max_force_n
         self.on_experiment = on_experiment
+        self.on_progress = on_progress  # called with the sample count every 100 samples
         # schedule: (segment, experiment index, first sample, samples)
         self._schedule: list[tuple[Segment, int, int, int]] = []
         k = 0
@@ -117,6 +125,8 @@ class ExperimentSequencer:
         self._move_from = 0.0
         self._v_ref = 0.0
         self._f_hold = 0.0
+        self._x_force0 = 0.0
+        self._released = False
         self._fg_start: float | None = None
         self._f_est: float | None = None
         self._seg_force: list[float] = []
@@ -142,6 +152,8 @@ class ExperimentSequencer:
             self._fg_start = fg
         k = self._k
         self._k += 1
+        if self.on_progress is not None and k % 100 == 0:
+            self.on_progress(k)
         if self.abort_reason is None:
             self.abort_reason = self._check(x, fg, (p1, p2, ps))
         if self.abort_reason is not None or k >= self.n_samples:
@@ -154,17 +166,30 @@ class ExperimentSequencer:
         if kind == "pulse":
             loop.velocity.update(x, fg)  # keep the observer tracking
             u = seg.value
-        elif kind == "force":
+        elif kind == "force" and not self._released:
             v = loop.velocity.update(x, fg)
-            amp = seg.value * (self._f_est or 0.0)
-            phase = (t * seg.freq_hz) % 1.0
-            tri = 4 * phase if phase < 0.25 else (2 - 4 * phase if phase < 0.75 else 4 * phase - 4)
-            slope = 4 * seg.freq_hz if (phase < 0.25 or phase >= 0.75) else -4 * seg.freq_hz
-            fd = self._f_hold + amp * tri
-            fdot = amp * slope + self._kf * (fd - fg)
-            u = loop._force_to_command(fdot, x, v, p1, p2, ps)
+            if abs(x - self._x_force0) > PRESLIDING_GUARD_M:
+                # it slides: the force was above breakaway after all; hold where it is
+                self._released = True
+                loop.reset(x)
+                self._target = x - self.x_start
+                u = 0.0
+            else:
+                amp = seg.value * (self._f_est or 0.0)
+                phase = (t * seg.freq_hz) % 1.0
+                tri = 4 * phase if phase < 0.25 else (2 - 4 * phase if phase < 0.75 else 4 * phase - 4)
+                slope = 4 * seg.freq_hz if (phase < 0.25 or phase >= 0.75) else -4 * seg.freq_hz
+                # from the force the hold left to the force at the start (the load), over 0.25 s
+                w = min(1.0, t / FORCE_BLEND_S)
+                centre = self._f_hold + (self._fg_start - self._f_hold) * w
+                dcentre = (self._fg_start - self._f_hold) / FORCE_BLEND_S if w < 1.0 else 0.0
+                fd = centre + amp * tri
+                fdot = amp * slope + dcentre + self._kf * (fd - fg)
+                u = loop._force_to_command(fdot, x, v, p1, p2, ps)
         else:
             v = loop.velocity.update(x, fg)
+            if kind == "force":  # released: hold
+                kind = "hold"
             prev = self._target
             dt = self.period_s
             if kind == "ramp":
@@ -182,10 +207,9 @@ class ExperimentSequencer:
                 self._v_ref = 0.0
             v_ff = (self._target - prev) / dt if kind != "hold" else 0.0
             err = self.x_start + self._target - x
-            u = self._kp * err + v_ff / self._kq
+            u = self._kp * err + (v_ff + LOOP_KV * (v_ff - v)) / self._kq
             if kind == "ramp" and k - k0 > 0.75 * n:
                 self._seg_force.append(abs(fg - (self._fg_start or 0.0)))
-            del v
         u = min(self._usat, max(-self._usat, u)) if u == u else 0.0
         return self._out(u, x, fg, meas, record=True, seg=self._seg_i)
 
@@ -226,6 +250,8 @@ class ExperimentSequencer:
                 self._move_from = self._target
             if seg.kind == "force":
                 self._f_hold = fg
+                self._x_force0 = x
+                self._released = False
                 if self._f_est is None:
                     self._f_est = 0.5 * min(self._f_candidates) if self._f_candidates else 0.0
 

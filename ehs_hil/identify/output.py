@@ -1,0 +1,178 @@
+"""The identified parameter file (TOML text) and the report text: pure, no I/O.
+
+The file has every section and key of ehs_hil.params.SystemParams, so `run --params` and
+`simulate --params` read it as is. Each key carries a comment: `identified` with its 95 %
+confidence interval, or `default` (not identified: the start parameters' value). A fitted
+value whose interval is wider than `MAX_REL_CI` of the value, or that sits on a bound of
+the fit, is not trusted: the key keeps its default and the comment says what the fit gave.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from ..params import SystemParams, params_from_dict
+from .fit import Estimate, IdentifyFit
+
+MAX_REL_CI = 0.5
+SECTIONS = ("cylinder", "friction", "valve", "sensors", "controller")
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    return repr(float(value))
+
+
+def _g(v: float) -> str:
+    return f"{v:.4g}"
+
+
+def toml_text(params: SystemParams, notes: dict[tuple[str, str], str] | None = None,
+              header: list[str] | None = None, extra: dict[str, list[str]] | None = None) -> str:
+    """Every key of `params` as TOML, with `notes[(section, key)]` as trailing comments and
+    `extra[section]` comment lines at the end of a section."""
+    notes = notes or {}
+    extra = extra or {}
+    lines = [f"# {h}" if h else "#" for h in (header or [])]
+    d = params.to_dict()
+    for sec in d:
+        lines.append("")
+        lines.append(f"[{sec}]")
+        for key, value in d[sec].items():
+            note = notes.get((sec, key))
+            lines.append(f"{key} = {_fmt(value)}" + (f"  # {note}" if note else ""))
+        for text in extra.get(sec, []):
+            lines.append(f"# {text}")
+    return "\n".join(lines) + "\n"
+
+
+def _trusted(e: Estimate) -> bool:
+    return math.isfinite(e.value) and math.isfinite(e.ci95) and e.value != 0 and abs(e.ci95) <= MAX_REL_CI * abs(e.value)
+
+
+def identified_params(fit: IdentifyFit, start: SystemParams) -> tuple[SystemParams, dict[tuple[str, str], str],
+                                                                        dict[str, list[str]]]:
+    """(params, notes, extra comment lines): the start parameters with the trusted fits in."""
+    v, f = fit.valve, fit.friction
+    values: dict[str, dict[str, float]] = {s: {} for s in SECTIONS}
+    notes: dict[tuple[str, str], str] = {}
+
+    def put(sec: str, key: str, est: Estimate, unit: str, scale: float = 1.0, what: str = "") -> None:
+        text = f"{_g(est.value * scale)} +- {_g(est.ci95 * scale)} {unit} (95 %)".strip()
+        if _trusted(est):
+            values[sec][key] = float(est.value)
+            notes[(sec, key)] = f"identified{what}: {text}"
+        else:
+            notes[(sec, key)] = f"default: not identified (the fit gave {text}{what})"
+
+    put("cylinder", "mass_kg", f.mass_kg, "kg")
+    put("cylinder", "bulk_modulus_pa", v.bulk_modulus_pa, "MPa", 1e-6, " with the nominal chamber volumes")
+    put("friction", "coulomb_n", f.coulomb_n, "N")
+    put("friction", "static_n", f.static_n, "N")
+    put("friction", "stribeck_velocity_m_per_s", f.stribeck_velocity_m_per_s, "mm/s", 1e3)
+    put("friction", "sigma2_ns_per_m", f.sigma2_ns_per_m, "N s/m")
+    put("friction", "sigma0_n_per_m", f.sigma0_n_per_m, "N/m")
+    put("friction", "sigma1_ns_per_m", f.sigma1_ns_per_m, "N s/m")
+    ka = start.valve.ka_a_per_v
+    gain = v.flow_gain_m3_per_s_v
+    ksv = Estimate(gain.value / ka, gain.ci95 / ka)
+    put("valve", "ksv_m3_per_s_a", ksv, "m^3/(s A)", what=f" from the flow gain Ksv*Ka = {_g(gain.value)} m^3/(s V) "
+        f"(+ {_g(v.flow_gain_pos.value)}, - {_g(v.flow_gain_neg.value)}) with Ka at its default")
+    tau = v.spool_time_constant_s
+    if math.isfinite(tau.ci95) and (tau.ci95 <= max(MAX_REL_CI * tau.value, 2e-4)):
+        values["valve"]["spool_time_constant_s"] = float(tau.value)
+        notes[("valve", "spool_time_constant_s")] = f"identified: {_g(tau.value * 1e3)} +- {_g(tau.ci95 * 1e3)} ms (95 %)"
+    else:
+        notes[("valve", "spool_time_constant_s")] = (f"default: not identified (the fit gave {_g(tau.value * 1e3)} +- "
+                                                     f"{_g(tau.ci95 * 1e3)} ms)")
+    # Fs >= Fc must hold in the file even when only one of them is trusted
+    fr = dataclasses.replace(start.friction, **values["friction"])
+    if fr.static_n < fr.coulomb_n:
+        values["friction"]["static_n"] = values["friction"].get("coulomb_n", fr.coulomb_n)
+    data = {sec: vals for sec, vals in values.items() if vals}
+    params = params_from_dict(data, base=start, source="identified parameters")
+    for sec, keys in params.to_dict().items():
+        for key in keys:
+            notes.setdefault((sec, key), "default: not identified")
+    extra = {
+        "valve": [
+            f"transport delay beyond the period's hold: {_g(v.transport_delay_s.value * 1e3)} +- "
+            f"{_g(v.transport_delay_s.ci95 * 1e3)} ms (no key here: `run` measures it live in real time)",
+            f"null offset: {_g(v.null_offset_v.value * 1e3)} +- {_g(v.null_offset_v.ci95 * 1e3)} mV (no key here)",
+            "dead band: not identified (the flow model has none; a dead band shows as a larger null-flow residual)",
+        ],
+        "cylinder": [f"external load seen at rest: {_g(f.load_n.value)} +- {_g(f.load_n.ci95)} N (external_load_n "
+                     f"left at its default)"],
+    }
+    return params, notes, extra
+
+
+def params_toml(fit: IdentifyFit, start: SystemParams, source: str = "") -> str:
+    params, notes, extra = identified_params(fit, start)
+    lo, hi = fit.stroke_used_m
+    header = [
+        "ehs-hil identify: the axis's parameters, fitted" + (f" from {source}" if source else ""),
+        f"axis time {fit.axis_time_s:.1f} s, stroke used {lo * 1e3:+.1f} .. {hi * 1e3:+.1f} mm from the start position",
+        "each key: `identified` (fitted, 95 % confidence interval) or `default` (the start parameters' value)",
+        f"valve fit rms residual {fit.valve.rms_residual_m3:.3g} m^3 per window; friction fit rms residual "
+        f"{fit.friction.rms_residual_n:.3g} N",
+    ] + [f"warning: {w}" for w in fit.warnings]
+    return toml_text(params, notes, header, extra)
+
+
+def report_markdown(fit: IdentifyFit, start: SystemParams, plan_lines: list[str], images: list[str],
+                    truth: SystemParams | None = None) -> str:
+    """The report (Markdown); `truth` adds a column with the true values (virtual plants)."""
+    params, notes, _ = identified_params(fit, start)
+    v, f = fit.valve, fit.friction
+    rows = [
+        ("mass", f.mass_kg, 1, "kg", ("cylinder", "mass_kg")),
+        ("Coulomb friction Fc", f.coulomb_n, 1, "N", ("friction", "coulomb_n")),
+        ("static friction Fs", f.static_n, 1, "N", ("friction", "static_n")),
+        ("Stribeck velocity vs", f.stribeck_velocity_m_per_s, 1e3, "mm/s", ("friction", "stribeck_velocity_m_per_s")),
+        ("viscous sigma2", f.sigma2_ns_per_m, 1, "N s/m", ("friction", "sigma2_ns_per_m")),
+        ("bristle stiffness sigma0", f.sigma0_n_per_m, 1, "N/m", ("friction", "sigma0_n_per_m")),
+        ("bristle damping sigma1", f.sigma1_ns_per_m, 1, "N s/m", ("friction", "sigma1_ns_per_m")),
+        ("flow gain Ksv*Ka", v.flow_gain_m3_per_s_v, 1, "m^3/(s V)", None),
+        ("flow gain, + direction", v.flow_gain_pos, 1, "m^3/(s V)", None),
+        ("flow gain, - direction", v.flow_gain_neg, 1, "m^3/(s V)", None),
+        ("spool time constant", v.spool_time_constant_s, 1e3, "ms", ("valve", "spool_time_constant_s")),
+        ("transport delay", v.transport_delay_s, 1e3, "ms", None),
+        ("null offset", v.null_offset_v, 1e3, "mV", None),
+        ("bulk modulus", v.bulk_modulus_pa, 1e-6, "MPa", ("cylinder", "bulk_modulus_pa")),
+        ("external load", f.load_n, 1, "N", None),
+    ]
+    lo, hi = fit.stroke_used_m
+    out = ["# Identification report", "",
+           f"Axis time {fit.axis_time_s:.1f} s, stroke used {lo * 1e3:+.1f} .. {hi * 1e3:+.1f} mm.", ""]
+    out += [f"- warning: {w}" for w in fit.warnings]
+    head = "| parameter | fitted | 95 % CI | unit | in the file |" + (" true | error |" if truth else "")
+    out += [head, "|---|---|---|---|---|" + ("---|---|" if truth else "")]
+    tv = _truth_values(truth) if truth else {}
+    for name, est, scale, unit, key in rows:
+        where = "-" if key is None else notes.get(key, "").split(":")[0]
+        line = f"| {name} | {_g(est.value * scale)} | +-{_g(est.ci95 * scale)} | {unit} | {where} |"
+        if truth:
+            t = tv.get(name)
+            line += (f" {_g(t * scale)} | {100 * (est.value - t) / t:+.1f} % |" if t else " - | - |")
+        out.append(line)
+    out += ["", "## Plan", "", "```"] + plan_lines + ["```", ""]
+    for img in images:
+        out += [f"![{img}]({img})", ""]
+    return "\n".join(out) + "\n"
+
+
+def _truth_values(p: SystemParams) -> dict[str, float]:
+    return {
+        "mass": p.cylinder.mass_kg, "Coulomb friction Fc": p.friction.coulomb_n, "static friction Fs": p.friction.static_n,
+        "Stribeck velocity vs": p.friction.stribeck_velocity_m_per_s, "viscous sigma2": p.friction.sigma2_ns_per_m,
+        "bristle stiffness sigma0": p.friction.sigma0_n_per_m, "bristle damping sigma1": p.friction.sigma1_ns_per_m,
+        "flow gain Ksv*Ka": p.valve.flow_gain_m3_per_s_v, "flow gain, + direction": p.valve.flow_gain_m3_per_s_v,
+        "flow gain, - direction": p.valve.flow_gain_m3_per_s_v, "spool time constant": p.valve.spool_time_constant_s,
+        "bulk modulus": p.cylinder.bulk_modulus_pa,
+    }

@@ -1,0 +1,142 @@
+"""The report's figures (matplotlib, Agg): Stribeck fit with data and confidence band, the
+presliding loop, the valve step responses, the residuals. Writes PNG files only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..params import SystemParams
+from .fit import IdentifyFit, _rsqrt_vec, lugre_blocks, spool_average, stribeck_curve
+from .sequencer import Recording
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def stribeck_band(fit: IdentifyFit, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Curve and 95 % half width (delta method over the covariance of Fc, Fs, vs, sigma2)."""
+    f = fit.friction
+    th = np.array([f.coulomb_n.value, f.static_n.value, f.stribeck_velocity_m_per_s.value, f.sigma2_ns_per_m.value])
+    y = stribeck_curve(v, *th)
+    jac = np.empty((v.size, 4))
+    for i in range(4):
+        h = 1e-6 * max(abs(th[i]), 1e-6)
+        t2 = th.copy()
+        t2[i] += h
+        jac[:, i] = (stribeck_curve(v, *t2) - y) / h
+    var = np.einsum("ij,jk,ik->i", jac, f.covariance, jac)
+    return y, 1.96 * np.sqrt(np.clip(var, 0, None))
+
+
+def write_plots(rec: Recording, fit: IdentifyFit, params: SystemParams, out_dir: str | Path) -> list[str]:
+    plt = _plt()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = []
+    f = fit.friction
+    T = rec.period_s
+    fg = params.cylinder.area_cap_m2 * rec.p1_pa - params.cylinder.area_rod_m2 * rec.p2_pa
+
+    # 1. Stribeck
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    vv = np.logspace(np.log10(max(1e-6, rec.segments and 2e-5)), np.log10(0.15), 300)
+    for sign, colour in ((1, "C0"), (-1, "C1")):
+        pts = [p for p in f.points if np.sign(p.velocity_m_per_s) == sign]
+        ax.errorbar([abs(p.velocity_m_per_s) * 1e3 for p in pts], [abs(p.force_n) for p in pts],
+                    yerr=[p.std_n for p in pts], fmt="o", color=colour, ms=4,
+                    label=f"measured, {'+' if sign > 0 else '-'} direction (segment end means)")
+    y, band = stribeck_band(fit, vv)
+    ax.plot(vv * 1e3, y, "k-", label="fitted steady-state curve")
+    ax.fill_between(vv * 1e3, y - band, y + band, color="k", alpha=0.2, label="95 % confidence band")
+    ax.set_xscale("log")
+    ax.set_xlabel("speed (mm/s)")
+    ax.set_ylabel("friction force |Ap p1 - Ah p2 - m a| (N)")
+    ax.set_title("Stribeck curve (points below the curve at low speed: bristles not yet in steady state)", fontsize=8)
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "stribeck.png", dpi=110)
+    plt.close(fig)
+    names.append("stribeck.png")
+
+    # 2. presliding loop
+    idx = [i for i, s in enumerate(rec.segments) if s.kind == "force"]
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for i in idx:
+        m = np.flatnonzero(rec.segment == i)
+        if m.size < 10:
+            continue
+        x = rec.position_m[m]
+        v = np.diff(rec.position_m[m[0]: m[-1] + 2]) / T
+        model = lugre_blocks(v, T, f.sigma0_n_per_m.value, f.sigma1_ns_per_m.value, f.sigma2_ns_per_m.value,
+                             f.coulomb_n.value, f.static_n.value, f.stribeck_velocity_m_per_s.value)
+        ax.plot((x - x[0]) * 1e6, fg[m] - fg[m[0]], ".", ms=2, label="measured Fg")
+        ax.plot((x - x[0]) * 1e6, model[: m.size] - model[0], "-", lw=1, label="LuGre, fitted (from rest)")
+    ax.set_xlabel("displacement (um)")
+    ax.set_ylabel("force change (N)")
+    ax.set_title(f"presliding: sigma0 = {f.sigma0_n_per_m.value:.3g} N/m", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "presliding.png", dpi=110)
+    plt.close(fig)
+    names.append("presliding.png")
+
+    # 3. valve step responses: chamber-1 volume flow from continuity vs the fitted valve
+    v_fit = fit.valve
+    cyl, val = params.cylinder, params.valve
+    x = rec.position_m + rec.x_start_m
+    o = spool_average(rec.command_v, T, v_fit.spool_time_constant_s.value, v_fit.transport_delay_s.value) \
+        - v_fit.null_offset_v.value
+    pulses = [i for i, s in enumerate(rec.segments) if s.kind == "pulse"]
+    fig, axes = plt.subplots(1, max(1, len(pulses)), figsize=(3 * max(1, len(pulses)), 3.5), squeeze=False)
+    for ax, i in zip(axes[0], pulses):
+        m = np.flatnonzero(rec.segment == i)
+        if m.size == 0:
+            continue
+        k0, k1 = m[0] - 5, min(rec.n - 2, m[-1] + 40)
+        ks = np.arange(k0, k1)
+        v1 = cyl.chamber1_dead_volume_m3 + cyl.area_cap_m2 * x[ks]
+        q_meas = (v1 / v_fit.bulk_modulus_pa.value * (rec.p1_pa[ks + 1] - rec.p1_pa[ks])
+                  + cyl.area_cap_m2 * (x[ks + 1] - x[ks])) / T
+        pm = 0.5 * (rec.p1_pa[ks + 1] + rec.p1_pa[ks])
+        pos = o[ks] >= 0
+        r1 = np.where(pos, _rsqrt_vec(rec.ps_pa[ks] - pm, val.laminar_dp_pa),
+                      _rsqrt_vec(pm - cyl.tank_pressure_pa, val.laminar_dp_pa))
+        c = np.where(pos, v_fit.flow_coeff_pos.value, v_fit.flow_coeff_neg.value)
+        q_model = c * o[ks] * r1
+        t_ms = (ks - m[0]) * T * 1e3
+        ax.plot(t_ms, q_meas * 6e4, ".", ms=3, label="measured (continuity)")
+        ax.plot(t_ms, q_model * 6e4, "-", label="fitted valve")
+        ax.set_title(rec.segments[i].label, fontsize=8)
+        ax.set_xlabel("time from pulse (ms)")
+        ax.grid(True, alpha=0.3)
+    axes[0][0].set_ylabel("chamber 1 flow (l/min)")
+    axes[0][0].legend(fontsize=6)
+    fig.suptitle(f"valve pulses: spool lag {v_fit.spool_time_constant_s.value * 1e3:.2f} ms, delay "
+                 f"{v_fit.transport_delay_s.value * 1e3:.2f} ms", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "valve_step.png", dpi=110)
+    plt.close(fig)
+    names.append("valve_step.png")
+
+    # 4. residuals
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(f.residual_t_s, f.residual_n, lw=0.6)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("friction fit residual (N, low-passed)")
+    ax.set_title(f"rms {f.rms_residual_n:.3g} N", fontsize=9)
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "residuals.png", dpi=110)
+    plt.close(fig)
+    names.append("residuals.png")
+    return names

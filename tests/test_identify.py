@@ -1,0 +1,260 @@
+"""ehs-hil identify: the pure fits, the safety rules, the bus run and --from-log.
+
+Short plans on an easy plant keep this file cheap; the 20-plant table is
+tools/identify_table.py (docs/identify.md).
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ehs_hil.controller import Measurement
+from ehs_hil.friction import LuGre
+from ehs_hil.hydraulics import regularised_sqrt
+from ehs_hil.identify.fit import _rsqrt_vec, fit_identification, lugre_blocks, spool_average
+from ehs_hil.identify.inprocess import run_in_process
+from ehs_hil.identify.output import params_toml
+from ehs_hil.identify.plan import IdentifyLimits, PlanError, build_plan
+from ehs_hil.identify.sequencer import ExperimentSequencer
+from ehs_hil.identify.session import IdentifySession
+from ehs_hil.params import FrictionParams, SystemParams, load_params
+from ehs_hil.protocol import Codec, Command, DriveState, FaultCode, control_word
+from sim_target.node import DriveNode
+
+from test_bridge import Observer, env, start_target, stop_process, unique_group
+
+ROOT = Path(__file__).resolve().parents[1]
+CODEC = Codec()
+ACTIVE = control_word(Command.ENABLE_ACTIVE)
+
+# a short plan: 6 speeds, 0.3 s segments (about 7 s of axis time)
+SHORT = IdentifyLimits(speeds=6, segment_max_s=0.3, min_velocity_m_per_s=5e-4, mass_sines=((3.0, 2e-3, 0.6),),
+                       presliding_cycles=1)
+SHORT_ARGS = ["--speeds", "6", "--segment-max-s", "0.3", "--min-velocity-m-per-s", "5e-4"]
+# an easy plant: stiff-ish bristles (short presliding), moderate friction, a spool lag
+EASY = SystemParams().replace(friction__sigma0_n_per_m=2e6, friction__coulomb_n=300.0, friction__static_n=420.0,
+                              friction__stribeck_velocity_m_per_s=0.01, friction__sigma2_ns_per_m=100.0,
+                              valve__spool_time_constant_s=2e-3, cylinder__mass_kg=60.0,
+                              valve__ksv_m3_per_s_a=0.02625 * 1.2)
+
+
+# --- pure pieces -------------------------------------------------------------------------
+
+def test_spool_average_is_the_identity_without_lag_and_a_first_order_step_with_it():
+    u = np.r_[np.zeros(5), np.ones(50)]
+    assert np.allclose(spool_average(u, 1e-3, 0.0, 0.0), u)
+    # half a period of delay: the first period of the step is half open
+    assert spool_average(u, 1e-3, 0.0, 0.5e-3)[5] == pytest.approx(0.5)
+    tau = 3e-3
+    avg = spool_average(u, 1e-3, tau, 0.0)
+    # exact average of 1 - exp(-t/tau) over [k, k+1] ms after the step
+    k = np.arange(50)
+    exact = 1 - tau / 1e-3 * (np.exp(-k * 1e-3 / tau) - np.exp(-(k + 1) * 1e-3 / tau))
+    assert np.allclose(avg[5:], exact, atol=1e-12)
+
+
+def test_vectorised_orifice_law_equals_the_shared_one():
+    dp = np.array([-2e6, -1e4, -5e3, -1.0, 0.0, 3.0, 9e3, 1e4, 4e6])
+    expect = [regularised_sqrt(float(v), 1e4, 1 / math.sqrt(1e4)) for v in dp]
+    assert np.allclose(_rsqrt_vec(dp, 1e4), expect, rtol=1e-12)
+
+
+def test_lugre_blocks_reach_the_stribeck_curve_in_steady_sliding():
+    f = FrictionParams(sigma0_n_per_m=1e6, coulomb_n=200.0, static_n=300.0, stribeck_velocity_m_per_s=0.005)
+    lug = LuGre(f)
+    for v in (1e-4, 3e-3, 0.05, -0.02):
+        n = int(20 * f.static_n / f.sigma0_n_per_m / abs(v) / 1e-3)  # 20 presliding lengths of travel
+        out = lugre_blocks(np.full(n, v), 1e-3, f.sigma0_n_per_m, f.sigma1_ns_per_m, f.sigma2_ns_per_m,
+                           f.coulomb_n, f.static_n, f.stribeck_velocity_m_per_s)
+        assert out[-1] == pytest.approx(lug.steady_state_force(v), rel=1e-7)
+
+
+def test_a_too_small_stroke_window_is_refused_before_anything_moves(monkeypatch, capsys):
+    with pytest.raises(PlanError, match="stroke window"):
+        build_plan(IdentifyLimits(stroke_m=0.004))
+    import ehs_hil.transport as transport
+
+    def no_bus(**kw):
+        raise AssertionError("the bus was opened")
+
+    monkeypatch.setattr(transport, "open_bus", no_bus)
+    from ehs_hil.cli.main import main
+
+    assert main(["identify", "--stroke-m", "0.004", "--out", "/tmp/never.toml"]) == 2
+    err = capsys.readouterr().err
+    assert "stroke window" in err and err.count("\n") == 1
+    assert not Path("/tmp/never.toml").exists()
+
+
+def test_dry_run_prints_the_plan_and_sends_no_frame():
+    group = unique_group()
+    obs = Observer(channel=group)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "ehs_hil", "identify", "-c", group, "--dry-run"],
+                              capture_output=True, text=True, env=env(), cwd=ROOT, timeout=60)
+        obs.poll(0.3)  # whatever it sent is queued in the observer's socket
+    finally:
+        obs.close()
+    assert proc.returncode == 0, proc.stderr
+    assert "stroke used" in proc.stdout and "axis time" in proc.stdout and "no frame sent" in proc.stdout
+    plan = build_plan()
+    assert f"{plan.duration_s:.1f} s of axis time" in proc.stdout
+    assert plan.duration_s <= 60.0
+    lo, hi = plan.stroke_used_m()
+    assert max(-lo, hi) <= 0.05
+    assert not obs.frames
+
+
+# --- safety: abort within one cycle ------------------------------------------------------
+
+def _pump(node: DriveNode, session: IdentifySession, inject_at: int | None = None, inject=None,
+          max_rounds: int = 200000) -> list[tuple[int, int, float]]:
+    """Frames between the cores (lock step, simulated time). Returns the DriveCommands as
+    (running sample count when sent, control word, valve V)."""
+    now = 0.0
+    to_ctl = node.on_tick(now)
+    commands = []
+    done = False
+    for _ in range(max_rounds):
+        if session.finished:
+            return commands
+        now += 1e-3
+        to_drive = []
+        for fid, data in to_ctl:
+            for f in session.on_frame(fid, data, now):
+                to_drive.append(f)
+                if f[0] == session.command_id:
+                    session.command_sent(now)
+                    rec = CODEC.decode(f[0], f[1]).record
+                    commands.append((session.controller._k, rec.control_word, rec.valve_command_v))
+        to_drive += session.on_tick(now)
+        to_ctl = [f for fid, data in to_drive for f in node.on_frame(fid, data, now)] + node.on_tick(now)
+        if not done and inject_at is not None and session.controller._k >= inject_at:
+            done = True
+            to_ctl = (inject(node) or []) + to_ctl
+    raise AssertionError("session did not finish")
+
+
+def _drive_fault(node):
+    node.machine.fault(FaultCode.COMMAND_TIMEOUT)
+    node._note_state()
+    return node._status(force=True)
+
+
+def _push_out_of_window(node):
+    import dataclasses
+
+    st = node.plant.state
+    node.plant.set_state(dataclasses.replace(st, position_m=st.position_m + 1.5 * SHORT.stroke_m))
+    return []
+
+
+@pytest.mark.parametrize("inject,kind", [(_drive_fault, "DRIVE_FAULT"), (_push_out_of_window, "IDENTIFY_LIMIT")])
+def test_a_fault_in_the_middle_of_each_experiment_stops_the_valve_within_one_cycle(inject, kind):
+    plan = build_plan(SHORT)
+    k = 0
+    middles = []
+    for e in plan.experiments:
+        n = int(round(e.duration_s / plan.period_s))
+        middles.append(k + n // 2)
+        k += n
+    for mid in middles:
+        node = DriveNode(EASY, 1e-3, "lockstep", CODEC)
+        session = IdentifySession(SystemParams(), plan, "lockstep", CODEC)
+        cmds = _pump(node, session, mid, inject)
+        assert session.fault is not None and session.fault.kind == kind, (mid, session.fault)
+        # the first command after the event is the null command, and nothing active follows
+        after = [c for c in cmds if c[0] > mid]
+        assert after, "no command after the event"
+        first = after[0]
+        assert first[1] != ACTIVE and first[2] == 0.0, first
+        assert all(c[1] != ACTIVE and c[2] == 0.0 for c in after)
+        assert node.machine.valve_setpoint_v == 0.0
+        # and it came at most one sample after the event
+        assert first[0] <= mid + 2
+
+
+def test_leaving_the_window_aborts_the_sequencer_on_that_sample():
+    plan = build_plan(SHORT)
+    seq = ExperimentSequencer(SystemParams(), plan)
+    seq.reset(0.01)
+    p1, p2 = SystemParams().cylinder.rest_pressures_pa()
+    out = seq.update(Measurement(0.01, p1, p2, 21e6), 0.0)
+    assert seq.abort_reason is None
+    out = seq.update(Measurement(0.01 + SHORT.stroke_m * 1.01, p1, p2, 21e6), 0.0)
+    assert seq.abort_reason and "stroke window" in seq.abort_reason and out.command_v == 0.0
+    out = seq.update(Measurement(0.01, p1, p2, 21e6), 0.0)
+    assert out.command_v == 0.0  # stays at null
+
+
+# --- the fits on a short run ---------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def short_fit():
+    start = SystemParams()
+    rec = run_in_process(EASY, start, build_plan(SHORT))
+    return rec, fit_identification(rec, start)
+
+
+def test_short_identification_recovers_the_plant(short_fit):
+    rec, fit = short_fit
+    assert rec.aborted is None
+    f, v = fit.friction, fit.valve
+    t = EASY
+    assert f.coulomb_n.value == pytest.approx(t.friction.coulomb_n, rel=0.05)
+    assert f.static_n.value == pytest.approx(t.friction.static_n, rel=0.05)
+    assert v.flow_gain_m3_per_s_v.value == pytest.approx(t.valve.flow_gain_m3_per_s_v, rel=0.05)
+    assert f.mass_kg.value == pytest.approx(t.cylinder.mass_kg, rel=0.1)
+    assert v.spool_time_constant_s.value == pytest.approx(t.valve.spool_time_constant_s, abs=2e-4)
+    assert 1 / 1.5 < f.sigma0_n_per_m.value / t.friction.sigma0_n_per_m < 1.5
+    # the confidence intervals are finite and cover the truth for the well-determined ones
+    assert abs(f.coulomb_n.value - t.friction.coulomb_n) < max(4 * f.coulomb_n.ci95, 0.02 * t.friction.coulomb_n)
+
+
+def test_the_file_is_read_by_the_loader_and_marks_every_key(short_fit, tmp_path):
+    rec, fit = short_fit
+    text = params_toml(fit, SystemParams())
+    path = tmp_path / "axis.toml"
+    path.write_text(text)
+    p = load_params(path)
+    assert p.friction.coulomb_n == pytest.approx(fit.friction.coulomb_n.value)
+    assert p.valve.flow_gain_m3_per_s_v == pytest.approx(fit.valve.flow_gain_m3_per_s_v.value)
+    for line in text.splitlines():
+        if "=" in line and not line.startswith("#"):
+            assert "# identified" in line or "# default" in line, line
+    assert "# identified" in text and "# default" in text
+
+
+# --- over the bus, lock step; --from-log gives the same file -----------------------------
+
+def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
+    group = unique_group()
+    plant = tmp_path / "plant.toml"
+    from ehs_hil.identify.output import toml_text
+
+    plant.write_text(toml_text(EASY))
+    target, tlog = start_target(["-c", group, "--mode", "lockstep", "--params", str(plant)], tmp_path)
+    try:
+        live = tmp_path / "live.toml"
+        log = tmp_path / "identify.blf"
+        proc = subprocess.run([sys.executable, "-m", "ehs_hil", "identify", "-c", group, "--mode", "lockstep",
+                               *SHORT_ARGS, "--out", str(live), "--log", str(log), "--report", str(tmp_path / "rep")],
+                              capture_output=True, text=True, env=env(), cwd=ROOT, timeout=300)
+    finally:
+        stop_process(target)
+    assert proc.returncode == 0, proc.stderr + tlog.read_text()
+    refit = tmp_path / "refit.toml"
+    proc2 = subprocess.run([sys.executable, "-m", "ehs_hil", "identify", "--from-log", str(log), "--out", str(refit)],
+                           capture_output=True, text=True, env=env(), cwd=ROOT, timeout=300)
+    assert proc2.returncode == 0, proc2.stderr
+    assert live.read_text() == refit.read_text()
+    p = load_params(live)  # `run --params` / `simulate --params` read it
+    assert p.friction.coulomb_n == pytest.approx(EASY.friction.coulomb_n, rel=0.05)
+    for name in ("report.md", "stribeck.png", "presliding.png", "valve_step.png", "residuals.png"):
+        assert (tmp_path / "rep" / name).exists(), name

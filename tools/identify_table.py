@@ -1,0 +1,224 @@
+#!/usr/bin/env python3
+"""Identify seeded random plants and judge the fits against the truth (issue 9).
+
+    python3 tools/identify_table.py --plants 20 --seed 1 --json out/identify_table.json --markdown out/identify_table.md
+
+For each plant of tools/random_plants.py: the identification plan (ehs_hil.identify) runs
+in process against the plant object (read-update-write once per period, the loop of
+`simulate`; the bus in lock step gives the same samples), starting from the paper's
+default parameters only; then the fits, the errors against the true values with the
+issue's tolerances (Fc, Fs, flow gain +-5 %; vs, sigma2 +-20 %; spool lag +-20 % or
+0.2 ms; mass +-10 %; sigma0 a factor 1.5, 3 with the 1 um encoder), the axis time and
+stroke used, and the compensated 1 mm step with the identified file on the true plant
+(settling <= 0.04 s, overshoot <= 5 %; 0.08 s settling where the spool lag exceeds
+2.5 ms). Prints JSON lines as it goes, then a summary; --markdown writes the table
+docs/identify.md quotes. Exit 0 when every plant ran (pass or fail is in the table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from random_plants import random_plant  # noqa: E402
+
+from ehs_hil.controller import Measurement, make_controller  # noqa: E402
+from ehs_hil.identify.fit import fit_identification  # noqa: E402
+from ehs_hil.identify.inprocess import run_in_process  # noqa: E402
+from ehs_hil.identify.output import identified_params  # noqa: E402
+from ehs_hil.identify.plan import build_plan  # noqa: E402
+from ehs_hil.metrics import scenario_metrics  # noqa: E402
+from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.progress import Progress  # noqa: E402
+from ehs_hil.scenarios import step  # noqa: E402
+
+
+def make_plant(params: SystemParams):
+    """The plant; where this tree's plant does not yet sub-step for the LuGre relaxation
+    (|v| sigma0 / Fc, stiff at sigma0 = 1e8 N/m and speed), a subclass that does: the rule
+    of the adaptive-sub-step plant (same limit, lambda*dt <= 0.5)."""
+    import sim_target.plant as P
+
+    if hasattr(P, "fixed_rate_per_s"):  # the plant already follows the fastest mode
+        return P.CylinderPlant(params)
+
+    class _SubsteppedPlant(P.CylinderPlant):
+        def _substeps(self, u, dt):
+            n = super()._substeps(u, dt)
+            k1 = self._derivs(self._x, self._v, self._p1, self._p2, self._z, self._spool, u, self._load)
+            speed = abs(self._v) + abs(k1[1]) * dt
+            f = self.params.friction
+            cyl = self.params.cylinder
+            lam = max(speed * f.sigma0_n_per_m / f.coulomb_n, math.sqrt(f.sigma0_n_per_m / cyl.mass_kg),
+                      (f.sigma1_ns_per_m + f.sigma2_ns_per_m) / cyl.mass_kg)
+            return max(n, math.ceil(lam * dt / 0.5))
+
+    return _SubsteppedPlant(params)
+
+
+TOLERANCES = {  # name: (kind, tolerance)
+    "coulomb_n": ("rel", 0.05), "static_n": ("rel", 0.05), "flow_gain": ("rel", 0.05),
+    "stribeck_velocity_m_per_s": ("rel", 0.20), "sigma2_ns_per_m": ("rel", 0.20),
+    "spool_time_constant_s": ("spool", 0.20), "mass_kg": ("rel", 0.10), "sigma0_n_per_m": ("factor", 1.5),
+}
+
+
+def judge(name: str, est: float, true: float, coarse: bool) -> tuple[float, bool]:
+    kind, tol = TOLERANCES[name]
+    if kind == "rel":
+        err = (est - true) / true
+        return err, abs(err) <= tol
+    if kind == "spool":
+        err = est - true
+        return err, abs(err) <= max(tol * true, 2e-4)
+    factor = max(est / true, true / est) if est > 0 else math.inf
+    return factor, factor <= (3.0 if coarse else tol)
+
+
+def closed_loop_step(ident: SystemParams, plant_params: SystemParams, period_s: float = 1e-3) -> dict:
+    sc = step()
+    plant = make_plant(plant_params)
+    ctl = make_controller("compensated", ident, period_s)
+    n = int(round(sc.duration_s / period_s)) + 1
+    ts, xs, rs, us = [], [], [], []
+    ctl.reset(plant.sample().position_m)
+    start = plant.state.position_m
+    for k in range(n):
+        t = k * period_s
+        s = plant.sample()
+        r = start + sc.setpoint(t)
+        out = ctl.update(Measurement(s.position_m, s.p1_pa, s.p2_pa, s.ps_pa), r)
+        ts.append(t)
+        xs.append(plant.state.position_m - start)
+        rs.append(r - start)
+        us.append(out.command_v)
+        plant.step(out.command_v, period_s)
+        if not math.isfinite(plant.state.position_m):
+            return {"settling_time_s": math.inf, "overshoot_pct": math.inf, "diverged": True}
+    import numpy as np
+
+    m = scenario_metrics(sc, np.array(ts), np.array(xs), np.array(rs), np.array(us))
+    return {"settling_time_s": m.get("settling_time_s"), "overshoot_pct": m.get("overshoot_pct"), "diverged": False}
+
+
+def _step_ok(cl: dict, settle_limit: float) -> bool:
+    st, ov = cl["settling_time_s"], cl["overshoot_pct"]
+    return bool(st is not None and ov is not None and math.isfinite(st) and st <= settle_limit and ov <= 5.0)
+
+
+def identify_one(i: int, seed: int, closed_loop: bool = True) -> dict:
+    truth = random_plant(seed, i)
+    start = SystemParams()
+    plan = build_plan()
+    t0 = time.perf_counter()
+    rec = run_in_process(truth, start, plan, plant=make_plant(truth))
+    fit = fit_identification(rec, start)
+    ident, notes, _ = identified_params(fit, start)
+    wall = time.perf_counter() - t0
+    coarse = truth.sensors.position_quantum_m >= 1e-6
+    f, v = fit.friction, fit.valve
+    tf = truth.friction
+    pairs = {
+        "coulomb_n": (f.coulomb_n.value, tf.coulomb_n), "static_n": (f.static_n.value, tf.static_n),
+        "flow_gain": (v.flow_gain_m3_per_s_v.value, truth.valve.flow_gain_m3_per_s_v),
+        "stribeck_velocity_m_per_s": (f.stribeck_velocity_m_per_s.value, tf.stribeck_velocity_m_per_s),
+        "sigma2_ns_per_m": (f.sigma2_ns_per_m.value, tf.sigma2_ns_per_m),
+        "spool_time_constant_s": (v.spool_time_constant_s.value, truth.valve.spool_time_constant_s),
+        "mass_kg": (f.mass_kg.value, truth.cylinder.mass_kg),
+        "sigma0_n_per_m": (f.sigma0_n_per_m.value, tf.sigma0_n_per_m),
+    }
+    row = {"plant": i, "seed": seed, "encoder_m": truth.sensors.position_quantum_m, "aborted": rec.aborted,
+           "axis_time_s": fit.axis_time_s, "stroke_used_m": list(fit.stroke_used_m), "wall_s": wall, "params": {}}
+    ok_all = True
+    for name, (est, true) in pairs.items():
+        err, ok = judge(name, est, true, coarse)
+        row["params"][name] = {"fitted": float(est), "true": float(true), "error": float(err), "ok": bool(ok)}
+        ok_all &= ok
+    row["fit_ok"] = bool(ok_all)
+    if closed_loop:
+        cl = closed_loop_step(ident, truth)
+        settle_limit = 0.08 if truth.valve.spool_time_constant_s > 2.5e-3 else 0.04
+        st, ov = cl["settling_time_s"], cl["overshoot_pct"]
+        cl["settling_limit_s"] = settle_limit
+        cl["ok"] = _step_ok(cl, settle_limit)
+        ref = closed_loop_step(truth, truth)  # the same controller with the true file: the reference
+        ref["ok"] = _step_ok(ref, settle_limit)
+        cl["matched"] = ref
+        row["closed_loop"] = cl
+    return row
+
+
+def markdown(rows: list[dict], seed: int) -> str:
+    def pct(p):
+        return f"{100 * p['error']:+.1f} %" + ("" if p["ok"] else " **x**")
+
+    def spool(p):
+        return f"{p['true'] * 1e3:.2f} / {p['fitted'] * 1e3:.2f}" + ("" if p["ok"] else " **x**")
+
+    def fac(p):
+        return f"x{p['error']:.2f}" + ("" if p["ok"] else " **x**")
+
+    out = [f"| plant | encoder | Fc | Fs | flow gain | vs | sigma2 | spool lag true / fitted (ms) | mass | sigma0 | "
+           f"axis time | stroke (mm) | step settling / overshoot |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        p = r["params"]
+        lo, hi = r["stroke_used_m"]
+        cl = r.get("closed_loop")
+        cl_text = "-" if cl is None else (
+            f"{cl['settling_time_s'] * 1e3:.0f} ms / {cl['overshoot_pct']:.1f} %" if cl["settling_time_s"] is not None
+            and math.isfinite(cl["settling_time_s"]) else "no settling") + ("" if cl is None or cl["ok"] else " **x**")
+        out.append(f"| {r['plant']} | {'1 nm' if r['encoder_m'] < 1e-7 else '1 um'} | {pct(p['coulomb_n'])} | "
+                   f"{pct(p['static_n'])} | {pct(p['flow_gain'])} | {pct(p['stribeck_velocity_m_per_s'])} | "
+                   f"{pct(p['sigma2_ns_per_m'])} | {spool(p['spool_time_constant_s'])} | {pct(p['mass_kg'])} | "
+                   f"{fac(p['sigma0_n_per_m'])} | {r['axis_time_s']:.1f} s | {lo * 1e3:+.1f} .. {hi * 1e3:+.1f} | "
+                   f"{cl_text} |")
+    n = len(rows)
+    fit_ok = sum(r["fit_ok"] for r in rows)
+    cl_ok = sum(bool(r.get("closed_loop", {}).get("ok")) for r in rows)
+    out += ["", f"{fit_ok} of {n} plants have every fitted parameter within its tolerance; {cl_ok} of {n} meet "
+            f"the step bounds with the identified file (set {seed}; **x** marks a miss)."]
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plants", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--only", type=int, nargs="*", help="only these plant indices")
+    ap.add_argument("--json", help="write all rows as JSON")
+    ap.add_argument("--markdown", help="write the table as Markdown")
+    ap.add_argument("--no-closed-loop", action="store_true")
+    ap.add_argument("-q", "--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    idx = args.only if args.only else list(range(args.plants))
+    rows = []
+    with Progress(len(idx), "identify plants", quiet=args.quiet) as bar:
+        for j, i in enumerate(idx):
+            row = identify_one(i, args.seed, closed_loop=not args.no_closed_loop)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            bar.update(j + 1)
+    summary = {"plants": len(rows), "fit_ok": sum(r["fit_ok"] for r in rows),
+               "closed_loop_ok": sum(bool(r.get("closed_loop", {}).get("ok")) for r in rows),
+               "max_axis_time_s": max(r["axis_time_s"] for r in rows),
+               "max_stroke_m": max(max(abs(v) for v in r["stroke_used_m"]) for r in rows)}
+    print(json.dumps({"summary": summary}))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"rows": rows, "summary": summary, "seed": args.seed}, indent=1))
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(markdown(rows, args.seed))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
