@@ -114,16 +114,18 @@ def test_dry_run_prints_the_plan_and_sends_no_frame():
 # --- safety: abort within one cycle ------------------------------------------------------
 
 def _pump(node: DriveNode, session: IdentifySession, inject_at: int | None = None, inject=None,
-          max_rounds: int = 200000) -> list[tuple[int, int, float]]:
+          max_rounds: int = 200000) -> tuple[list[tuple[int, int, float]], int]:
     """Frames between the cores (lock step, simulated time). Returns the DriveCommands as
-    (running sample count when sent, control word, valve V)."""
+    (running sample count when sent, control word, valve V) and how many were sent before
+    the injection."""
     now = 0.0
     to_ctl = node.on_tick(now)
     commands = []
     done = False
+    injected = -1
     for _ in range(max_rounds):
         if session.finished:
-            return commands
+            return commands, injected
         now += 1e-3
         to_drive = []
         for fid, data in to_ctl:
@@ -137,6 +139,7 @@ def _pump(node: DriveNode, session: IdentifySession, inject_at: int | None = Non
         to_ctl = [f for fid, data in to_drive for f in node.on_frame(fid, data, now)] + node.on_tick(now)
         if not done and inject_at is not None and session.controller._k >= inject_at:
             done = True
+            injected = len(commands)
             to_ctl = (inject(node) or []) + to_ctl
     raise AssertionError("session did not finish")
 
@@ -167,17 +170,17 @@ def test_a_fault_in_the_middle_of_each_experiment_stops_the_valve_within_one_cyc
     for mid in middles:
         node = DriveNode(EASY, 1e-3, "lockstep", CODEC)
         session = IdentifySession(SystemParams(), plan, "lockstep", CODEC)
-        cmds = _pump(node, session, mid, inject)
+        cmds, injected = _pump(node, session, mid, inject)
         assert session.fault is not None and session.fault.kind == kind, (mid, session.fault)
-        # the first command after the event is the null command, and nothing active follows
-        after = [c for c in cmds if c[0] > mid]
+        assert cmds[injected - 1][1] == ACTIVE  # it was running when the fault came
+        # the very next command (the answer to the next sample, or the fault's own) is the
+        # null command, and nothing active follows
+        after = cmds[injected:]
         assert after, "no command after the event"
-        first = after[0]
-        assert first[1] != ACTIVE and first[2] == 0.0, first
+        assert after[0][1] != ACTIVE and after[0][2] == 0.0, after[0]
+        assert after[0][0] <= cmds[injected - 1][0] + 1  # within one cycle
         assert all(c[1] != ACTIVE and c[2] == 0.0 for c in after)
         assert node.machine.valve_setpoint_v == 0.0
-        # and it came at most one sample after the event
-        assert first[0] <= mid + 2
 
 
 def test_leaving_the_window_aborts_the_sequencer_on_that_sample():

@@ -155,6 +155,11 @@ def identify_one(i: int, seed: int, closed_loop: bool = True) -> dict:
     return row
 
 
+def _one(work: tuple[int, int, bool]) -> dict:
+    i, seed, closed_loop = work
+    return identify_one(i, seed, closed_loop=closed_loop)
+
+
 def markdown(rows: list[dict], seed: int) -> str:
     def pct(p):
         return f"{100 * p['error']:+.1f} %" + ("" if p["ok"] else " **x**")
@@ -196,16 +201,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="write all rows as JSON")
     ap.add_argument("--markdown", help="write the table as Markdown")
     ap.add_argument("--no-closed-loop", action="store_true")
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     ap.add_argument("-q", "--quiet", action="store_true")
     args = ap.parse_args(argv)
     idx = args.only if args.only else list(range(args.plants))
     rows = []
+    work = [(i, args.seed, not args.no_closed_loop) for i in idx]
     with Progress(len(idx), "identify plants", quiet=args.quiet) as bar:
-        for j, i in enumerate(idx):
-            row = identify_one(i, args.seed, closed_loop=not args.no_closed_loop)
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-            bar.update(j + 1)
+        if args.jobs > 1:
+            import multiprocessing
+
+            with multiprocessing.Pool(args.jobs) as pool:
+                for row in pool.imap_unordered(_one, work):
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+                    bar.update(len(rows))
+        else:
+            for w in work:
+                rows.append(_one(w))
+                print(json.dumps(rows[-1]), flush=True)
+                bar.update(len(rows))
+    rows.sort(key=lambda r: r["plant"])
     summary = {"plants": len(rows), "fit_ok": sum(r["fit_ok"] for r in rows),
                "closed_loop_ok": sum(bool(r.get("closed_loop", {}).get("ok")) for r in rows),
                "max_axis_time_s": max(r["axis_time_s"] for r in rows),

@@ -43,12 +43,12 @@ from ..params import SystemParams
 from .sequencer import Recording
 
 STEADY_TRAVEL_G = 20.0
-BLOCK = int(__import__("os").environ.get("BLK", "1"))
+BLOCK = 1
 VALVE_WINDOW = 50
-FILTER_HZ = float(__import__("os").environ.get("FHZ", "25"))
+FILTER_HZ = 25.0
 Z95 = 1.96
-LOSS = __import__("os").environ.get("LOSS", "soft_l1")
-F_SCALE_N = float(__import__("os").environ.get("FSC", "2.0"))
+LOSS = "soft_l1"
+F_SCALE_N = 2.0
 
 
 @dataclass(frozen=True)
