@@ -36,6 +36,9 @@ ACTIVE = control_word(Command.ENABLE_ACTIVE)
 # a short plan: 6 speeds, 0.3 s segments (about 7 s of axis time)
 SHORT = IdentifyLimits(speeds=6, segment_max_s=0.3, min_velocity_m_per_s=5e-4, mass_sines=((3.0, 2e-3, 0.6),),
                        presliding_cycles=1)
+# a tiny plan for the safety tests (every kind of experiment, about 4 s)
+TINY = IdentifyLimits(speeds=3, segment_max_s=0.1, min_velocity_m_per_s=1e-3, pulse_v=(0.02,),
+                      mass_sines=((3.0, 1e-3, 0.3),), presliding_period_s=0.3, presliding_cycles=1)
 SHORT_ARGS = ["--speeds", "6", "--segment-max-s", "0.3", "--min-velocity-m-per-s", "5e-4"]
 # an easy plant: stiff-ish bristles (short presliding), moderate friction, a spool lag
 EASY = SystemParams().replace(friction__sigma0_n_per_m=2e6, friction__coulomb_n=300.0, friction__static_n=420.0,
@@ -114,7 +117,7 @@ def test_dry_run_prints_the_plan_and_sends_no_frame():
 # --- safety: abort within one cycle ------------------------------------------------------
 
 def _pump(node: DriveNode, session: IdentifySession, inject_at: int | None = None, inject=None,
-          max_rounds: int = 200000) -> tuple[list[tuple[int, int, float]], int]:
+          before_step: bool = False, max_rounds: int = 200000) -> tuple[list[tuple[int, int, float]], int]:
     """Frames between the cores (lock step, simulated time). Returns the DriveCommands as
     (running sample count when sent, control word, valve V) and how many were sent before
     the injection."""
@@ -136,11 +139,16 @@ def _pump(node: DriveNode, session: IdentifySession, inject_at: int | None = Non
                     rec = CODEC.decode(f[0], f[1]).record
                     commands.append((session.controller._k, rec.control_word, rec.valve_command_v))
         to_drive += session.on_tick(now)
+        event = not done and inject_at is not None and session.controller._k >= inject_at
+        extra = []
+        if event and before_step:  # between the command and the plant step it drives
+            done, injected = True, len(commands)
+            extra = inject(node) or []
         to_ctl = [f for fid, data in to_drive for f in node.on_frame(fid, data, now)] + node.on_tick(now)
-        if not done and inject_at is not None and session.controller._k >= inject_at:
-            done = True
-            injected = len(commands)
-            to_ctl = (inject(node) or []) + to_ctl
+        if event and not before_step:  # after the sample went out
+            done, injected = True, len(commands)
+            extra = inject(node) or []
+        to_ctl = extra + to_ctl
     raise AssertionError("session did not finish")
 
 
@@ -154,13 +162,17 @@ def _push_out_of_window(node):
     import dataclasses
 
     st = node.plant.state
-    node.plant.set_state(dataclasses.replace(st, position_m=st.position_m + 1.5 * SHORT.stroke_m))
+    node.plant.set_state(dataclasses.replace(st, position_m=st.position_m + 1.5 * TINY.stroke_m))
     return []
 
 
-@pytest.mark.parametrize("inject,kind", [(_drive_fault, "DRIVE_FAULT"), (_push_out_of_window, "IDENTIFY_LIMIT")])
-def test_a_fault_in_the_middle_of_each_experiment_stops_the_valve_within_one_cycle(inject, kind):
-    plan = build_plan(SHORT)
+@pytest.mark.parametrize("inject,kind,before_step", [(_drive_fault, "DRIVE_FAULT", False),
+                                                     (_push_out_of_window, "IDENTIFY_LIMIT", True)])
+def test_a_fault_in_the_middle_of_each_experiment_stops_the_valve_within_one_cycle(inject, kind, before_step):
+    """A drive FAULT (its DriveStatus) or a jump out of the stroke window (the plant moved
+    under the drive, seen in the next sample) in the middle of every experiment: the next
+    command is DISABLE with 0 V and nothing is commanded afterwards."""
+    plan = build_plan(TINY)
     k = 0
     middles = []
     for e in plan.experiments:
@@ -170,7 +182,7 @@ def test_a_fault_in_the_middle_of_each_experiment_stops_the_valve_within_one_cyc
     for mid in middles:
         node = DriveNode(EASY, 1e-3, "lockstep", CODEC)
         session = IdentifySession(SystemParams(), plan, "lockstep", CODEC)
-        cmds, injected = _pump(node, session, mid, inject)
+        cmds, injected = _pump(node, session, mid, inject, before_step)
         assert session.fault is not None and session.fault.kind == kind, (mid, session.fault)
         assert cmds[injected - 1][1] == ACTIVE  # it was running when the fault came
         # the very next command (the answer to the next sample, or the fault's own) is the
@@ -261,3 +273,20 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
     assert p.friction.coulomb_n == pytest.approx(EASY.friction.coulomb_n, rel=0.05)
     for name in ("report.md", "stribeck.png", "presliding.png", "valve_step.png", "residuals.png"):
         assert (tmp_path / "rep" / name).exists(), name
+
+
+def test_random_plant_files_round_trip_through_the_loader(tmp_path):
+    """Every parameter tools/random_plants.py varies is a key `target --params` reads."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    from random_plants import random_plant
+
+    from ehs_hil.identify.output import toml_text
+
+    for i in range(4):
+        p = random_plant(7, i)
+        path = tmp_path / f"p{i}.toml"
+        path.write_text(toml_text(p))
+        assert load_params(path) == p
+    a, b = random_plant(7, 0), random_plant(7, 1)
+    assert a != b and random_plant(7, 0) == a  # seeded
+    assert a.sensors.position_quantum_m == 1e-9 and b.sensors.position_quantum_m == 1e-6

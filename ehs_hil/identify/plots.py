@@ -45,8 +45,22 @@ def write_plots(rec: Recording, fit: IdentifyFit, params: SystemParams, out_dir:
     T = rec.period_s
     fg = params.cylinder.area_cap_m2 * rec.p1_pa - params.cylinder.area_rod_m2 * rec.p2_pa
 
+    # the fitted LuGre model along the measured motion (bristle state carried through)
+    v_all = np.diff(rec.position_m) / T
+    ff_model = np.r_[lugre_blocks(v_all, T, f.sigma0_n_per_m.value, f.sigma1_ns_per_m.value, f.sigma2_ns_per_m.value,
+                                  f.coulomb_n.value, f.static_n.value, f.stribeck_velocity_m_per_s.value), np.nan]
+
     # 1. Stribeck
     fig, ax = plt.subplots(figsize=(7, 4.5))
+    model_v, model_f = [], []
+    for i, s in enumerate(rec.segments):
+        idx = np.flatnonzero(rec.segment == i)
+        if s.kind != "ramp" or idx.size < 20:
+            continue
+        last = idx[int(0.75 * idx.size):]
+        model_v.append(abs(np.mean(v_all[last[:-1]])))
+        model_f.append(abs(np.nanmean(ff_model[last])))
+    ax.plot(np.array(model_v) * 1e3, model_f, "kx", ms=6, label="fitted LuGre, same windows (not steady at low speed)")
     vv = np.logspace(np.log10(max(1e-6, rec.segments and 2e-5)), np.log10(0.15), 300)
     for sign, colour in ((1, "C0"), (-1, "C1")):
         pts = [p for p in f.points if np.sign(p.velocity_m_per_s) == sign]
@@ -75,13 +89,10 @@ def write_plots(rec: Recording, fit: IdentifyFit, params: SystemParams, out_dir:
         if m.size < 10:
             continue
         x = rec.position_m[m]
-        v = np.diff(rec.position_m[m[0]: m[-1] + 2]) / T
-        model = lugre_blocks(v, T, f.sigma0_n_per_m.value, f.sigma1_ns_per_m.value, f.sigma2_ns_per_m.value,
-                             f.coulomb_n.value, f.static_n.value, f.stribeck_velocity_m_per_s.value)
-        ax.plot((x - x[0]) * 1e6, fg[m] - fg[m[0]], ".", ms=2, label="measured Fg")
-        ax.plot((x - x[0]) * 1e6, model[: m.size] - model[0], "-", lw=1, label="LuGre, fitted (from rest)")
+        ax.plot((x - x[0]) * 1e6, fg[m] - f.load_n.value, ".", ms=2, label="measured Fg - F_load")
+        ax.plot((x - x[0]) * 1e6, ff_model[m], "-", lw=1, label="fitted LuGre friction")
     ax.set_xlabel("displacement (um)")
-    ax.set_ylabel("force change (N)")
+    ax.set_ylabel("force (N)")
     ax.set_title(f"presliding: sigma0 = {f.sigma0_n_per_m.value:.3g} N/m", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(True, alpha=0.3)
