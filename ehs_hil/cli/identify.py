@@ -199,7 +199,7 @@ def register(subparsers) -> None:
     p.add_argument("--stroke-m", type=float, default=0.05, metavar="M",
                    help="stroke window: +-M around the start position (default 0.05); leaving it aborts")
     p.add_argument("--max-velocity-m-per-s", type=float, default=0.1, metavar="V",
-                   help="fastest planned speed (default 0.1); a measured speed above 3x it aborts")
+                   help="fastest planned speed (default 0.1); a measured speed above 5x it aborts (stick-slip peaks at breakaway reach (Fs - Fc) / sqrt(k_h m) above the planned speed)")
     p.add_argument("--max-force-n", type=float, default=5000.0, metavar="N",
                    help="abort when |Fg - Fg at start| exceeds N (default 5000)")
     p.add_argument("--min-velocity-m-per-s", type=float, default=5e-5, metavar="V",

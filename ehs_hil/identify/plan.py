@@ -45,7 +45,7 @@ class IdentifyLimits:
     max_velocity_m_per_s: float = 0.1
     min_velocity_m_per_s: float = 5e-5
     max_force_n: float = 5000.0
-    velocity_abort_factor: float = 3.0
+    velocity_abort_factor: float = 5.0
     speeds: int = 12
     segment_max_s: float = 1.2
     pulse_v: tuple[float, ...] = (0.02, -0.02, 0.05, -0.05)
@@ -190,7 +190,7 @@ def build_plan(limits: IdentifyLimits | None = None, period_s: float = 1e-3) -> 
     """The default sequence: valve pulses, Stribeck grid, mass sines, presliding, return."""
     limits = limits or IdentifyLimits()
     limits.check()
-    travel = 0.8 * limits.stroke_m  # one Stribeck segment's longest travel
+    travel = 0.6 * limits.stroke_m  # one Stribeck segment's longest travel
     exps: list[Experiment] = []
     segs = [Segment("hold", 0.3, label="settle")]
     for u in limits.pulse_v:
@@ -237,6 +237,6 @@ def check_plan(plan: Plan) -> None:
     if speeds and max(speeds) * plan.limits.segment_max_s < 0:
         raise PlanError("no speed fits")
     min_needed = 1e-3  # a Stribeck segment must travel at least 1 mm at the top speed
-    if speeds and min(plan.limits.segment_max_s * max(speeds), 0.8 * w) < min_needed:
+    if speeds and min(plan.limits.segment_max_s * max(speeds), 0.6 * w) < min_needed:
         raise PlanError(f"stroke window +-{w * 1e3:.2f} mm is too small for the Stribeck grid (needs >= "
-                        f"{min_needed / 0.8 * 1e3:.2f} mm)")
+                        f"{min_needed / 0.6 * 1e3:.2f} mm)")
