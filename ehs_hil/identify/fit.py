@@ -17,12 +17,17 @@ reflective with bounds), both on the physics the plant and the controller share:
    the flow is Ap*v); the pulses and the loop's command changes fix tau and d.
 
 2. Friction and mass (`fit_friction`): Fg - m a - F_load = Ff, with Ff the LuGre model
-   integrated along the measured motion (blocks of `BLOCK` samples, velocity = block
-   displacement / block time, exact exponential update of the bristle state), for
-   m, Fc, Fs, vs, sigma2, sigma0, sigma1, F_load. Both sides are low-pass filtered
-   (zero phase, `FILTER_HZ`) before they are compared: the acceleration comes from
-   differenced positions. Started from a steady-state fit of the Stribeck curve to the
-   constant-speed segments and a grid over sigma0.
+   integrated along the measured motion (per sample: velocity = displacement / period,
+   exact exponential update of the bristle state, `lugre_blocks`), for m, Fc, Fs, vs,
+   sigma2, sigma0, sigma1, F_load. Both sides are low-pass filtered (zero phase,
+   `FILTER_HZ`) before they are compared: the acceleration comes from differenced
+   positions. Rows are added for the constant-speed windows the bristles have surely
+   reached steady state in (Stribeck curve + m * mean acceleration there), weighted by
+   their independent samples. A robust loss (soft L1, `F_SCALE_N`) keeps the transients
+   of stick-slip, where a sampled model is least exact, from dominating. Started from a
+   steady-state fit of the Stribeck curve to the constant-speed segments and a grid over
+   sigma0. The valve fit's windows of `VALVE_WINDOW` periods keep the pressure noise out
+   of the regressor of 1/beta (errors in variables would bias it).
 
 Confidence intervals: 95 %, from the Jacobian at the solution, cov = s^2 (J^T J)^-1,
 with s^2 the residual variance corrected for the residuals' correlation (filtered or
