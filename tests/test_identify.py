@@ -20,7 +20,7 @@ from ehs_hil.hydraulics import regularised_sqrt
 from ehs_hil.identify.fit import _rsqrt_vec, fit_identification, lugre_blocks, spool_average
 from ehs_hil.identify.inprocess import run_in_process
 from ehs_hil.identify.output import params_toml
-from ehs_hil.identify.plan import IdentifyLimits, PlanError, build_plan
+from ehs_hil.identify.plan import QUICK, IdentifyLimits, PlanError, build_plan
 from ehs_hil.identify.sequencer import ExperimentSequencer
 from ehs_hil.identify.session import IdentifySession
 from ehs_hil.params import FrictionParams, SystemParams, load_params
@@ -36,10 +36,8 @@ ACTIVE = control_word(Command.ENABLE_ACTIVE)
 # a short plan: 6 speeds, 0.3 s segments (about 7 s of axis time)
 SHORT = IdentifyLimits(speeds=6, segment_max_s=0.3, min_velocity_m_per_s=5e-4, mass_sines=((3.0, 2e-3, 0.6),),
                        presliding_cycles=1)
-# a tiny plan for the safety tests (every kind of experiment, about 4 s)
-TINY = IdentifyLimits(speeds=3, segment_max_s=0.1, min_velocity_m_per_s=1e-3, pulse_v=(0.02,),
-                      mass_sines=((3.0, 1e-3, 0.3),), presliding_period_s=0.3, presliding_cycles=1)
-SHORT_ARGS = ["--speeds", "6", "--segment-max-s", "0.3", "--min-velocity-m-per-s", "5e-4"]
+# the tiny plan of `--quick` for the safety and bus tests (every kind of experiment, 4.5 s)
+TINY = IdentifyLimits(**QUICK)
 # an easy plant: stiff-ish bristles (short presliding), moderate friction, a spool lag
 EASY = SystemParams().replace(friction__sigma0_n_per_m=2e6, friction__coulomb_n=300.0, friction__static_n=420.0,
                               friction__stribeck_velocity_m_per_s=0.01, friction__sigma2_ns_per_m=100.0,
@@ -259,7 +257,7 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
         live = tmp_path / "live.toml"
         log = tmp_path / "identify.blf"
         proc = subprocess.run([sys.executable, "-m", "ehs_hil", "identify", "-c", group, "--mode", "lockstep",
-                               *SHORT_ARGS, "--out", str(live), "--log", str(log), "--report", str(tmp_path / "rep")],
+                               "--quick", "--out", str(live), "--log", str(log), "--report", str(tmp_path / "rep")],
                               capture_output=True, text=True, env=env(), cwd=ROOT, timeout=300)
     finally:
         stop_process(target)
@@ -269,8 +267,8 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
                            capture_output=True, text=True, env=env(), cwd=ROOT, timeout=300)
     assert proc2.returncode == 0, proc2.stderr
     assert live.read_text() == refit.read_text()
-    p = load_params(live)  # `run --params` / `simulate --params` read it
-    assert p.friction.coulomb_n == pytest.approx(EASY.friction.coulomb_n, rel=0.05)
+    load_params(live)  # `run --params` / `simulate --params` read it (accuracy: the in-process tests)
+    assert "experiment 5 of 5" in proc.stderr  # progress, one line per experiment off a terminal
     for name in ("report.md", "stribeck.png", "presliding.png", "valve_step.png", "residuals.png"):
         assert (tmp_path / "rep" / name).exists(), name
 

@@ -35,6 +35,11 @@ def _limits(args: argparse.Namespace):
         raise CliError(f"--speeds must be >= 3, got {args.speeds}")
     if not (math.isfinite(args.segment_max_s) and args.segment_max_s >= 0.1):
         raise CliError(f"--segment-max-s must be >= 0.1, got {args.segment_max_s!r}")
+    if args.quick:
+        from ..identify.plan import QUICK
+
+        return IdentifyLimits(stroke_m=args.stroke_m, max_velocity_m_per_s=args.max_velocity_m_per_s,
+                              max_force_n=args.max_force_n, **QUICK)
     return IdentifyLimits(stroke_m=args.stroke_m, max_velocity_m_per_s=args.max_velocity_m_per_s,
                           max_force_n=args.max_force_n, speeds=args.speeds, segment_max_s=args.segment_max_s,
                           min_velocity_m_per_s=min(args.min_velocity_m_per_s, 0.5 * args.max_velocity_m_per_s))
@@ -207,6 +212,9 @@ def register(subparsers) -> None:
     p.add_argument("--speeds", type=int, default=12, metavar="N", help="speeds of the log-spaced grid (default 12)")
     p.add_argument("--segment-max-s", type=float, default=1.2, metavar="S",
                    help="longest constant-speed segment (default 1.2 s; with --speeds it sets the axis time)")
+    p.add_argument("--quick", action="store_true",
+                   help="a smoke-test plan of about 4.5 s (3 speeds, 0.1 s segments, one pulse, one sine, one "
+                        "presliding cycle): checks a setup end to end, too short to identify well")
     p.add_argument("--connect-timeout-s", type=float, default=5.0, metavar="S",
                    help="give up when no DriveStatus arrives within S seconds (default 5)")
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc)")

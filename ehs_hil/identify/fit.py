@@ -270,28 +270,32 @@ def _ci(jac, res, p: int, eff_ratio: float = 1.0) -> np.ndarray:
 
 def lugre_blocks(v: np.ndarray, dt: float, sigma0: float, sigma1: float, sigma2: float, fc: float, fs: float,
                  vs: float, z0: float = 0.0) -> np.ndarray:
-    """Block-average LuGre friction for block velocities v (held over dt each)."""
-    out = np.empty(v.size)
+    """Average LuGre friction over each interval for interval velocities v (held over dt
+    each): exact exponential update of the bristle state and its exact interval mean."""
+    out = []
+    append = out.append
     z = z0
     inv_vs2 = 1.0 / (vs * vs)
-    dfs = fs - fc
+    dfs_s = (fs - fc) / sigma0
+    fc_s = fc / sigma0
+    inv_dt = 1.0 / dt
+    s1dt = sigma1 * inv_dt
     exp = math.exp
-    for j, vj in enumerate(v.tolist()):
-        g = (fc + dfs * exp(-vj * vj * inv_vs2)) / sigma0
-        av = vj if vj >= 0 else -vj
-        r = av / g
-        rdt = r * dt
+    for vj in v.tolist():
+        g = fc_s + dfs_s * exp(-vj * vj * inv_vs2)
+        rdt = (vj if vj >= 0.0 else -vj) * dt / g
         if rdt < 1e-12:
             z_new = z + vj * dt
             z_avg = z + 0.5 * vj * dt
         else:
-            zss = vj / r
-            e = exp(-rdt) if rdt < 700 else 0.0
-            z_new = zss + (z - zss) * e
-            z_avg = zss + (z - zss) * (1.0 - e) / rdt
-        out[j] = sigma0 * z_avg + sigma1 * (z_new - z) / dt + sigma2 * vj
+            zss = g if vj > 0.0 else -g
+            e = exp(-rdt) if rdt < 700.0 else 0.0
+            d = z - zss
+            z_new = zss + d * e
+            z_avg = zss + d * (1.0 - e) / rdt
+        append(sigma0 * z_avg + s1dt * (z_new - z) + sigma2 * vj)
         z = z_new
-    return out
+    return np.array(out)
 
 
 def stribeck_curve(v, fc, fs, vs, sigma2):

@@ -88,6 +88,12 @@ class IdentifyLimits:
         return IdentifyLimits(**{k: v for k, v in d.items() if k in known})
 
 
+# A smoke-test plan (`ehs-hil identify --quick`): every kind of experiment, about 4.5 s.
+# Too short to identify anything well; for checking a setup and for tests.
+QUICK = dict(speeds=3, segment_max_s=0.1, min_velocity_m_per_s=1e-3, pulse_v=(0.02,),
+             mass_sines=((3.0, 1e-3, 0.3),), presliding_period_s=0.3, presliding_cycles=1)
+
+
 @dataclass(frozen=True)
 class Segment:
     kind: str
