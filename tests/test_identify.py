@@ -212,7 +212,7 @@ def test_leaving_the_window_aborts_the_sequencer_on_that_sample():
 def short_fit():
     start = SystemParams()
     rec = run_in_process(EASY, start, build_plan(SHORT))
-    return rec, fit_identification(rec, start)
+    return rec, fit_identification(rec, start, delay_s=0.0)
 
 
 def test_short_identification_recovers_the_plant(short_fit):

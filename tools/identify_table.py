@@ -119,7 +119,7 @@ def identify_one(i: int, seed: int, closed_loop: bool = True) -> dict:
     plan = build_plan()
     t0 = time.perf_counter()
     rec = run_in_process(truth, start, plan, plant=make_plant(truth))
-    fit = fit_identification(rec, start)
+    fit = fit_identification(rec, start, delay_s=0.0)  # the in-process loop is lock step
     ident, notes, _ = identified_params(fit, start)
     wall = time.perf_counter() - t0
     coarse = truth.sensors.position_quantum_m >= 1e-6

@@ -45,13 +45,15 @@ def _limits(args: argparse.Namespace):
                           min_velocity_m_per_s=min(args.min_velocity_m_per_s, 0.5 * args.max_velocity_m_per_s))
 
 
-def _finish(rec, params, plan_lines: list[str], args: argparse.Namespace, source: str) -> int:
+def _finish(rec, params, plan_lines: list[str], args: argparse.Namespace, source: str, mode: str) -> int:
     from ..identify.fit import fit_identification
     from ..identify.output import params_toml, report_markdown
 
     if rec.n < 100:
         raise CliError(f"{source}: only {rec.n} samples of the plan were run: nothing to fit")
-    fit = fit_identification(rec, params)
+    # lock step: the drive applies each command over the whole period it answers, so the
+    # transport delay is 0 by construction; real time: fitted
+    fit = fit_identification(rec, params, delay_s=0.0 if mode == "lockstep" else None)
     text = params_toml(fit, params, source=source)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -104,7 +106,7 @@ def _from_log(args: argparse.Namespace) -> int:
         what = rec.aborted or session.fault.message
         print(f"ehs-hil identify: the recorded run did not complete ({what}): fitting the samples it has",
               file=sys.stderr)
-    return _finish(rec, params, plan.describe(), args, source=Path(args.from_log).name)
+    return _finish(rec, params, plan.describe(), args, source=Path(args.from_log).name, mode=mode)
 
 
 def _cmd(args: argparse.Namespace) -> int:
@@ -173,7 +175,8 @@ def _live(args, params, plan, lines) -> int:
         print(f"ehs-hil identify: {what}; the valve went to null and the drive to DISABLE; no parameter file "
               f"written" + (f" (the log {args.log} has the samples so far)" if args.log else ""), file=sys.stderr)
         return session.exit_status if session.stop_signal else 1
-    return _finish(rec, params, lines, args, source=Path(args.log).name if args.log else "a live run")
+    return _finish(rec, params, lines, args, source=Path(args.log).name if args.log else "a live run",
+                   mode=args.mode)
 
 
 def register(subparsers) -> None:

@@ -48,6 +48,7 @@ from ..params import SystemParams
 from .sequencer import Recording
 
 STEADY_TRAVEL_G = 20.0
+STEADY_WEIGHT = 1.0
 BLOCK = 1
 VALVE_WINDOW = 50
 FILTER_HZ = 25.0
@@ -78,6 +79,7 @@ class ValveFit:
     null_offset_v: Estimate
     rms_residual_m3: float
     samples: int
+    delay_fixed: bool = False  # lock step: the delay is 0 by construction, not fitted
 
 
 @dataclass(frozen=True)
@@ -154,7 +156,9 @@ def _rsqrt_vec(dp: np.ndarray, lam: float) -> np.ndarray:
     return out
 
 
-def fit_valve(rec: Recording, params: SystemParams) -> ValveFit:
+def fit_valve(rec: Recording, params: SystemParams, delay_s: float | None = None) -> ValveFit:
+    """`delay_s`: the transport delay when the protocol fixes it (lock step: 0, the drive
+    applies each command over the whole period it answers); None fits it (real time)."""
     cyl, val = params.cylinder, params.valve
     T = rec.period_s
     x = rec.position_m + rec.x_start_m
@@ -174,56 +178,85 @@ def fit_valve(rec: Recording, params: SystemParams) -> ValveFit:
     scale = 1e-9
     c_nom = val.orifice_coefficient(cyl)
 
-    # Windows of W periods: the pressure noise then enters once per window, not once per
-    # period, so the pressure term (a regressor for 1/beta) is not diluted by it.
-    W = VALVE_WINDOW
-
-    def win(a):
+    # Stage 1, windows of W periods: the pressure noise then enters once per window, not
+    # once per period, so the pressure term (the regressor of 1/beta) is not diluted by it.
+    # Stage 2, per period with 1/beta and c fixed: the shape of each response at the
+    # period's resolution, which tells a spool lag from a transport delay.
+    def win(a, W):
+        if W == 1:
+            return a
         c = np.concatenate([[0.0], np.cumsum(a)])
         return c[W:] - c[:-W]
 
-    lhs1_p, lhs1_x = win(v1 * 1e-9 * dp1), win(ap * dx)
-    lhs2_p, lhs2_x = win(-v2 * 1e-9 * dp2), win(ah * dx)
-    rhs_x = np.concatenate([lhs1_x, lhs2_x]) / scale
-    col_beta = np.concatenate([lhs1_p, lhs2_p]) / scale
+    def terms(W):
+        rhs = np.concatenate([win(ap * dx, W), win(ah * dx, W)]) / scale
+        col = np.concatenate([win(v1 * 1e-9 * dp1, W), win(-v2 * 1e-9 * dp2, W)]) / scale
+        return rhs, col
 
-    def columns(tau, d, u0):
+    def columns(tau, d, u0, W):
         o = spool_average(uu, T, tau, d) - u0
         pos = o >= 0
         q1 = c_nom * o * np.where(pos, r1_pos, r1_neg) * T
         q2 = c_nom * o * np.where(pos, r2_pos, r2_neg) * T
-        qp = np.concatenate([win(np.where(pos, q1, 0.0)), win(np.where(pos, q2, 0.0))]) / scale
-        qn = np.concatenate([win(np.where(pos, 0.0, q1)), win(np.where(pos, 0.0, q2))]) / scale
+        qp = np.concatenate([win(np.where(pos, q1, 0.0), W), win(np.where(pos, q2, 0.0), W)]) / scale
+        qn = np.concatenate([win(np.where(pos, 0.0, q1), W), win(np.where(pos, 0.0, q2), W)]) / scale
         return qp, qn
 
+    W = VALVE_WINDOW
+    rhs_w, col_w = terms(W)
+    rhs_1, col_1 = terms(1)
+
     def linear(nl):
-        # for given (tau, d, u0) the rest is linear: inv_beta * col_beta + rhs_x = cp*qp + cn*qn
-        qp, qn = columns(*nl)
-        A = np.column_stack([-col_beta, qp, qn])
-        coef, *_ = np.linalg.lstsq(A, rhs_x, rcond=None)
+        # for given (tau, d, u0) the rest is linear: inv_beta * col + rhs = cp*qp + cn*qn
+        qp, qn = columns(*nl, W)
+        A = np.column_stack([-col_w, qp, qn])
+        coef, *_ = np.linalg.lstsq(A, rhs_w, rcond=None)
         return coef
 
-    def model(th):
+    def model(th, W=W):
         inv_beta, cp, cn, tau, d, u0 = th
-        qp, qn = columns(tau, d, u0)
-        return col_beta * inv_beta + rhs_x - cp * qp - cn * qn
+        qp, qn = columns(tau, d, u0, W)
+        rhs, col = (rhs_w, col_w) if W != 1 else (rhs_1, col_1)
+        return col * inv_beta + rhs - cp * qp - cn * qn
 
     def projected(nl):
         coef = linear(nl)
         return model([coef[0], coef[1], coef[2], *nl])
 
     # coarse grid first (the cost has local minima in tau and d), then a local refinement
-    grid = [(tau, d) for tau in np.arange(0.0, 10.01e-3, 0.5e-3) for d in (0.0, 0.5 * T, T, 2 * T)]
+    delays = (0.0, 0.5 * T, T, 2 * T) if delay_s is None else (float(delay_s),)
+    grid = [(tau, d) for tau in np.arange(0.0, 10.01e-3, 0.5e-3) for d in delays]
     costs = [float(np.sum(projected([tau, d, 0.0]) ** 2)) for tau, d in grid]
     tau0, d0 = grid[int(np.argmin(costs))]
     lo3, hi3 = [0.0, 0.0, -0.05], [0.02, 3 * T * 0.999, 0.05]
-    best = optimize.least_squares(projected, [tau0, min(max(d0, 1e-6), hi3[1] - 1e-6), 0.0], bounds=(lo3, hi3),
+    if delay_s is not None:  # fixed: a bound pair a hair apart (least_squares needs lo < hi)
+        lo3[1], hi3[1] = float(delay_s), float(delay_s) + 1e-12
+    best = optimize.least_squares(projected, [tau0, min(max(d0, lo3[1] + 1e-13), hi3[1] - 1e-13), 0.0],
+                                  bounds=(lo3, hi3),
                                   x_scale=[1e-3, 1e-4, 1e-3], method="trf")
     coef = linear(best.x)
-    th = np.array([coef[0], coef[1], coef[2], *best.x])
+
+    def per_period(nl):
+        return model([coef[0], coef[1], coef[2], *nl], 1)
+
+    tau1, d1, u01 = best.x
+    lag = tau1 + d1
+    if delay_s is None:
+        # real time: lag and delay trade off in the windowed problem; the per-period shape
+        # separates them
+        starts = [best.x, [lag, 1e-6, u01], [1e-6, min(lag, hi3[1] - 1e-6), u01],
+                  [0.5 * lag, 0.5 * min(lag, hi3[1]), u01]]
+        fine = min((optimize.least_squares(per_period, np.clip(s0, lo3, hi3), bounds=(lo3, hi3),
+                                           x_scale=[1e-3, 1e-4, 1e-3], method="trf") for s0 in starts),
+                   key=lambda r: r.cost)
+    else:
+        fine = best  # the delay is known: the windowed fit alone
+    th = np.array([coef[0], coef[1], coef[2], *fine.x])
     res = model(th)
     jac = _num_jac(model, th, [1e-3 * abs(coef[0]) + 1e-12, 1e-4, 1e-4, 1e-6, 1e-6, 1e-5])
     ci = _ci(jac, res, len(th), eff_ratio=1.0 / W)
+    if delay_s is None:  # tau, d, u0 from the per-period problem (differenced noise: N_eff = N/2)
+        ci[3:] = _ci(fine.jac, fine.fun, 3, eff_ratio=0.5)
     inv_beta, cp, cn, tau, d, u0 = th
     half = math.sqrt(0.5 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa))
     gain_scale = c_nom * half
@@ -236,9 +269,10 @@ def fit_valve(rec: Recording, params: SystemParams) -> ValveFit:
         flow_coeff_pos=Estimate(cp * c_nom, ci[1] * c_nom), flow_coeff_neg=Estimate(cn * c_nom, ci[2] * c_nom),
         flow_gain_m3_per_s_v=Estimate(g_mean, g_ci), flow_gain_pos=Estimate(g_pos, ci[1] * gain_scale),
         flow_gain_neg=Estimate(g_neg, ci[2] * gain_scale), bulk_modulus_pa=Estimate(beta, beta_ci),
-        spool_time_constant_s=Estimate(tau, ci[3]), transport_delay_s=Estimate(d, ci[4]),
+        spool_time_constant_s=Estimate(tau, ci[3]),
+        transport_delay_s=Estimate(d, math.nan if delay_s is not None else ci[4]),
         null_offset_v=Estimate(u0, ci[5]), rms_residual_m3=float(np.sqrt(np.mean(res**2))) * scale,
-        samples=int(n))
+        samples=int(n), delay_fixed=delay_s is not None)
 
 
 def _num_jac(f, th, steps) -> np.ndarray:
@@ -380,7 +414,7 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
         model = stribeck_curve(v, fc, fc + dfs, vs, s2) + m * np.array([p.accel_m_per_s2 for p in steady]) + load
         meas = np.array([p.force_n for p in steady])
         # each point stands for the independent samples of its window (2 FILTER_HZ per second)
-        w = np.sqrt(np.array([p.samples for p in steady]) * 2 * FILTER_HZ * rec.period_s)
+        w = STEADY_WEIGHT * np.sqrt(np.array([p.samples for p in steady]) * 2 * FILTER_HZ * rec.period_s)
         return np.concatenate([r, (meas - model) * w])
 
     m0 = params.cylinder.mass_kg
@@ -457,14 +491,15 @@ def _steady_guess(pts: list[StribeckPoint], params: SystemParams) -> tuple[float
 
 # --- everything ------------------------------------------------------------------------
 
-def fit_identification(rec: Recording, params: SystemParams) -> IdentifyFit:
-    """Both fits on one recording; `params` are the start parameters (areas, volumes)."""
+def fit_identification(rec: Recording, params: SystemParams, delay_s: float | None = None) -> IdentifyFit:
+    """Both fits on one recording; `params` are the start parameters (areas, volumes);
+    `delay_s` the transport delay when the mode fixes it (lock step: 0), else fitted."""
     if rec.n < 100:
         raise ValueError(f"identification recording too short ({rec.n} samples)")
     warnings = []
     if rec.aborted:
         warnings.append(f"the run was aborted: {rec.aborted}; the fit uses the samples before it")
-    valve = fit_valve(rec, params)
+    valve = fit_valve(rec, params, delay_s)
     friction = fit_friction(rec, params)
     x = rec.position_m
     return IdentifyFit(valve, friction, axis_time_s=rec.n * rec.period_s,

@@ -101,8 +101,9 @@ def identified_params(fit: IdentifyFit, start: SystemParams) -> tuple[SystemPara
             notes.setdefault((sec, key), "default: not identified")
     extra = {
         "valve": [
-            f"transport delay beyond the period's hold: {_g(v.transport_delay_s.value * 1e3)} +- "
-            f"{_g(v.transport_delay_s.ci95 * 1e3)} ms (no key here: `run` measures it live in real time)",
+            (f"transport delay: 0 by construction in lock step (not fitted)" if v.delay_fixed else
+             f"transport delay beyond the period's hold: {_g(v.transport_delay_s.value * 1e3)} +- "
+             f"{_g(v.transport_delay_s.ci95 * 1e3)} ms (no key here: `run` measures it live in real time)"),
             f"null offset: {_g(v.null_offset_v.value * 1e3)} +- {_g(v.null_offset_v.ci95 * 1e3)} mV (no key here)",
             "dead band: not identified (the flow model has none; a dead band shows as a larger null-flow residual)",
         ],
