@@ -436,9 +436,24 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
     lo = [1.0, 1.0, 0.0, 1e-4, 0.0, 3.0, 0.0, -1e5]
     hi = [1e4, 1e5, 1e5, 0.5, 1e5, 10.0, 1e6, 1e5]
     base = [min(max(b, l + 1e-9 * (abs(l) + 1)), h - 1e-9 * (abs(h) + 1)) for b, l, h in zip(base, lo, hi)]
-    sol = optimize.least_squares(resid, base, bounds=(lo, hi),
-                                 x_scale=[m0, fc0, max(fs0 - fc0, 10.0), vs0, max(s20, 10.0), 0.3, s10, 10.0],
-                                 method="trf", max_nfev=200, loss=LOSS, f_scale=F_SCALE_N)
+    x_scale = [m0, fc0, max(fs0 - fc0, 10.0), vs0, max(s20, 10.0), 0.3, s10, 10.0]
+
+    def solve(start):
+        start = [min(max(b, l + 1e-9 * (abs(l) + 1)), h - 1e-9 * (abs(h) + 1)) for b, l, h in zip(start, lo, hi)]
+        return optimize.least_squares(resid, start, bounds=(lo, hi), x_scale=x_scale, method="trf", max_nfev=200,
+                                      loss=LOSS, f_scale=F_SCALE_N)
+
+    sol = solve(base)
+    if _degenerate(sol.x, lo):
+        # a Stribeck velocity, a viscous term or a static excess at its bound: a local
+        # minimum where the curve lost its shape; start again from typical shapes
+        for vs_try in (3e-3, 10e-3, 25e-3):
+            alt = list(sol.x)
+            alt[0], alt[2], alt[3], alt[4] = m0, max(fs0 - fc0, 0.3 * fc0), vs_try, max(s20, 50.0)
+            alt[1] = fc0
+            cand = solve(alt)
+            if cand.cost < sol.cost:
+                sol = cand
     th = sol.x
     # residuals are low-passed at FILTER_HZ of a block rate fs_block: independent samples
     # come at about 2 * FILTER_HZ
@@ -465,6 +480,11 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
         sigma0_n_per_m=Estimate(s0, s0_ci), sigma1_ns_per_m=Estimate(s1, ci[6]), load_n=Estimate(load, ci[7]),
         covariance=cov4, points=tuple(pts), rms_residual_n=float(np.sqrt(np.mean(filt[use] ** 2))),
         residual_n=filt, residual_t_s=t)
+
+
+def _degenerate(th, lo) -> bool:
+    _, fc, dfs, vs, s2, _, _, _ = th
+    return vs <= 1.5 * lo[3] or s2 <= 1e-6 or dfs <= 1e-6 * fc
 
 
 def _steady_guess(pts: list[StribeckPoint], params: SystemParams) -> tuple[float, float, float, float]:
