@@ -170,16 +170,23 @@ def markdown(rows: list[dict], seed: int) -> str:
     def fac(p):
         return f"x{p['error']:.2f}" + ("" if p["ok"] else " **x**")
 
+    def step_text(cl):
+        if cl is None:
+            return "-"
+        st, ov = cl["settling_time_s"], cl["overshoot_pct"]
+        ok = "" if cl["ok"] else " **x**"
+        if st is None or not math.isfinite(st):
+            return ("no settling" if ov is None or not math.isfinite(ov) else f"no settling, {ov:.0f} %") + ok
+        return f"{st * 1e3:.0f} ms / {ov:.1f} %{ok}"
+
     out = [f"| plant | encoder | Fc | Fs | flow gain | vs | sigma2 | spool lag true / fitted (ms) | mass | sigma0 | "
-           f"axis time | stroke (mm) | step settling / overshoot |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           f"axis time | stroke (mm) | step, identified file | step, true file |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         p = r["params"]
         lo, hi = r["stroke_used_m"]
         cl = r.get("closed_loop")
-        cl_text = "-" if cl is None else (
-            f"{cl['settling_time_s'] * 1e3:.0f} ms / {cl['overshoot_pct']:.1f} %" if cl["settling_time_s"] is not None
-            and math.isfinite(cl["settling_time_s"]) else "no settling") + ("" if cl is None or cl["ok"] else " **x**")
+        cl_text = step_text(cl) + " | " + step_text(None if cl is None else cl.get("matched"))
         out.append(f"| {r['plant']} | {'1 nm' if r['encoder_m'] < 1e-7 else '1 um'} | {pct(p['coulomb_n'])} | "
                    f"{pct(p['static_n'])} | {pct(p['flow_gain'])} | {pct(p['stribeck_velocity_m_per_s'])} | "
                    f"{pct(p['sigma2_ns_per_m'])} | {spool(p['spool_time_constant_s'])} | {pct(p['mass_kg'])} | "
@@ -188,8 +195,12 @@ def markdown(rows: list[dict], seed: int) -> str:
     n = len(rows)
     fit_ok = sum(r["fit_ok"] for r in rows)
     cl_ok = sum(bool(r.get("closed_loop", {}).get("ok")) for r in rows)
-    out += ["", f"{fit_ok} of {n} plants have every fitted parameter within its tolerance; {cl_ok} of {n} meet "
-            f"the step bounds with the identified file (set {seed}; **x** marks a miss)."]
+    ref_ok = sum(bool(r.get("closed_loop", {}).get("matched", {}).get("ok")) for r in rows)
+    per = {name: sum(r["params"][name]["ok"] for r in rows) for name in TOLERANCES}
+    out += ["", f"{fit_ok} of {n} plants have every fitted parameter within its tolerance (per parameter: "
+            + ", ".join(f"{k} {v}/{n}" for k, v in per.items()) + f"); the compensated step meets its bounds on "
+            f"{cl_ok} of {n} with the identified file and on {ref_ok} of {n} with the true file (set {seed}; "
+            f"**x** marks a miss)."]
     return "\n".join(out) + "\n"
 
 
@@ -202,8 +213,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", help="write the table as Markdown")
     ap.add_argument("--no-closed-loop", action="store_true")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    ap.add_argument("--render", metavar="JSON", help="only write --markdown from the rows of a --json file")
     ap.add_argument("-q", "--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.render:
+        doc = json.loads(Path(args.render).read_text())
+        text = markdown(doc["rows"], doc["seed"])
+        if args.markdown:
+            Path(args.markdown).write_text(text)
+        else:
+            print(text)
+        return 0
     idx = args.only if args.only else list(range(args.plants))
     rows = []
     work = [(i, args.seed, not args.no_closed_loop) for i in idx]
