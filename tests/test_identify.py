@@ -244,6 +244,20 @@ def test_the_file_is_read_by_the_loader_and_marks_every_key(short_fit, tmp_path)
     assert "# identified" in text and "# default" in text
 
 
+def test_report_has_the_figures_and_the_table(short_fit, tmp_path):
+    pytest.importorskip("matplotlib")
+    from ehs_hil.identify.output import report_markdown
+    from ehs_hil.identify.plots import write_plots
+
+    rec, fit = short_fit
+    images = write_plots(rec, fit, SystemParams(), tmp_path)
+    assert images == ["stribeck.png", "presliding.png", "valve_step.png", "residuals.png"]
+    for name in images:
+        assert (tmp_path / name).stat().st_size > 5000, name
+    md = report_markdown(fit, SystemParams(), build_plan(SHORT).describe(), images, truth=EASY)
+    assert "| Coulomb friction Fc |" in md and "![stribeck.png](stribeck.png)" in md and "true" in md
+
+
 # --- over the bus, lock step; --from-log gives the same file -----------------------------
 
 def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
@@ -257,7 +271,7 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
         live = tmp_path / "live.toml"
         log = tmp_path / "identify.blf"
         proc = subprocess.run([sys.executable, "-m", "ehs_hil", "identify", "-c", group, "--mode", "lockstep",
-                               "--quick", "--out", str(live), "--log", str(log), "--report", str(tmp_path / "rep")],
+                               "--quick", "--out", str(live), "--log", str(log)],
                               capture_output=True, text=True, env=env(), cwd=ROOT, timeout=300)
     finally:
         stop_process(target)
@@ -269,8 +283,6 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
     assert live.read_text() == refit.read_text()
     load_params(live)  # `run --params` / `simulate --params` read it (accuracy: the in-process tests)
     assert "experiment 5 of 5" in proc.stderr  # progress, one line per experiment off a terminal
-    for name in ("report.md", "stribeck.png", "presliding.png", "valve_step.png", "residuals.png"):
-        assert (tmp_path / "rep" / name).exists(), name
 
 
 def test_random_plant_files_round_trip_through_the_loader(tmp_path):
