@@ -139,7 +139,7 @@ def report_markdown(fit: IdentifyFit, start: SystemParams, plan_lines: list[str]
         ("viscous sigma2", f.sigma2_ns_per_m, 1, "N s/m", ("friction", "sigma2_ns_per_m")),
         ("bristle stiffness sigma0", f.sigma0_n_per_m, 1, "N/m", ("friction", "sigma0_n_per_m")),
         ("bristle damping sigma1", f.sigma1_ns_per_m, 1, "N s/m", ("friction", "sigma1_ns_per_m")),
-        ("flow gain Ksv*Ka", v.flow_gain_m3_per_s_v, 1, "m^3/(s V)", None),
+        ("flow gain Ksv*Ka", v.flow_gain_m3_per_s_v, 1, "m^3/(s V)", ("valve", "ksv_m3_per_s_a")),
         ("flow gain, + direction", v.flow_gain_pos, 1, "m^3/(s V)", None),
         ("flow gain, - direction", v.flow_gain_neg, 1, "m^3/(s V)", None),
         ("spool time constant", v.spool_time_constant_s, 1e3, "ms", ("valve", "spool_time_constant_s")),
@@ -156,7 +156,11 @@ def report_markdown(fit: IdentifyFit, start: SystemParams, plan_lines: list[str]
     out += [head, "|---|---|---|---|---|" + ("---|---|" if truth else "")]
     tv = _truth_values(truth) if truth else {}
     for name, est, scale, unit, key in rows:
-        where = "-" if key is None else notes.get(key, "").split(":")[0]
+        note = "" if key is None else notes.get(key, "")
+        where = "-" if key is None else ("identified" if note.startswith("identified") else "default (not trusted)")
+        if name == "transport delay" and v.delay_fixed:
+            out.append(f"| {name} | 0 | fixed: lock step | {unit} | - |" + (" - | - |" if truth else ""))
+            continue
         line = f"| {name} | {_g(est.value * scale)} | +-{_g(est.ci95 * scale)} | {unit} | {where} |"
         if truth:
             t = tv.get(name)
