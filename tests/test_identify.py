@@ -206,6 +206,18 @@ def test_leaving_the_window_aborts_the_sequencer_on_that_sample():
     assert out.command_v == 0.0  # stays at null
 
 
+def test_the_force_cap_aborts_on_that_sample():
+    plan = build_plan(IdentifyLimits(**{**QUICK, "max_force_n": 1000.0}))
+    seq = ExperimentSequencer(SystemParams(), plan)
+    seq.reset(0.0)
+    p1, p2 = SystemParams().cylinder.rest_pressures_pa()
+    seq.update(Measurement(0.0, p1, p2, 21e6), 0.0)
+    assert seq.abort_reason is None
+    dp = 1100.0 / SystemParams().cylinder.area_cap_m2  # +1100 N on the cap side
+    out = seq.update(Measurement(0.0, p1 + dp, p2, 21e6), 0.0)
+    assert seq.abort_reason and "force" in seq.abort_reason and out.command_v == 0.0
+
+
 # --- the fits on a short run ---------------------------------------------------------------
 
 @pytest.fixture(scope="module")
