@@ -16,7 +16,8 @@ import sys
 
 from .. import __version__
 
-SUBCOMMANDS = ("simulate", "report", "target", "run", "demo", "decode", "plot", "replay", "faultbridge", "check_host")
+SUBCOMMANDS = ("simulate", "report", "target", "run", "demo", "decode", "plot", "replay", "faultbridge", "check_host",
+               "identify")
 
 
 class CliError(Exception):
