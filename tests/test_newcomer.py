@@ -145,6 +145,7 @@ def test_every_command_words_the_period_limit_the_same(tmp_path, capsys, monkeyp
         "demo": ["demo", "--out", "demo"],
         "replay": ["replay", str(log)],
         "check-host": ["check-host", "--seconds", "0.1"],
+        "identify": ["identify", "--dry-run"],
     }
     texts = {}
     for name, argv in commands.items():

@@ -117,8 +117,11 @@ def _cmd(args: argparse.Namespace) -> int:
         if not args.out and not args.report:
             raise CliError("--from-log needs --out PARAMS.toml and/or --report DIR")
         return _from_log(args)
-    if not (math.isfinite(args.period_s) and 0 < args.period_s <= 0.01):
-        raise CliError(f"--period-s must be in (0, 0.01] s, got {args.period_s!r}")
+    from ..params import check_period_s
+
+    check_period_s(args.period_s)  # the bound and the words of every command
+    if args.period_s > 0.01:  # identification's own, tighter limit
+        raise CliError(f"--period-s of identify must be at most 0.01 s (100 Hz), got {args.period_s!r}")
     params = load_params(args.params)
     try:
         plan = build_plan(_limits(args), args.period_s)
