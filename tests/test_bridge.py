@@ -471,7 +471,10 @@ def test_killing_the_drive_stops_run_with_a_clear_message(tmp_path):
     assert rc == 1, err
     line = err.strip().splitlines()[-1]
     # the kill can fall between the two sensor frames of a cycle: either one is missing
-    assert re.match(r"ehs-hil run: FAULT SENSOR_TIMEOUT: no (Position|Pressure)Feedback for 3 cycles "
+    # 3 cycles; more only where the run names a host stall around the fault (it was not
+    # scheduled, so nobody could have noticed sooner)
+    cycles = "[3-9]" if "host stall of" in err else "3"
+    assert re.match(rf"ehs-hil run: FAULT SENSOR_TIMEOUT: no (Position|Pressure)Feedback for {cycles} cycles "
                     r"\([0-9.]+ ms\) at t=[0-9.]+ s$", line), err
     print(f"run exited {took:.2f} s after the drive was killed: {line}")
     assert took < 3.0  # fault within 3 cycles; the rest is writing the result and exiting

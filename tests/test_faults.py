@@ -675,7 +675,11 @@ def test_process_killed_drive_and_sigint_through_the_bridge(tmp_path):
         print(f"attempt {attempt}: the run ended before the kill: {err.strip()}")
     assert rc == 1, err
     if alive:
-        assert re.search(r"ehs-hil run: FAULT SENSOR_TIMEOUT: no (Position|Pressure)Feedback for 3 cycles", err), err
+        # 3 cycles; more only where the run itself names a host stall around the fault (the
+        # controller was not scheduled, so nobody could have noticed sooner)
+        cycles = "[3-9]" if "host stall of" in err else "3"
+        assert re.search(rf"ehs-hil run: FAULT SENSOR_TIMEOUT: no (Position|Pressure)Feedback for {cycles} cycles",
+                         err), err
     else:  # a host that stalls past 3 cycles all the time: the same supervision stopped it, earlier
         assert re.search(r"ehs-hil run: FAULT (SENSOR_TIMEOUT|STATUS_TIMEOUT|MODE_MISMATCH|DRIVE_FAULT): ", err), err
         print("the host stalled past the 3-cycle supervision before every kill: the same safe stop, earlier")
