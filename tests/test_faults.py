@@ -608,11 +608,11 @@ def test_process_killed_controller_through_the_bridge(tmp_path_factory):
                         "--sensor-timeout-cycles", "50")
         try:
             observer.poll(20.0, until=drive_active)
-            assert observer.of("DriveStatus") and observer.of("DriveStatus")[-1][1].drive_state is DriveState.ACTIVE
             # kill after 150 commands crossed the bridge (not after a fixed time: a loaded
             # host runs fewer cycles a second), or after 5 s
             observer.poll(5.0, until=lambda n, r: len(observer.of("DriveCommand")) >= 150)
-            alive = run.poll() is None and observer.of("DriveStatus")[-1][1].drive_state is DriveState.ACTIVE
+            statuses = observer.of("DriveStatus")
+            alive = run.poll() is None and bool(statuses) and statuses[-1][1].drive_state is DriveState.ACTIVE
             run.kill()
             run.wait()
             observer.poll(1.0, until=lambda n, r: n == "DriveStatus" and r.drive_state is DriveState.FAULT)
@@ -706,9 +706,11 @@ def test_process_killed_drive_and_sigint_through_the_bridge(tmp_path):
             stop_process(bridge)
             stop_process(target)
         faulted = rc != 130 and re.search(r"^ehs-hil run: FAULT [A-Z_]+: ", err, re.M) is not None
-        if not faulted:
+        active = any(r.drive_state is DriveState.ACTIVE for t, r in observer.of("DriveStatus") if t <= t_sig)
+        if active and not faulted:
             break
-        print(f"attempt {attempt}: the run ended before the SIGINT: {err.strip()}")
+        print(f"attempt {attempt}: the run was not driving when the SIGINT came: {err.strip()}")
+    assert active, "the drive never reached ACTIVE before the SIGINT in three attempts"
     assert rc == 130, err
     nulls = [r for t, r in observer.of("DriveCommand") if t > t_sig and (r.control_word, r.valve_command_v, r.sample_echo) == (DISABLE, 0.0, 0)]
     assert nulls and "drive confirmed DISABLED" in err
