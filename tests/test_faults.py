@@ -670,6 +670,9 @@ def test_process_killed_drive_and_sigint_through_the_bridge(tmp_path):
             stop_process(run)
             stop_process(bridge)
             stop_process(target)
+        # the drive's own supervision (COMMAND_LATE on a loaded host) can fault it just
+        # before the kill: the run then stops on DRIVE_FAULT, safely, but not on the kill
+        alive = alive and "FAULT DRIVE_FAULT" not in err
         if alive:
             break
         print(f"attempt {attempt}: the run ended before the kill: {err.strip()}")
