@@ -15,11 +15,13 @@ arguments, so closed-loop traces match the scalar ones to about 1e-14 relative (
 with quantised sensors, where an ulp can move a rounding), not always bit for bit.
 
 Sub-steps. The scalar rule (`CylinderPlant._substeps`) picks the number of RK4 sub-steps
-per call from the command of that call. By default (`substeps="max"`) every member uses
+per call from the command and the state of that call (the fastest of the pressure, spool,
+bristle and LuGre relaxation modes; the relaxation rate uses the speed the call can reach
+from its first RK4 stage). By default (`substeps="max"`) every member uses
 the maximum of the scalar rule over the batch, so each member is integrated at least as
 finely as the scalar plant would integrate it (identical whenever the members agree,
 which they do unless some valve is driven hard: at the default 0.25 ms step the rule
-adds sub-steps only above about 4.5 V). `substeps="member"` gives each member exactly its
+adds sub-steps only above about 4.5 V, or on stiff friction). `substeps="member"` gives each member exactly its
 own scalar count (members that are done are masked out), for equivalence checks.
 
 Sensors. Quantisation is the scalar plant's (`round(x/q)*q`, ties to even). Noise comes
@@ -40,7 +42,7 @@ import numpy as np
 
 from ehs_hil.batch import regularised_sqrt_array
 from ehs_hil.params import SystemParams
-from sim_target.plant import _RK4_SAFE_LAMBDA_DT, DEFAULT_INTERNAL_DT_S
+from sim_target.plant import _RK4_ACCURATE_LAMBDA_DT, _RK4_SAFE_LAMBDA_DT, DEFAULT_INTERNAL_DT_S, PlantDiverged, fixed_rate_per_s
 
 SUBSTEP_MODES = ("max", "member")
 
@@ -144,6 +146,13 @@ class BatchPlant:
         self._lam_sub = _col(
             [c.bulk_modulus_pa / min(c.chamber1_dead_volume_m3, c.chamber2_dead_volume_m3) for c in cyl]
         )
+        # Sub-step rule as CylinderPlant's (the accuracy limit scales with internal_dt_s).
+        scale = self.internal_dt_s / DEFAULT_INTERNAL_DT_S
+        self._lam_dt_safe = _RK4_SAFE_LAMBDA_DT  # a stability limit: not scaled
+        self._lam_dt_accurate = _RK4_ACCURATE_LAMBDA_DT * scale
+        self._lam_p = self._lam_sub * self._cv * 1.25 * self._inv_sqrt_lam
+        self._lam_fixed = _col([fixed_rate_per_s(p) for p in params_list])
+        self._relax_per_v = _col([f.sigma0_n_per_m / f.coulomb_n for f in fr])
         self._has_leak = bool(np.any(self._ci != 0.0))
         self._has_load = bool(np.any(self._load != 0.0))
         has_tau = self._tau > 0.0
@@ -275,18 +284,30 @@ class BatchPlant:
         out[_Z] = dz
         return out
 
-    def substep_counts(self, u: np.ndarray, dt_s: float) -> np.ndarray:
-        """The scalar sub-step rule for each member's (saturated) command, shape (N,)."""
+    def substep_counts(self, u: np.ndarray, dt_s: float, dv: np.ndarray | None = None) -> np.ndarray:
+        """The scalar sub-step rule (CylinderPlant._substeps) for each member's (saturated)
+        command, shape (N,). `dv`: each member's acceleration at the start of the call (RK4's
+        first stage); None computes it from the state with the members' own loads."""
         n0 = max(1, math.ceil(dt_s / self.internal_dt_s - 1e-9))
+        s = self._s
         # opening: the command, or the larger of command and spool position (scalar rule)
-        lam = self._lam_sub * self._cv * np.maximum(np.abs(u), np.abs(self._s[_SP])) * 1.25 * self._inv_sqrt_lam
+        lam = self._lam_p * np.maximum(np.abs(u), np.abs(s[_SP]))
         if self._spool_mode != "none":
             lam = np.where(self._has_tau, np.maximum(lam, self._inv_tau_sub), lam)
         ldt = lam * dt_s
-        return np.where(ldt / n0 > _RK4_SAFE_LAMBDA_DT, np.ceil(ldt / _RK4_SAFE_LAMBDA_DT), float(n0))
+        n = np.where(ldt > self._lam_dt_safe * n0, np.ceil(ldt / self._lam_dt_safe), float(n0))
+        if dv is None:
+            load = self._load if self._has_load else None
+            valve = self._valve(u) if self._spool_mode == "none" else None
+            dv = self._derivs(s, u, load, valve)[_V]
+        speed = np.abs(s[_V]) + np.abs(dv) * dt_s
+        fdt = np.maximum(self._lam_fixed, speed * self._relax_per_v) * dt_s
+        return np.where(fdt > self._lam_dt_accurate * n, np.ceil(fdt / self._lam_dt_accurate), n)
 
     def step(self, command_v, dt_s: float, load_n=None) -> None:
-        """Advance dt_s with each member's valve command held (saturated at +-saturation_v)."""
+        """Advance dt_s with each member's valve command held (saturated at +-saturation_v).
+
+        A member whose state turns NaN or infinite raises PlantDiverged naming it."""
         u = np.broadcast_to(np.asarray(command_v, dtype=float), (self.n,))
         # As the scalar plant: NaN is the null command, then saturation.
         u = np.fmin(self._usat, np.fmax(-self._usat, np.nan_to_num(u, nan=0.0, posinf=np.inf, neginf=-np.inf)))
@@ -294,7 +315,11 @@ class BatchPlant:
             load = self._load if self._has_load else None
         else:
             load = np.broadcast_to(np.asarray(load_n, dtype=float), (self.n,))
-        counts = self.substep_counts(u, dt_s)
+        s = self._s
+        f = self._derivs
+        valve = self._valve(u) if self._spool_mode == "none" else None
+        k1_first = f(s, u, load, valve)
+        counts = self.substep_counts(u, dt_s, k1_first[_V])
         nmax = int(counts.max())
         if self.substeps == "max":
             h = dt_s / nmax
@@ -307,12 +332,9 @@ class BatchPlant:
         self.last_substeps = nmax
         hh = 0.5 * h
         h6 = h / 6.0
-        s = self._s
-        f = self._derivs
         xmax = self._xmax
-        valve = self._valve(u) if self._spool_mode == "none" else None
         for i in range(nmax):
-            k1 = f(s, u, load, valve)
+            k1 = f(s, u, load, valve) if i else k1_first
             k2 = f(s + hh * k1, u, load, valve)
             k3 = f(s + hh * k2, u, load, valve)
             k4 = f(s + h * k3, u, load, valve)
@@ -327,6 +349,13 @@ class BatchPlant:
             if active is not None:
                 new = np.where(i < active, new, s)
             s = new
+        finite = np.isfinite(s).all(axis=0)
+        if not finite.all():
+            bad = np.flatnonzero(~finite)
+            raise PlantDiverged(
+                f"batch plant state not finite at t = {self.time_s + dt_s:.6g} s in member(s) "
+                f"{', '.join(map(str, bad[:10].tolist()))}{' ...' if bad.size > 10 else ''}"
+            )
         self._s = s
         self.time_s += dt_s
 

@@ -24,8 +24,32 @@ from ehs_hil.params import SystemParams
 # well under 1 % (tests/test_closed_loop.py, tools/bench_core.py).
 DEFAULT_INTERNAL_DT_S = 5e-4
 
-# RK4's stability limit on the real axis is |lambda*dt| < 2.78; keep a margin.
+# RK4's stability limit on the real axis is |lambda*dt| < 2.78 (2.83 on the imaginary
+# axis); keep a margin. Used for the pressure mode of a wide-open valve near a stop.
 _RK4_SAFE_LAMBDA_DT = 2.0
+# The friction modes (bristle oscillation sqrt(sigma0/m), bristle damping (sigma1+sigma2)/m,
+# LuGre relaxation |v|*sigma0/g(v)) shape every stiff-seal trajectory, so they get an
+# accuracy limit, not only a stability one: halving the step then changes the step and
+# ramp metrics by under 1 % at sigma0 = 1e8 N/m (tests/test_plant.py).
+_RK4_ACCURATE_LAMBDA_DT = 0.5
+
+
+class PlantDiverged(ArithmeticError):
+    """The plant state became NaN or infinite: the run cannot go on (never reported as metrics)."""
+
+
+def fixed_rate_per_s(params: SystemParams) -> float:
+    """The state-independent fast modes of the plant, rad/s or 1/s: the bristle mode
+    sqrt(sigma0/m), its damping (sigma1+sigma2)/m and the hydraulic mode
+    sqrt(beta (Ap^2/V1 + Ah^2/V2)/m) at the chamber volumes' smallest over the stroke."""
+    cyl, fr = params.cylinder, params.friction
+    m = cyl.mass_kg
+    v1 = cyl.chamber1_dead_volume_m3 - cyl.area_cap_m2 * cyl.stroke_half_m
+    v2 = cyl.chamber2_dead_volume_m3 - cyl.area_rod_m2 * cyl.stroke_half_m
+    hydraulic = math.sqrt(cyl.bulk_modulus_pa * (cyl.area_cap_m2**2 / v1 + cyl.area_rod_m2**2 / v2) / m)
+    bristle = math.sqrt(fr.sigma0_n_per_m / m)
+    damping = (fr.sigma1_ns_per_m + fr.sigma2_ns_per_m) / m
+    return max(hydraulic, bristle, damping)
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,10 +101,19 @@ class CylinderPlant:
         f = self.friction
         self._s0, self._s1, self._s2 = f.sigma0, f.sigma1, f.sigma2
         self._fc, self._dfs, self._inv_vs2 = f.fc, f.fs - f.fc, 1.0 / (f.vs * f.vs)
+        # Sub-step rule constants (see _substeps). The accuracy limit scales with internal_dt_s,
+        # so halving it halves every sub-step, the friction-driven ones included.
+        scale = self.internal_dt_s / DEFAULT_INTERNAL_DT_S
+        self._lam_dt_safe = _RK4_SAFE_LAMBDA_DT  # a stability limit: not scaled
+        self._lam_dt_accurate = _RK4_ACCURATE_LAMBDA_DT * scale
+        self._lam_p = self._beta / min(self._v10, self._v20) * self._cv * 1.25 * self._inv_sqrt_lam
+        self._lam_fixed = fixed_rate_per_s(params)
+        self._relax_per_v = f.sigma0 / f.fc  # |v|/g(v) <= |v| sigma0/Fc
         s = params.sensors
         self._qx, self._qp = s.position_quantum_m, s.pressure_quantum_pa
         self._nx, self._np = s.position_noise_std_m, s.pressure_noise_std_pa
         self._rng = random.Random(s.seed)
+        self.last_substeps = 0
         self.reset()
 
     # --- state ---
@@ -143,40 +176,52 @@ class CylinderPlant:
         dv = (fg - ff - load) * self._m_inv
         return v, dv, dp1, dp2, dz, dsp
 
-    def _substeps(self, u: float, dt: float) -> int:
-        """Sub-steps so RK4 stays inside its stability region.
+    def _substeps(self, u: float, dt: float, dv: float | None = None) -> int:
+        """RK4 sub-steps for one call: the fastest mode in play decides.
 
-        The stiffest mode is the chamber pressure at a small pressure drop (laminar region
-        of the orifice): lambda = beta/V * cv*|u|*1.25/sqrt(dp_lam). Normal operation never
-        gets near it; a saturated valve against a stop does. The opening is the command, or
-        with a spool lag the larger of command and spool position (the spool may still be
-        wide open after the command dropped). The count depends only on the state and u,
-        so runs stay deterministic.
+        - base: ceil(dt / internal_dt_s);
+        - pressure (stability): a wide-open valve at a small pressure drop (laminar region
+          of the orifice), lambda = beta/V * cv*opening*1.25/sqrt(dp_lam); the opening is
+          the command or, with a spool lag, the larger of command and spool position (the
+          spool may still be wide open after the command dropped); and the spool, 1/tau;
+        - friction (accuracy): the bristle mode sqrt(sigma0/m) and its damping
+          (sigma1+sigma2)/m (both constant, `fixed_rate_per_s`), and the LuGre relaxation
+          |v|/g(v) <= |v| sigma0/Fc at the largest speed of the call, bounded by
+          |v| + |dv/dt| dt (dv: the acceleration at the start of the call, RK4's first
+          stage; without it |v| alone).
+        The count depends only on the state and u, so runs stay deterministic.
         """
         n = max(1, math.ceil(dt / self.internal_dt_s - 1e-9))
         opening = max(abs(u), abs(self._spool))
-        lam = self._beta / min(self._v10, self._v20) * self._cv * opening * 1.25 * self._inv_sqrt_lam
+        lam = self._lam_p * opening
         if self._tau_spool > 0.0:
             lam = max(lam, 1.0 / self._tau_spool)
-        if lam * dt / n > _RK4_SAFE_LAMBDA_DT:
-            n = math.ceil(lam * dt / _RK4_SAFE_LAMBDA_DT)
+        if lam * dt > self._lam_dt_safe * n:
+            n = math.ceil(lam * dt / self._lam_dt_safe)
+        speed = abs(self._v) if dv is None else abs(self._v) + abs(dv) * dt
+        lam_f = max(self._lam_fixed, speed * self._relax_per_v)
+        if lam_f * dt > self._lam_dt_accurate * n:
+            n = math.ceil(lam_f * dt / self._lam_dt_accurate)
         return n
 
     def step(self, command_v: float, dt_s: float, load_n: float | None = None) -> None:
         """Advance dt_s with the valve command held (saturated at +-saturation_v).
 
-        A NaN command is taken as the null command: the safe valve position.
+        A NaN command is taken as the null command: the safe valve position. A state that
+        turns NaN or infinite raises PlantDiverged (the state is left as it was).
         """
         u = float(command_v)
         u = 0.0 if u != u else min(self._usat, max(-self._usat, u))
         load = self._load if load_n is None else float(load_n)
-        n = self._substeps(u, dt_s)
-        h = dt_s / n
         x, v, p1, p2, z, sp = self._x, self._v, self._p1, self._p2, self._z, self._spool
-        xmax = self._xmax
         f = self._derivs
-        for _ in range(n):
-            k1 = f(x, v, p1, p2, z, sp, u, load)
+        k1 = f(x, v, p1, p2, z, sp, u, load)
+        n = self._substeps(u, dt_s, k1[1])
+        h = dt_s / n
+        xmax = self._xmax
+        for i in range(n):
+            if i:
+                k1 = f(x, v, p1, p2, z, sp, u, load)
             hh = 0.5 * h
             k2 = f(x + hh * k1[0], v + hh * k1[1], p1 + hh * k1[2], p2 + hh * k1[3], z + hh * k1[4], sp + hh * k1[5], u, load)
             k3 = f(x + hh * k2[0], v + hh * k2[1], p1 + hh * k2[2], p2 + hh * k2[3], z + hh * k2[4], sp + hh * k2[5], u, load)
@@ -198,6 +243,12 @@ class CylinderPlant:
                 x = -xmax
                 if v < 0.0:
                     v = 0.0
+        if not math.isfinite(x + v + p1 + p2 + z + sp):
+            raise PlantDiverged(
+                f"plant state not finite at t = {self.time_s + dt_s:.6g} s "
+                f"(x={x!r}, v={v!r}, p1={p1!r}, p2={p2!r}, z={z!r}, spool={sp!r}, command {u!r} V)"
+            )
+        self.last_substeps = n
         self._x, self._v, self._p1, self._p2, self._z, self._spool = x, v, p1, p2, z, sp
         self.time_s += dt_s
 
