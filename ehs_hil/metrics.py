@@ -17,6 +17,7 @@ SETTLING_BAND = 0.02  # 2 % settling
 STICK_FRACTION = 0.25  # "stopped" below 25 % of the ramp speed
 GO_FRACTION = 0.75  # "moving" above 75 % of it (hysteresis between the two)
 VELOCITY_WINDOW_S = 0.1  # stick-slip velocity from a 100 ms position difference (see stick_slip_events)
+QUANTA_PER_WINDOW = 8.0  # a coarse encoder lengthens that window to span 8 quanta (stick_slip_window_s)
 
 
 def _as_arrays(*arrays):
@@ -83,16 +84,38 @@ def window_velocity(t_s, position_m, window_s: float = VELOCITY_WINDOW_S) -> np.
     return v
 
 
+def stick_slip_window_s(ramp_rate_m_per_s: float, quantum_m: float = 0.0) -> float:
+    """Velocity window of the stop-go counter: VELOCITY_WINDOW_S, or longer when the
+    encoder is coarse, so that the window spans QUANTA_PER_WINDOW quanta of the ramp.
+
+    A quantised position read over a window W has a velocity error of up to q/W; with
+    W >= 8 q/|rate| that is at most 1/8 of the ramp speed, below the stop threshold (1/4),
+    so sub-quantum hunting (a position toggling between two codes) never reads as a
+    stop followed by a go, while a real stop still does.
+    """
+    if quantum_m > 0.0 and ramp_rate_m_per_s:
+        return max(VELOCITY_WINDOW_S, QUANTA_PER_WINDOW * quantum_m / abs(ramp_rate_m_per_s))
+    return VELOCITY_WINDOW_S
+
+
 def stick_slip_events(
-    t_s, position_m, ramp_rate_m_per_s: float, t_from_s: float = 0.0, window_s: float = VELOCITY_WINDOW_S
+    t_s,
+    position_m,
+    ramp_rate_m_per_s: float,
+    t_from_s: float = 0.0,
+    window_s: float | None = None,
+    quantum_m: float = 0.0,
 ) -> int:
     """Stop-go count during a ramp: times the piston starts moving again after a stop.
 
     Stopped: |v| below STICK_FRACTION of the ramp speed; moving again: above GO_FRACTION
     (hysteresis, so noise around one threshold does not count). The initial break-away
-    from rest is not an event; each later stop followed by a go is one.
+    from rest is not an event; each later stop followed by a go is one. The velocity is a
+    windowed difference (window_s; default `stick_slip_window_s(rate, quantum_m)`).
     """
     t, x = _as_arrays(t_s, position_m)
+    if window_s is None:
+        window_s = stick_slip_window_s(ramp_rate_m_per_s, quantum_m)
     v = window_velocity(t, x, window_s)
     sel = t >= t_from_s
     speed = np.abs(v[sel])
@@ -119,8 +142,16 @@ def command_metrics(command_v) -> dict:
     }
 
 
-def scenario_metrics(scenario, t_s, position_m, reference_m, command_v) -> dict:
-    """All metrics that apply to a scenario (step, ramp or trajectory)."""
+def scenario_metrics(scenario, t_s, position_m, reference_m, command_v, quantum_m: float = 0.0) -> dict:
+    """All metrics that apply to a scenario (step, ramp or trajectory).
+
+    `quantum_m`: the resolution of `position_m` when it is a quantised measurement (sizes
+    the stop-go counter's window); 0 for a true position. A non-finite sample anywhere
+    raises ValueError: metrics are never computed from a broken trace.
+    """
+    for name, arr in (("time", t_s), ("position", position_m), ("reference", reference_m), ("command", command_v)):
+        if not np.isfinite(np.asarray(arr, dtype=float)).all():
+            raise ValueError(f"non-finite {name} samples in the trace: no metrics")
     out: dict = {}
     if scenario.name == "step":
         out.update(step_metrics(t_s, position_m, scenario.step_amplitude_m))
@@ -129,7 +160,8 @@ def scenario_metrics(scenario, t_s, position_m, reference_m, command_v) -> dict:
         t = np.asarray(t_s, dtype=float)
         # Skip the first second: the break-away transient is not tracking.
         out.update(tracking_metrics(t_s, position_m, reference_m, t_from_s=min(1.0, 0.1 * float(t[-1]))))
-        out["stick_slip_events"] = stick_slip_events(t_s, position_m, scenario.ramp_rate_m_per_s, t_from_s=0.0)
+        out["stick_slip_events"] = stick_slip_events(t_s, position_m, scenario.ramp_rate_m_per_s, t_from_s=0.0,
+                                                     quantum_m=quantum_m)
     else:
         out.update(tracking_metrics(t_s, position_m, reference_m))
     out.update(command_metrics(command_v))

@@ -173,6 +173,28 @@ class SensorParams:
 
 
 @dataclass(frozen=True)
+class DelayParams:
+    """Plant side of the loop timing: the delay between the controller taking a sample and
+    the valve receiving the command computed from it (the transport latency of a real-time
+    CAN loop, which the in-process and lock-step loops do not have). The controller's own
+    model of it is controller.command_delay_s; the two may differ (robustness studies).
+
+    Each command is applied transport_delay_s + w after its sample, w uniform in
+    [-jitter_s, +jitter_s] (seeded, as a loaded real-time host adds it), never before the
+    previous command (commands keep their order) and never before its sample.
+    """
+
+    transport_delay_s: float = 0.0
+    jitter_s: float = 0.0
+    jitter_seed: int = 0
+
+    def _check(self) -> None:
+        _non_negative(self, "transport_delay_s", "jitter_s")
+        if self.transport_delay_s > 0.1 or self.jitter_s > 0.1:
+            raise ParameterError("delay.transport_delay_s and delay.jitter_s must be <= 0.1 s")
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """Gains of the dual-observer adaptive compensator and its baselines (docs/controller.md)."""
 
@@ -235,16 +257,17 @@ class ControllerParams:
 
 @dataclass(frozen=True)
 class SystemParams:
-    """Everything one run needs: plant, friction, valve, sensors, controller."""
+    """Everything one run needs: plant, friction, valve, sensors, controller, loop delay."""
 
     cylinder: CylinderParams = field(default_factory=CylinderParams)
     friction: FrictionParams = field(default_factory=FrictionParams)
     valve: ValveParams = field(default_factory=ValveParams)
     sensors: SensorParams = field(default_factory=SensorParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
+    delay: DelayParams = field(default_factory=DelayParams)
 
     def __post_init__(self) -> None:
-        for section in (self.cylinder, self.friction, self.valve, self.sensors, self.controller):
+        for section in (self.cylinder, self.friction, self.valve, self.sensors, self.controller, self.delay):
             section._check()
 
     # The linearised control-design model (15)-(16): m dv/dt = a u - b v - c dFg/dt - Ff.
@@ -285,6 +308,7 @@ _SECTIONS = {
     "valve": ValveParams,
     "sensors": SensorParams,
     "controller": ControllerParams,
+    "delay": DelayParams,
 }
 
 

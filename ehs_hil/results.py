@@ -59,6 +59,7 @@ class Result:
     versions: dict = field(default_factory=dict)
     created_utc: str = ""
     extra: dict = field(default_factory=dict)
+    quality: dict = field(default_factory=dict)  # ehs_hil.quality.QualityReport.to_dict(); {} if not judged
     schema: str = SCHEMA
     path: Path | None = None  # the JSON this was read from (None if built in memory)
     trace_file: str = ""
@@ -115,6 +116,7 @@ def result_document(
     trace_file: str,
     extra: Mapping[str, Any] | None = None,
     created_utc: str | None = None,
+    quality: Mapping[str, Any] | None = None,
 ) -> dict:
     """The JSON document of a result (pure; json_safe applied)."""
     if kind not in RESULT_KINDS:
@@ -132,6 +134,8 @@ def result_document(
         "trace_file": trace_file,
         "extra": dict(extra or {}),
     }
+    if quality:
+        doc["quality"] = dict(quality)
     return json_safe(doc)
 
 
@@ -185,6 +189,7 @@ def write_result(
     metrics: Mapping[str, Any],
     trace: Mapping[str, np.ndarray],
     extra: Mapping[str, Any] | None = None,
+    quality: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write `<stem>.json` (metadata, metrics) and `<stem>.trace.csv`; return the JSON path.
 
@@ -202,6 +207,7 @@ def write_result(
         metrics=metrics,
         trace_file=trace_path.name,
         extra=extra,
+        quality=quality,
     )
     text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
     csv_text = trace_to_csv(trace)
@@ -236,7 +242,7 @@ def result_from_document(doc: Any, trace: dict[str, np.ndarray] | None = None, s
     period = doc["period_s"]
     if isinstance(period, bool) or not isinstance(period, (int, float)) or not period > 0:
         raise ResultError(f"{source}: period_s must be a number > 0, got {period!r}")
-    for key in ("params", "versions", "extra"):
+    for key in ("params", "versions", "extra", "quality"):
         if doc.get(key) is not None and not isinstance(doc[key], dict):
             raise ResultError(f"{source}: {key!r} must be an object")
     return Result(
@@ -250,6 +256,7 @@ def result_from_document(doc: Any, trace: dict[str, np.ndarray] | None = None, s
         versions=dict(doc.get("versions") or {}),
         created_utc=str(doc.get("created_utc") or ""),
         extra=dict(doc.get("extra") or {}),
+        quality=dict(doc.get("quality") or {}),
         schema=doc["schema"],
         trace_file=str(doc.get("trace_file") or ""),
     )
@@ -301,6 +308,7 @@ def from_simulation(sim: Any, params: Any, extra: Mapping[str, Any] | None = Non
         versions=library_versions(),
         created_utc=utc_now_iso(),
         extra=dict(extra or {}),
+        quality=dict(getattr(sim, "quality", None) or {}),
     )
 
 
@@ -316,6 +324,7 @@ def save_result(result: Result, path_json: str | Path) -> Path:
         metrics=result.metrics,
         trace=result.trace,
         extra=result.extra,
+        quality=result.quality,
     )
     result.path = out
     result.trace_file = trace_path_for(out).name

@@ -7,6 +7,9 @@ and the CAN controller the same controller object; only the transport differs.
 
 from __future__ import annotations
 
+import math
+import random
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,6 +17,7 @@ import numpy as np
 from .controller import Measurement, make_controller
 from .metrics import scenario_metrics
 from .params import SystemParams
+from .quality import assess
 from .scenarios import Scenario
 
 DEFAULT_PERIOD_S = 1e-3  # 1 kHz: a rate a CAN loop can keep (docs/controller.md)
@@ -42,6 +46,11 @@ TRACE_FIELDS = (
 )
 
 
+class SimulationError(ArithmeticError):
+    """The run produced a NaN or infinite value (plant state, controller output): it is
+    stopped there, and no metrics are computed from it."""
+
+
 @dataclass
 class SimulationResult:
     scenario: Scenario
@@ -49,6 +58,49 @@ class SimulationResult:
     period_s: float
     trace: dict[str, np.ndarray]
     metrics: dict = field(default_factory=dict)
+    quality: dict = field(default_factory=dict)  # ehs_hil.quality.QualityReport.to_dict()
+
+
+class DelayLine:
+    """Commands on their way to the valve: each computed at its sample time t_k is applied
+    at t_k + delay + w_k, w_k uniform in [-jitter, +jitter] from a seeded generator, never
+    before the previous command's application (order kept) nor before t_k.
+
+    `advance(plant, t0, t1)` steps the plant over [t0, t1] through every application that
+    falls in it. With no jitter and a delay d < period this is exactly "hold the previous
+    command for d, then the new one", as before.
+    """
+
+    __slots__ = ("delay_s", "jitter_s", "_rng", "_queue", "_applied_v", "_last_apply_s")
+
+    def __init__(self, delay_s: float, jitter_s: float = 0.0, seed: int = 0) -> None:
+        if not (math.isfinite(delay_s) and delay_s >= 0.0 and math.isfinite(jitter_s) and jitter_s >= 0.0):
+            raise ValueError(f"transport delay and jitter must be finite and >= 0, got {delay_s!r}, {jitter_s!r}")
+        self.delay_s, self.jitter_s = float(delay_s), float(jitter_s)
+        self._rng = random.Random(seed)
+        self._queue: deque[tuple[float, float]] = deque()
+        self._applied_v = 0.0
+        self._last_apply_s = -math.inf
+
+    def send(self, t_s: float, command_v: float) -> None:
+        d = self.delay_s
+        if self.jitter_s > 0.0:
+            d += self._rng.uniform(-self.jitter_s, self.jitter_s)
+        at = max(t_s + max(d, 0.0), self._last_apply_s)
+        self._last_apply_s = at
+        self._queue.append((at, command_v))
+
+    def advance(self, plant, t0_s: float, t1_s: float) -> None:
+        q = self._queue
+        t = t0_s
+        while q and q[0][0] <= t1_s:
+            at, u = q.popleft()
+            if at > t:
+                plant.step(self._applied_v, at - t)
+                t = at
+            self._applied_v = u
+        if t1_s > t:
+            plant.step(self._applied_v, t1_s - t)
 
 
 def simulate(
@@ -58,27 +110,41 @@ def simulate(
     plant_params: SystemParams | None = None,
     period_s: float = DEFAULT_PERIOD_S,
     internal_dt_s: float | None = None,
-    command_delay_s: float = 0.0,
+    command_delay_s: float | None = None,
+    delay_jitter_s: float | None = None,
 ) -> SimulationResult:
-    """Run one scenario in process. `plant_params` (default: `params`) lets the plant differ
-    from the controller's model, for robustness tests. `command_delay_s` (< period) holds
-    the previous command that long into each period, as the transport latency of a real-time
-    CAN loop does (the drive applies a command when it arrives).
+    """Run one scenario in process.
+
+    `params` is the controller's model (its gains, its friction, valve and delay model);
+    `plant_params` (default: `params`) is the plant that runs, so the two can differ for
+    robustness tests. The transport delay between a sample and the valve applying the
+    command computed from it is the plant side's: `command_delay_s` and `delay_jitter_s`,
+    by default plant_params.delay (transport_delay_s, jitter_s, jitter_seed). Any delay is
+    allowed, also longer than the period (DelayLine).
+
+    A NaN or infinite value in the plant state or the controller's output raises
+    SimulationError (never metrics of a broken trace).
     """
-    if not 0.0 <= command_delay_s < period_s:
-        raise ValueError(f"command_delay_s must be in [0, period_s), got {command_delay_s!r}")
     # Local import keeps the dependency direction: ehs_hil's core never imports sim_target;
     # only this composition module does.
-    from sim_target.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant
+    from sim_target.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
 
     params = params or SystemParams()
-    plant = CylinderPlant(plant_params or params, internal_dt_s=internal_dt_s or DEFAULT_INTERNAL_DT_S)
+    pp = plant_params or params
+    delay = pp.delay
+    delay_s = delay.transport_delay_s if command_delay_s is None else float(command_delay_s)
+    jitter_s = delay.jitter_s if delay_jitter_s is None else float(delay_jitter_s)
+    if not (math.isfinite(delay_s) and delay_s >= 0.0):
+        raise ValueError(f"command_delay_s must be >= 0, got {command_delay_s!r}")
+    plant = CylinderPlant(pp, internal_dt_s=internal_dt_s or DEFAULT_INTERNAL_DT_S)
     ctl = make_controller(controller, params, period_s)
+    line = DelayLine(delay_s, jitter_s, delay.jitter_seed) if (delay_s > 0.0 or jitter_s > 0.0) else None
     n = int(round(scenario.duration_s / period_s)) + 1
     cols = {name: np.empty(n) for name in TRACE_FIELDS}
+    col_list = [cols[name] for name in TRACE_FIELDS]
     start = plant.state.position_m
     ctl.reset(plant.sample().position_m)
-    previous_command = 0.0
+    isfinite = math.isfinite
     for k in range(n):
         t = k * period_s
         s = plant.sample()
@@ -106,13 +172,29 @@ def simulate(
             out.sigma1_hat,
             out.beta_hat,
         )
-        for name, value in zip(TRACE_FIELDS, row):
-            cols[name][k] = value
-        if command_delay_s > 0.0:
-            plant.step(previous_command, command_delay_s)
-            plant.step(out.command_v, period_s - command_delay_s)
-        else:
-            plant.step(out.command_v, period_s)
-        previous_command = out.command_v
+        if not isfinite(sum(row)):
+            bad = [name for name, value in zip(TRACE_FIELDS, row) if not isfinite(value)]
+            raise SimulationError(f"{controller} / {scenario.name}: non-finite {', '.join(bad)} at t = {t:.6g} s; run stopped")
+        for col, value in zip(col_list, row):
+            col[k] = value
+        try:
+            if line is None:
+                plant.step(out.command_v, period_s)
+            else:
+                line.send(t, out.command_v)
+                line.advance(plant, t, t + period_s)
+        except PlantDiverged as exc:
+            raise SimulationError(f"{controller} / {scenario.name}: {exc}; run stopped") from None
     metrics = scenario_metrics(scenario, cols["time_s"], cols["position_m"] - start, cols["setpoint_m"] - start, cols["command_v"])
-    return SimulationResult(scenario, controller, period_s, cols, metrics)
+    sens = pp.sensors
+    quality = assess(
+        cols["time_s"],
+        cols["measured_position_m"] - start,
+        cols["setpoint_m"] - start,
+        cols["command_v"],
+        saturation_v=pp.valve.saturation_v,
+        quantum_m=sens.position_quantum_m,
+        noise_std_m=sens.position_noise_std_m,
+        ramp_rate_m_per_s=scenario.ramp_rate_m_per_s if scenario.name == "ramp" else 0.0,
+    )
+    return SimulationResult(scenario, controller, period_s, cols, metrics, quality.to_dict())

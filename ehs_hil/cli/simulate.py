@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import textwrap
 from pathlib import Path
 
@@ -31,7 +32,26 @@ metrics (docs/metrics.md has the exact definitions):
   all scenarios:
     rms_tracking_error_m, max_tracking_error_m  |x - raw setpoint|
     peak_command_v, rms_command_v               valve command
+quality (docs/metrics.md): over the last 0.2 s, a limit cycle (error swinging more than
+  4 encoder quanta peak-to-peak, or command rms above 50 mV), sustained saturation or
+  divergence makes the exit status 3 unless --allow-poor-quality; a NaN/inf stops the run
+  with exit status 1 and no metrics.
 """
+
+
+# Exit status: 0 done and sound, 1 stopped on a NaN/inf, 2 bad input, 3 poor control quality
+# (limit cycle, sustained saturation, divergence: ehs_hil.quality) unless --allow-poor-quality.
+EXIT_NOT_FINITE = 1
+EXIT_POOR_QUALITY = 3
+
+
+def add_quality_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--allow-poor-quality",
+        action="store_true",
+        help="exit 0 even when the quality check finds a limit cycle, sustained saturation or divergence "
+        "(still named in the summary and the result's 'quality' section; default: exit status 3)",
+    )
 
 
 def add_common_options(p: argparse.ArgumentParser) -> None:
@@ -65,6 +85,17 @@ def build_params(args: argparse.Namespace) -> SystemParams:
     return params
 
 
+def build_plant_params(args: argparse.Namespace, params: SystemParams) -> SystemParams | None:
+    """The plant's SystemParams: --plant-params over the controller's set (None: the same)."""
+    path = getattr(args, "plant_params", None)
+    if not path:
+        return None
+    plant = load_params(path, base=load_params(args.params))
+    if args.realistic_sensors:
+        plant = plant.replace(sensors=SensorParams.realistic())
+    return plant
+
+
 def check_period(period_s: float) -> float:
     if not (math.isfinite(period_s) and 0 < period_s <= 0.1):
         raise CliError(f"--period-s must be in (0, 0.1] s, got {period_s!r}")
@@ -77,12 +108,27 @@ def check_controller(name: str) -> str:
     return name
 
 
-def run_one(scenario, controller: str, params: SystemParams, period_s: float, extra: dict | None = None) -> Result:
-    """Simulate in process and wrap the outcome as a Result (kind 'simulate')."""
+def run_one(scenario, controller: str, params: SystemParams, period_s: float, extra: dict | None = None,
+            plant_params: SystemParams | None = None) -> Result:
+    """Simulate in process and wrap the outcome as a Result (kind 'simulate').
+
+    Raises ehs_hil.simulation.SimulationError when a value turns NaN or infinite."""
     from ..simulation import simulate
 
-    sim = simulate(scenario, controller, params=params, period_s=period_s)
-    return from_simulation(sim, params, extra=extra)
+    sim = simulate(scenario, controller, params=params, plant_params=plant_params, period_s=period_s)
+    res = from_simulation(sim, params, extra=extra)
+    if plant_params is not None:
+        res.extra["plant_params"] = plant_params.to_dict()
+    return res
+
+
+def quality_text(quality: dict) -> str:
+    """', quality ok' / ', POOR QUALITY: limit cycle (...)' for the summary's first line."""
+    if not quality:
+        return ""
+    if quality.get("ok"):
+        return f", quality {quality.get('summary', 'ok')}"
+    return f", POOR QUALITY: {quality.get('summary', ', '.join(quality.get('problems', [])))}"
 
 
 def summary_lines(result: Result) -> list[str]:
@@ -98,6 +144,7 @@ def summary_lines(result: Result) -> list[str]:
     head += f", {sc.get('duration_s', 0):g} s, {result.controller} controller, period {result.period_s * 1e3:g} ms"
     if result.extra.get("realistic_sensors"):
         head += ", realistic sensors"
+    head += quality_text(result.quality)
     lines = [head]
     width = max((len(n) for n in result.metrics), default=0)
     for name, value in result.metrics.items():
@@ -119,10 +166,17 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.json and not args.json.endswith(".json"):
         raise CliError(f"--json {args.json}: the file name must end in .json (the trace goes next to it as .trace.csv)")
     params = build_params(args)
+    plant_params = build_plant_params(args, params)
     scenario = by_name(args.scenario, args.duration_s)
-    extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params}
+    extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params,
+             "plant_params_file": args.plant_params}
+    from ..simulation import SimulationError
+
     try:
-        result = run_one(scenario, controller, params, period_s, extra)
+        result = run_one(scenario, controller, params, period_s, extra, plant_params=plant_params)
+    except SimulationError as exc:  # NaN/inf: stopped, no metrics
+        print(f"ehs-hil simulate: error: {exc}", file=sys.stderr)
+        return EXIT_NOT_FINITE
     except ValueError as exc:  # metrics on a record too short, a bad period for the controller
         raise CliError(str(exc)) from None
     if args.json:
@@ -141,6 +195,10 @@ def _cmd(args: argparse.Namespace) -> int:
             print(f"wrote {args.json} and {result.trace_file}")
         if args.plot:
             print(f"wrote {args.plot}")
+    if not result.quality.get("ok", True) and not args.allow_poor_quality:
+        if args.quiet:
+            print(f"ehs-hil simulate: poor control quality: {result.quality.get('summary')}", file=sys.stderr)
+        return EXIT_POOR_QUALITY
     return 0
 
 
@@ -173,6 +231,14 @@ def register(subparsers) -> None:
         "law without friction compensation; pid: a PID baseline (default compensated)",
     )
     add_common_options(p)
+    p.add_argument(
+        "--plant-params",
+        metavar="PLANT.toml",
+        help="parameters of the simulated plant where it differs from the controller's model (--params): "
+        "read over --params, e.g. [friction] sigma0_n_per_m, [valve] spool_time_constant_s, "
+        "[delay] transport_delay_s / jitter_s / jitter_seed, [cylinder] external_load_n",
+    )
+    add_quality_option(p)
     p.add_argument("--duration-s", type=float, metavar="S", help="override the scenario's duration (seconds)")
     p.add_argument("--json", metavar="OUT.json", help="write the result JSON here and the trace to OUT.trace.csv")
     p.add_argument("--plot", metavar="OUT.png", help="write a plot of every signal (needs matplotlib)")
@@ -180,4 +246,5 @@ def register(subparsers) -> None:
     p.set_defaults(func=_cmd)
 
 
-__all__ = ["register", "add_common_options", "build_params", "run_one", "summary_lines"]
+__all__ = ["register", "add_common_options", "add_quality_option", "build_params", "build_plant_params", "run_one",
+           "summary_lines", "quality_text", "EXIT_POOR_QUALITY", "EXIT_NOT_FINITE"]
