@@ -1,4 +1,4 @@
-"""Position controllers: the paper's dual-observer adaptive LuGre compensator and baselines.
+"""Position controllers: the robust dual-observer adaptive LuGre compensator and baselines.
 
 Each controller is a plain object stepped once per control period:
 
@@ -7,21 +7,32 @@ Each controller is a plain object stepped once per control period:
 
 `update` is a pure function of the measurement, the setpoint and the controller's own
 state (no clock, no bus, no plant truth), so the in-process simulation, the CAN process and
-log replay drive the very same object. docs/controller.md derives the law and lists the
-implementation choices (inner force loop, discretisation, projection).
+log replay drive the very same object. Controllers are registered by name in
+`ehs_hil.control_registry` (this module registers the built-in ones). docs/controller.md
+derives the laws, lists every design rule and gives the equations as implemented.
+
+    compensated    robust dual-observer adaptive LuGre compensator (AdaptiveLuGreController)
+    uncompensated  the same cascade with integral action, no friction compensation
+    static_ff      the same cascade with static Coulomb+Stribeck+viscous feedforward
+    pid            PI + velocity feedforward (+ D on the velocity estimate), gains by rule
+    paper          the paper's law as first implemented here (PaperAdaptiveLuGreController)
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from .filters import Prefilter, VelocityObserver
 from .friction import LuGre
 from .hydraulics import regularised_sqrt
 from .params import SystemParams
 
-CONTROLLER_KINDS = ("compensated", "uncompensated", "pid")
+from .control_registry import controller_names, make_controller as _registry_make, register_controller
+
+# The built-in controllers (registration order). Registered later ones: controller_names().
+CONTROLLER_KINDS = ("compensated", "uncompensated", "static_ff", "pid", "paper")
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,14 +117,16 @@ class _Base:
 
     kind = "base"
 
-    def __init__(self, params: SystemParams, period_s: float) -> None:
+    def __init__(self, params: SystemParams, period_s: float, velocity_rad_per_s: float | None = None) -> None:
         if not (period_s > 0 and math.isfinite(period_s)):
             raise ValueError(f"control period must be > 0 s, got {period_s!r}")
         self.params = params
         self.period_s = float(period_s)
         cp, cyl, val = params.controller, params.cylinder, params.valve
         self.prefilter = Prefilter(cp.prefilter_rad_per_s, period_s, cp.prefilter_order)
-        self.velocity = VelocityObserver(cp.velocity_observer_rad_per_s, period_s, cyl.mass_kg)
+        wv = cp.velocity_observer_rad_per_s if velocity_rad_per_s is None else velocity_rad_per_s
+        self.velocity = VelocityObserver(wv, period_s, cyl.mass_kg)
+        self._wv = float(wv)
         self._m = cyl.mass_kg
         self._ap, self._ah = cyl.area_cap_m2, cyl.area_rod_m2
         self._v10, self._v20 = cyl.chamber1_dead_volume_m3, cyl.chamber2_dead_volume_m3
@@ -139,6 +152,14 @@ class _Base:
         self.velocity.reset(position_m)
         self._valve.reset()
         self.last_output = None
+
+    def diagnostics(self) -> dict[str, Any]:
+        """Internal state worth logging (plain floats, JSON-ready)."""
+        return {"kind": self.kind, "velocity_observer_rad_per_s": self.velocity_rad_per_s}
+
+    @property
+    def velocity_rad_per_s(self) -> float:
+        return self._wv
 
     def set_command_delay(self, delay_s: float) -> None:
         """Change the transport delay the valve command is corrected for (real time: the
@@ -191,8 +212,11 @@ class _Base:
         return u, False
 
 
-class AdaptiveLuGreController(_Base):
-    """Dual-observer adaptive LuGre friction compensator, equations (21)-(31).
+class PaperAdaptiveLuGreController(_Base):
+    """The paper's dual-observer adaptive LuGre compensator, equations (21)-(31), as first
+    implemented here (exact valve-timing inversion, observers driven by the velocity
+    estimate, unit injections, box projection). Kept as the "paper" controller: the
+    reference the robust law (AdaptiveLuGreController) is measured against.
 
     With `compensate=False` it is the same law with every friction term removed (no
     observers, no adaptation): the honest baseline for the benefit of compensation.
@@ -201,7 +225,7 @@ class AdaptiveLuGreController(_Base):
     def __init__(self, params: SystemParams, period_s: float, compensate: bool = True) -> None:
         super().__init__(params, period_s)
         self.compensate = bool(compensate)
-        self.kind = "compensated" if compensate else "uncompensated"
+        self.kind = "paper" if compensate else "paper_uncompensated"
         cp = params.controller
         self.friction = LuGre(params.friction)
         self._h, self._k, self._kf = cp.h_ns_per_m, cp.k_per_s, cp.force_loop_rad_per_s
@@ -293,25 +317,445 @@ class AdaptiveLuGreController(_Base):
         self.z1_hat = min(zmax, max(-zmax, fr.step_z(v, z1, T, injection=r * e2)))
 
 
-class PIDController(_Base):
-    """Tuned PID baseline on position error, in volts; derivative on the velocity estimate.
+# ---------------------------------------------------------------------------------------
+# The robust cascade: design rules, spool lead, and the three laws built on it.
+# ---------------------------------------------------------------------------------------
 
-    The valve makes the cylinder a velocity source (1 V moves it about 1.7 m/s), so P acts
-    as a velocity loop gain; the lightly damped hydraulic resonance (about 45-57 rad/s)
-    limits it. Integral with conditional anti-windup (frozen while saturated).
+
+@dataclass(frozen=True)
+class CascadeDesign:
+    """Gains of the robust cascade for one plant, computed by `design_cascade`."""
+
+    period_s: float
+    loop_delay_s: float  # T/2 (zero-order hold) + modelled transport delay
+    spool_tau_s: float  # modelled spool time constant
+    lead_ratio: float  # alpha: the spool lead leaves a lag of alpha*tau
+    kf_rad_per_s: float  # inner force loop crossover
+    force_phase_margin_deg: float  # achieved on the linearised inner loop
+    k_per_s: float
+    h_ns_per_m: float
+    ki_n_per_m_s: float  # integral gain on e1 (0: none)
+    integral_limit_n: float
+    velocity_rad_per_s: float
+    position_quantum_m: float
+
+
+def force_loop_phase_deg(w: float, loop_delay_s: float, lag_s: float) -> float:
+    """Phase of kf/s * exp(-s d) / (lag s + 1) at w (deg): the linearised inner loop."""
+    return -90.0 - math.degrees(w * loop_delay_s + math.atan(w * lag_s))
+
+
+def design_cascade(params: SystemParams, period_s: float, command_delay_s: float | None = None) -> CascadeDesign:
+    """The tuning procedure, run per plant from the parameter file (docs/controller.md).
+
+    1. Inner force loop, after the nonlinear valve inversion an integrator kf/s behind the
+       hold (T/2), the modelled transport delay d and what the spool lead leaves of the spool
+       lag (alpha tau): kf is the crossover with the asked phase margin (bisection), capped
+       by force_loop_rad_per_s.
+    2. Outer loop: k = min(k_per_s, kf / outer_bandwidth_ratio), h = m k (double pole at -k).
+    3. Integral action on e1 with its zero at k / integral_zero_ratio: Ki = h k^2 / ratio.
+    4. Velocity observer bandwidth reduced for coarse encoders (quantum q).
     """
+    cp, val = params.controller, params.valve
+    T = float(period_s)
+    d = cp.command_delay_s if command_delay_s is None else float(command_delay_s)
+    tau = val.spool_time_constant_s
+    alpha = cp.spool_lead_ratio if tau > 0.0 else 1.0
+    lag = alpha * tau
+    delay = 0.5 * T + d
+    target = -180.0 + cp.force_loop_phase_margin_deg
+    lo, hi = 1.0, 1e6
+    for _ in range(80):
+        mid = math.sqrt(lo * hi)
+        if force_loop_phase_deg(mid, delay, lag) > target:
+            lo = mid
+        else:
+            hi = mid
+    kf = min(cp.force_loop_rad_per_s, lo)
+    pm = 180.0 + force_loop_phase_deg(kf, delay, lag)
+    k = min(cp.k_per_s, kf / cp.outer_bandwidth_ratio)
+    m = params.cylinder.mass_kg
+    h = m * k
+    ki = h * k * k / cp.integral_zero_ratio if cp.integral_zero_ratio > 0.0 else 0.0
+    q = params.sensors.position_quantum_m
+    wv = cp.velocity_observer_rad_per_s
+    if q > cp.velocity_reference_quantum_m:
+        wv *= math.sqrt(cp.velocity_reference_quantum_m / q)
+    return CascadeDesign(T, delay, tau, alpha, kf, pm, k, h, ki, cp.integral_limit_n, wv, q)
+
+
+class _SpoolLead:
+    """Partial compensation of a first-order spool lag: (tau s + 1) / (alpha tau s + 1).
+
+    The command is chosen so the modelled spool ends the period where a spool of time
+    constant alpha*tau would: sp(T) = o + (sp0 - o) e_a with e_a = exp(-T/(alpha tau)),
+    which gives u = (o (1 - e_a) + sp0 (e_a - e)) / (1 - e), e = exp(-T/tau). Its gain on
+    the new opening is (1 - e_a)/(1 - e) <= about 1/alpha, where the exact inversion
+    (alpha -> 0) multiplies it by 1/(1 - e) (3.5x at tau = 3 ms, T = 1 ms) and amplifies
+    every error of the modelled tau. alpha = 1 or tau = 0: identity.
+    """
+
+    __slots__ = ("ideal", "_e", "_ga", "_gs", "sp0", "_tau", "_t", "_alpha")
+
+    def __init__(self, tau_s: float, alpha: float, period_s: float) -> None:
+        self._tau, self._t, self._alpha = tau_s, period_s, alpha
+        self.ideal = tau_s <= 0.0 or alpha >= 1.0
+        if self.ideal:
+            self._e = self._ga = self._gs = 0.0
+        else:
+            e = math.exp(-period_s / tau_s)
+            ea = math.exp(-period_s / (alpha * tau_s))
+            self._e = e
+            self._ga = (1.0 - ea) / (1.0 - e)
+            self._gs = (ea - e) / (1.0 - e)
+        self.sp0 = 0.0
+
+    @property
+    def gain(self) -> float:
+        """High-frequency gain on the requested opening (1 = no lead)."""
+        return 1.0 if self.ideal else self._ga
+
+    def reset(self) -> None:
+        self.sp0 = 0.0
+
+    def command(self, opening_v: float) -> float:
+        if self.ideal:
+            return opening_v
+        return self._ga * opening_v + self._gs * self.sp0
+
+    def sent(self, u: float) -> None:
+        if not self.ideal:
+            self.sp0 = u + (self.sp0 - u) * self._e
+
+
+def _deadzone(x: float, width: float) -> float:
+    """Continuous dead zone: 0 inside +-width, x -+ width outside."""
+    if x > width:
+        return x - width
+    if x < -width:
+        return x + width
+    return 0.0
+
+
+class _Cascade(_Base):
+    """The robust cascade shared by compensated, uncompensated and static_ff.
+
+    Outer law Fd = -h e2 + m (d2xd - k de1) + Fi + Ff_ff, inner force loop
+    dFg/dt = dFd_ref/dt - kf (Fg - Fd) by valve inversion, partial spool lead, explicit
+    integral Fi (for the laws that have no other integral action) with anti-windup.
+    Gains from design_cascade.
+    """
+
+    kind = "cascade"
+    has_integral = True
+
+    def __init__(self, params: SystemParams, period_s: float) -> None:
+        self.design = dsg = design_cascade(params, period_s)
+        super().__init__(params, period_s, velocity_rad_per_s=dsg.velocity_rad_per_s)
+        self._apply_design(dsg)
+        self._lead = _SpoolLead(dsg.spool_tau_s, dsg.lead_ratio, period_s)
+        self._delay_s = params.controller.command_delay_s
+        self._q = dsg.position_quantum_m
+        self.integral_n = 0.0
+
+    def _apply_design(self, dsg: CascadeDesign) -> None:
+        self.design = dsg
+        self._h, self._k, self._kf = dsg.h_ns_per_m, dsg.k_per_s, dsg.kf_rad_per_s
+        self._ki, self._ilim = dsg.ki_n_per_m_s, dsg.integral_limit_n
+
+    def reset(self, position_m: float) -> None:
+        super().reset(position_m)
+        self._lead.reset()
+        self.integral_n = 0.0
+
+    def set_command_delay(self, delay_s: float) -> None:
+        """Re-run the design for a new transport-delay estimate; states carry over."""
+        if not 0.0 <= delay_s < self.period_s:
+            raise ValueError(f"controller.command_delay_s must be in [0, period), got {delay_s!r}")
+        self._delay_s = float(delay_s)
+        self._apply_design(design_cascade(self.params, self.period_s, delay_s))
+
+    @property
+    def command_delay_s(self) -> float:
+        return self._delay_s
+
+    def diagnostics(self) -> dict[str, Any]:
+        d = super().diagnostics()
+        dsg = self.design
+        d.update(kf_rad_per_s=dsg.kf_rad_per_s, force_phase_margin_deg=dsg.force_phase_margin_deg,
+                 k_per_s=dsg.k_per_s, h_ns_per_m=dsg.h_ns_per_m, ki_n_per_m_s=dsg.ki_n_per_m_s,
+                 spool_lead_gain=self._lead.gain, integral_n=self.integral_n)
+        return d
+
+    # Friction feedforward and its per-period bookkeeping: overridden by the laws.
+    def _friction(self, v: float, vd: float, e1: float, e2: float) -> float:
+        return 0.0
+
+    def _after(self, v: float, vd: float, e1: float, e2: float, saturated: bool) -> None:
+        pass
+
+    def update(self, meas: Measurement, setpoint_m: float) -> ControlOutput:
+        x, p1, p2 = meas.position_m, meas.p1_pa, meas.p2_pa
+        ps = self._ps if meas.ps_pa is None else meas.ps_pa
+        fg = self._ap * p1 - self._ah * p2
+        v = self.velocity.update(x, fg)
+        xd, vd, ad = self.prefilter.update(setpoint_m)
+        e1 = x - xd
+        de1 = v - vd
+        e2 = de1 + self._k * e1
+        ff_hat = self._friction(v, vd, e1, e2)
+        h, k, m = self._h, self._k, self._m
+        fd = -h * e2 + ff_hat + m * (ad - k * de1) + self.integral_n
+        jd = self.prefilter.jd
+        fd_rate = h * ad + m * jd + m * k * ad - h * k * vd
+        fdot = fd_rate - self._kf * (fg - fd)
+        opening = self._force_to_command(fdot, x, v, p1, p2, ps)
+        u, sat = self._saturate(self._lead.command(opening))
+        self._lead.sent(u)
+        if self.has_integral and not sat and self._ki > 0.0:
+            fi = self.integral_n - self._ki * _deadzone(e1, self._q) * self.period_s
+            lim = self._ilim
+            self.integral_n = lim if fi > lim else (-lim if fi < -lim else fi)
+        self._after(v, vd, e1, e2, sat)
+        out = ControlOutput(
+            command_v=u,
+            reference_m=xd,
+            tracking_error_m=e1,
+            velocity_estimate_m_per_s=v,
+            hydraulic_force_n=fg,
+            force_demand_n=fd,
+            friction_estimate_n=ff_hat,
+            z0_hat_m=self._z0(),
+            z1_hat_m=self._z1(),
+            sigma0_hat=self._s0(),
+            sigma1_hat=self._s1(),
+            beta_hat=self._b(),
+            saturated=sat,
+        )
+        self.last_output = out
+        return out
+
+    def _z0(self) -> float:
+        return 0.0
+
+    _z1 = _s0 = _s1 = _b = _z0
+
+
+class UncompensatedController(_Cascade):
+    """Baseline (a): the robust cascade, integral action, no friction compensation."""
+
+    kind = "uncompensated"
+
+
+class StaticFrictionController(_Cascade):
+    """Baseline (b): the cascade plus static friction feedforward from the parameter file.
+
+    Ff_ff = (Fc + (Fs - Fc) exp(-(vd/vs)^2)) tanh(vd / v_eps) + sigma2 vd on the reference
+    velocity vd (feedforward: it adds no loop gain), v_eps = 1 % of vs. What industry does
+    first; the integral action takes what the static model misses.
+    """
+
+    kind = "static_ff"
+
+    def __init__(self, params: SystemParams, period_s: float) -> None:
+        super().__init__(params, period_s)
+        f = params.friction
+        self._fc, self._dfs, self._s2 = f.coulomb_n, f.static_n - f.coulomb_n, f.sigma2_ns_per_m
+        self._inv_vs2 = 1.0 / (f.stribeck_velocity_m_per_s**2)
+        self._inv_veps = 1.0 / (0.01 * f.stribeck_velocity_m_per_s)
+        self._last_ff = 0.0
+
+    def _friction(self, v: float, vd: float, e1: float, e2: float) -> float:
+        return (self._fc + self._dfs * math.exp(-vd * vd * self._inv_vs2)) * math.tanh(vd * self._inv_veps) + self._s2 * vd
+
+
+class AdaptiveLuGreController(_Cascade):
+    """Robust dual-observer adaptive LuGre compensator (docs/controller.md, "Equations").
+
+    The paper's structure -- two LuGre observers z0, z1, adaptive sigma0, sigma1,
+    beta = sigma1 + sigma2, the cascade with an inner force loop -- with the changes the
+    analysis asks for: regressors on the reference (desired-compensation form: the
+    friction estimate adds no loop gain), the z0 injection scaled so its integral gain is
+    the designed Ki whatever sigma0, the z1 injection rate bounded by k and its term by
+    |vd|, adaptation with dead zone, sigma-modification, freezing while saturated or
+    clamped, and a tighter projection.
+
+    With `compensate=False` it is the uncompensated baseline (kept for old callers).
+    """
+
+    kind = "compensated"
+    has_integral = False  # the z0 path is the integral action (designed gain)
+
+    def __new__(cls, params: SystemParams, period_s: float, compensate: bool = True):
+        if not compensate and cls is AdaptiveLuGreController:
+            return UncompensatedController(params, period_s)
+        return super().__new__(cls)
+
+    def __init__(self, params: SystemParams, period_s: float, compensate: bool = True) -> None:
+        super().__init__(params, period_s)
+        self.compensate = True
+        cp = params.controller
+        self.friction = LuGre(params.friction)
+        self._g0, self._g1, self._gb = cp.gamma0, cp.gamma1, cp.gamma_beta
+        f = params.friction
+        nominal = (f.sigma0_n_per_m, f.sigma1_ns_per_m, f.sigma1_ns_per_m + f.sigma2_ns_per_m)
+        self._nominal = nominal
+        self._lo = tuple(cp.robust_lower_factor * n for n in nominal)
+        self._hi = tuple(cp.robust_upper_factor * n for n in nominal)
+        self._z_max = cp.z_bound_factor * self.friction.z_bound()
+        self._leak = cp.adaptation_leak_per_s
+        self._dz2 = cp.adaptation_deadzone_quanta * self._k * self._q
+        self._rho_max = cp.z1_injection_gain_ratio * self._h
+        self.reset(0.0)
+
+    def _apply_design(self, dsg: CascadeDesign) -> None:
+        super()._apply_design(dsg)
+        if hasattr(self, "_q"):
+            self._dz2 = self.params.controller.adaptation_deadzone_quanta * self._k * self._q
+            self._rho_max = self.params.controller.z1_injection_gain_ratio * self._h
+
+    def reset(self, position_m: float) -> None:
+        super().reset(position_m)
+        self.z0_hat = 0.0
+        self.z1_hat = 0.0
+        self.sigma0_hat, self.sigma1_hat, self.beta_hat = self._nominal
+
+    def _z0(self) -> float:
+        return self.z0_hat
+
+    def _z1(self) -> float:
+        return self.z1_hat
+
+    def _s0(self) -> float:
+        return self.sigma0_hat
+
+    def _s1(self) -> float:
+        return self.sigma1_hat
+
+    def _b(self) -> float:
+        return self.beta_hat
+
+    def injection_scale(self) -> float:
+        """lambda0 = min(1, Ki / (k sigma0_hat)): the z0 path's integral gain is
+        sigma0_hat * lambda0 * k = min(sigma0_hat k, Ki)."""
+        s = self.sigma0_hat * self._k
+        return 1.0 if s <= self._ki else self._ki / s
+
+    def bristle_rate_term(self, vd: float) -> float:
+        """(|vd|/g(vd)) z1_hat bounded to +-|vd| (its physical range for |z1| <= g)."""
+        rz = self.friction.rate(vd) * self.z1_hat
+        a = abs(vd)
+        return a if rz > a else (-a if rz < -a else rz)
+
+    def friction_estimate(self, vd: float) -> float:
+        """sigma0^ z0^ - sigma1^ sat(|vd|/g z1^) + beta^ vd: the friction the law feeds forward."""
+        return self.sigma0_hat * self.z0_hat - self.sigma1_hat * self.bristle_rate_term(vd) + self.beta_hat * vd
+
+    def _friction(self, v: float, vd: float, e1: float, e2: float) -> float:
+        return self.friction_estimate(vd)
+
+    def _after(self, v: float, vd: float, e1: float, e2: float, saturated: bool) -> None:
+        self.adapt(vd, e1, e2, self.period_s, saturated)
+
+    def adapt(self, vd: float, e1: float, e2: float, T: float, saturated: bool = False) -> None:
+        """Observers and adaptive laws over one period (docs/controller.md, Equations)."""
+        fr = self.friction
+        r = fr.rate(vd)
+        z0, z1 = self.z0_hat, self.z1_hat
+        zmax = self._z_max
+        if not saturated:
+            e2a = _deadzone(e2, self._dz2)
+            leak = self._leak
+            nom = self._nominal
+            lo, hi = self._lo, self._hi
+            s0, s1, bb = self.sigma0_hat, self.sigma1_hat, self.beta_hat
+            if -zmax < z0 < zmax:
+                s0 = s0 - (self._g0 * z0 * e2a + leak * (s0 - nom[0])) * T
+            rz = self.bristle_rate_term(vd)
+            if -zmax < z1 < zmax:
+                s1 = s1 + (self._g1 * rz * e2a - leak * (s1 - nom[1])) * T
+            bb = bb - (self._gb * vd * e2a + leak * (bb - nom[2])) * T
+            self.sigma0_hat = min(hi[0], max(lo[0], s0))
+            self.sigma1_hat = min(hi[1], max(lo[1], s1))
+            self.beta_hat = min(hi[2], max(lo[2], bb))
+            inj0 = -self.injection_scale() * self._k * _deadzone(e1, self._q)
+            inj1 = min(r, self._rho_max / self.sigma1_hat) * e2a
+        else:
+            inj0 = inj1 = 0.0
+        self.z0_hat = min(zmax, max(-zmax, fr.step_z(vd, z0, T, injection=inj0)))
+        self.z1_hat = min(zmax, max(-zmax, fr.step_z(vd, z1, T, injection=inj1)))
+
+    def diagnostics(self) -> dict[str, Any]:
+        d = super().diagnostics()
+        d.update(z0_hat_m=self.z0_hat, z1_hat_m=self.z1_hat, sigma0_hat=self.sigma0_hat,
+                 sigma1_hat=self.sigma1_hat, beta_hat=self.beta_hat, injection_scale=self.injection_scale())
+        return d
+
+
+@dataclass(frozen=True)
+class PIDDesign:
+    kp_v_per_m: float
+    ki_v_per_m_s: float
+    kd_v_s_per_m: float
+    kff_v_s_per_m: float  # velocity feedforward: 1 / (valve velocity gain)
+    velocity_gain_m_per_s_v: float
+    hydraulic_rad_per_s: float
+    hydraulic_damping: float
+
+
+def design_pid(params: SystemParams, period_s: float) -> PIDDesign:
+    """PI + velocity feedforward by the classic rule for a valve-controlled cylinder.
+
+    The valve makes the axis a velocity source, Kv = Ksv Ka / Ap sqrt(2 (ps - p1_rest)/ps)
+    (m/s per V, unloaded steady motion), behind the
+    hydraulic resonance wh = sqrt(Kh/m), Kh = beta (Ap^2/V1 + Ah^2/V2), damping
+    zeta_h = Kce/Ap sqrt(beta m / Vt) (+ viscous). The position loop Kv Kp/s has a gain
+    margin of 2 zeta_h wh / (Kv Kp) against that resonance: Kp = zeta_h wh / Kv
+    (gain margin 2). Integral zero a decade below the velocity-loop crossover; velocity
+    feedforward 1/Kv; no D (it excites the resonance), unless pid_auto_tune = false,
+    when the pid_* gains of the file are used as they are.
+    """
+    cyl, val, cp = params.cylinder, params.valve, params.controller
+    # Velocity per volt in steady unloaded motion: the orifice law's gain is matched at a
+    # drop of ps/2 (ValveParams.orifice_coefficient), the cap side sees ps - p1_rest.
+    p1_rest, _ = cyl.rest_pressures_pa()
+    drop = cyl.supply_pressure_pa - cyl.tank_pressure_pa
+    kv = val.flow_gain_m3_per_s_v / cyl.area_cap_m2 * math.sqrt(2.0 * (cyl.supply_pressure_pa - p1_rest) / drop)
+    ap, ah = cyl.area_cap_m2, cyl.area_rod_m2
+    kh = cyl.bulk_modulus_pa * (ap * ap / cyl.chamber1_dead_volume_m3 + ah * ah / cyl.chamber2_dead_volume_m3)
+    wh = math.sqrt(kh / cyl.mass_kg)
+    zeta = val.kce_m3_per_s_pa / ap * math.sqrt(cyl.bulk_modulus_pa * cyl.mass_kg / cyl.total_volume_m3)
+    zeta += params.friction.sigma2_ns_per_m / (2.0 * math.sqrt(kh * cyl.mass_kg))
+    if not cp.pid_auto_tune:
+        return PIDDesign(cp.pid_kp_v_per_m, cp.pid_ki_v_per_m_s, cp.pid_kd_v_s_per_m, 1.0 / kv, kv, wh, zeta)
+    kp = zeta * wh / kv
+    wc = kv * kp
+    return PIDDesign(kp, kp * wc / 10.0, 0.0, 1.0 / kv, kv, wh, zeta)
+
+
+class PIDController(_Base):
+    """Baseline (c): PI + velocity feedforward on the position error, in volts; optional D
+    on the velocity estimate. Gains by design_pid. Integral with conditional anti-windup
+    (frozen while saturated) and clamped to the command range."""
 
     kind = "pid"
 
     def __init__(self, params: SystemParams, period_s: float) -> None:
         super().__init__(params, period_s)
-        cp = params.controller
-        self._kp, self._ki, self._kd = cp.pid_kp_v_per_m, cp.pid_ki_v_per_m_s, cp.pid_kd_v_s_per_m
+        self.design = d = design_pid(params, period_s)
+        self._kp, self._ki, self._kd, self._kff = d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kff_v_s_per_m
+        self._q = params.sensors.position_quantum_m
         self.reset(0.0)
 
     def reset(self, position_m: float) -> None:
         super().reset(position_m)
         self._integral = 0.0
+
+    def diagnostics(self) -> dict[str, Any]:
+        d = super().diagnostics()
+        d.update(kp_v_per_m=self._kp, ki_v_per_m_s=self._ki, kd_v_s_per_m=self._kd, kff_v_s_per_m=self._kff,
+                 integral_v=self._ki * self._integral)
+        return d
 
     def update(self, meas: Measurement, setpoint_m: float) -> ControlOutput:
         x = meas.position_m
@@ -319,10 +763,12 @@ class PIDController(_Base):
         v = self.velocity.update(x, fg)
         xd, vd, _ = self.prefilter.update(setpoint_m)
         e = xd - x
-        u_raw = self._kp * e + self._ki * self._integral + self._kd * (vd - v)
+        u_raw = self._kff * vd + self._kp * e + self._ki * self._integral + self._kd * (vd - v)
         u, sat = self._saturate(u_raw)
-        if not sat:
-            self._integral += e * self.period_s
+        if not sat and self._ki > 0.0:
+            self._integral += _deadzone(e, self._q) * self.period_s
+            lim = self._usat / self._ki
+            self._integral = min(lim, max(-lim, self._integral))
         out = ControlOutput(
             command_v=u,
             reference_m=xd,
@@ -342,12 +788,32 @@ class PIDController(_Base):
         return out
 
 
-def make_controller(kind: str, params: SystemParams, period_s: float) -> AdaptiveLuGreController | PIDController:
-    """Build a controller by name: compensated, uncompensated or pid."""
-    if kind == "compensated":
-        return AdaptiveLuGreController(params, period_s, compensate=True)
-    if kind == "uncompensated":
-        return AdaptiveLuGreController(params, period_s, compensate=False)
-    if kind == "pid":
-        return PIDController(params, period_s)
-    raise ValueError(f"unknown controller {kind!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+# --- registry ---------------------------------------------------------------------------
+
+register_controller("compensated", "robust dual-observer adaptive LuGre compensator (the project's law)")(
+    lambda params, period_s: AdaptiveLuGreController(params, period_s)
+)
+register_controller("uncompensated", "baseline a: the same cascade with integral action, no friction compensation")(
+    lambda params, period_s: UncompensatedController(params, period_s)
+)
+register_controller("static_ff", "baseline b: the same cascade plus static Coulomb+Stribeck+viscous feedforward")(
+    lambda params, period_s: StaticFrictionController(params, period_s)
+)
+register_controller("pid", "baseline c: PI + velocity feedforward, gains by the hydraulic-resonance rule")(
+    lambda params, period_s: PIDController(params, period_s)
+)
+register_controller("paper", "the paper's law as first implemented (exact valve inversion, unit injections)")(
+    lambda params, period_s: PaperAdaptiveLuGreController(params, period_s)
+)
+
+
+def make_controller(kind: str, params: SystemParams, period_s: float) -> Any:
+    """Build a registered controller by name (controller_names() lists them)."""
+    return _registry_make(kind, params, period_s)
+
+
+__all__ = [
+    "CONTROLLER_KINDS", "Measurement", "ControlOutput", "AdaptiveLuGreController", "UncompensatedController",
+    "StaticFrictionController", "PIDController", "PaperAdaptiveLuGreController", "CascadeDesign", "PIDDesign",
+    "design_cascade", "design_pid", "make_controller", "controller_names",
+]

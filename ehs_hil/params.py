@@ -231,6 +231,37 @@ class ControllerParams:
     pid_ki_v_per_m_s: float = 0.0
     pid_kd_v_s_per_m: float = 0.0
     pid_derivative_filter_s: float = 0.001
+    # true: PID gains from controller.design_pid (the plant's hydraulic resonance); false:
+    # the pid_* gains above as given.
+    pid_auto_tune: bool = True
+    # --- Robust cascade (compensated, uncompensated, static_ff; docs/controller.md) ---
+    # Every gain below is a design rule; ehs_hil.controller.design_cascade turns the rules
+    # and the parameter file (valve lag, transport delay, encoder quantum, mass) into gains.
+    # Inner force loop: the largest kf (capped by force_loop_rad_per_s) with this phase
+    # margin on kf/s * exp(-s (T/2 + delay)) / (alpha tau s + 1).
+    force_loop_phase_margin_deg: float = 55.0
+    # Spool lag: partial lead (tau s + 1)/(alpha tau s + 1), high-frequency gain 1/alpha
+    # at most, instead of the exact inversion (alpha -> 0).
+    spool_lead_ratio: float = 0.35
+    # Outer loop: k <= kf / outer_bandwidth_ratio (and <= k_per_s).
+    outer_bandwidth_ratio: float = 2.6
+    # Integral action: zero at k / integral_zero_ratio, i.e. Ki = h k^2 / ratio (N/(m s));
+    # clamped to +-integral_limit_n and frozen while the command saturates.
+    integral_zero_ratio: float = 6.0
+    integral_limit_n: float = 2000.0
+    # Adaptation of the robust law: tighter projection, sigma-modification (leak towards
+    # nominal, 1/s), dead zone on e2 of adaptation_deadzone_quanta encoder quanta times k.
+    robust_lower_factor: float = 0.5
+    robust_upper_factor: float = 2.0
+    adaptation_leak_per_s: float = 0.5
+    adaptation_deadzone_quanta: float = 2.0
+    # Velocity observer sized for the encoder: bandwidth w = min(velocity_observer_rad_per_s,
+    # velocity_observer_rad_per_s * (velocity_reference_quantum_m / q)^0.5), q the sensors'
+    # position quantum (0: no reduction).
+    velocity_reference_quantum_m: float = 1e-8
+    # z1 injection rate min(|v|/g, z1_injection_gain_ratio * h / sigma1_hat): the feedback
+    # gain it adds through -sigma1_hat |v|/g z1_hat is then at most this fraction of h.
+    z1_injection_gain_ratio: float = 0.25
 
     def _check(self) -> None:
         _positive(
@@ -247,7 +278,22 @@ class ControllerParams:
             "velocity_observer_rad_per_s",
             "prefilter_rad_per_s",
             "pid_derivative_filter_s",
+            "force_loop_phase_margin_deg",
+            "spool_lead_ratio",
+            "outer_bandwidth_ratio",
+            "integral_limit_n",
+            "robust_lower_factor",
+            "robust_upper_factor",
+            "velocity_reference_quantum_m",
+            "z1_injection_gain_ratio",
         )
+        _non_negative(self, "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta")
+        if not self.force_loop_phase_margin_deg < 90.0:
+            raise ParameterError("controller.force_loop_phase_margin_deg must be in (0, 90)")
+        if self.spool_lead_ratio > 1.0:
+            raise ParameterError("controller.spool_lead_ratio must be in (0, 1] (1 = no lead)")
+        if self.robust_lower_factor > 1.0 or self.robust_upper_factor < 1.0:
+            raise ParameterError("controller: robust_lower_factor <= 1 <= robust_upper_factor is required")
         _non_negative(self, "pid_kp_v_per_m", "pid_ki_v_per_m_s", "pid_kd_v_s_per_m", "command_delay_s")
         if self.prefilter_order not in (3, 4):
             raise ParameterError(f"controller.prefilter_order must be 3 or 4, got {self.prefilter_order!r}")
