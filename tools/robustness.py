@@ -1,81 +1,383 @@
 #!/usr/bin/env python3
-"""Robustness table of the compensated step and ramp (in process), printed as JSON.
+"""The robustness matrix: every controller on every friction row, scenario and sensitivity case.
 
-Each case changes the plant away from the controller's model (or the loop timing) and
-reports settling time, overshoot, steady-state error of the 1 mm step and RMS error and
-stick-slip events of the 0.01 mm/s ramp, for the compensated and uncompensated laws, with
-the sensor quantisation and noise the wire carries. docs/controller.md quotes this output.
+A benchmark, not a test: it prints (or writes) JSON, and it may take minutes. Each cell is
+one in-process closed loop (`ehs_hil.simulation.simulate`, 1 kHz) where the plant differs
+from the nominal axis in ONE way (the "case") on top of a friction row, and the
+controller's model is the plant's own parameter set unless the case says otherwise
+(modelled spool lag or delay off by a given error, controller friction parameters off).
 
-    python3 tools/robustness.py            # all cases (about a minute)
-    python3 tools/robustness.py --quick    # a few cases, 4 s ramp
+  friction rows  sigma0 in {1.2e5, 1e6, 1e7, 1e8} N/m (sigma1 scaled to keep the paper's
+                 bristle damping ratio sigma1 / (2 sqrt(sigma0 m)) = 0.152) x Fc/Fs in
+                 {300/450, 600/900} N
+  scenarios      1 mm and 10 mm steps (0.5 s), 0.01 mm/s ramp (10 s), 1 mm/s ramp (1 s)
+  cases          nominal (ideal valve, no delay, 1 nm encoder, no load, matched model);
+                 spool lag {1, 2.5, 5} ms modelled x {0.8, 1, 1.2}; transport delay
+                 {0.5, 1} ms modelled with {-0.25, 0, +0.25} ms error, and with +-0.2 ms
+                 seeded jitter (modelled at the mean); encoder {0.1 um, 1 um}; external
+                 load +-500 N; controller friction off: Fc, Fs +30 %, sigma0 x2, sigma0 / 2
+  controllers    every name of the controller registry (ehs_hil.control_registry), else
+                 ehs_hil.controller.CONTROLLER_KINDS
+
+A modelled delay the controller cannot take (its model needs delay < period) is clamped
+to just below the period and the cell says so (`case.modelled_delay_used_s`).
+
+Each cell: controller, case (dict of what was varied, friction row included), scenario,
+the metrics of docs/metrics.md, `stable` and `limit_cycle` (ehs_hil.quality: over the
+last 0.2 s), the quality summary; a run that turned NaN/inf is `stable: false` with
+`error`. Cells run in a process pool (--jobs, default 2 = both cores).
+
+    python3 tools/robustness.py --quick --json out/robustness-quick.json   # ~1-2 minutes
+    python3 tools/robustness.py --json out/robustness.json --png docs/robustness.png \
+        --markdown docs/robustness-table.md                               # the full matrix
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import multiprocessing as mp
+import os
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.metrics import json_safe  # noqa: E402
-from ehs_hil.params import SensorParams, SystemParams  # noqa: E402
-from ehs_hil.simulation import simulate  # noqa: E402
+from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.progress import Progress  # noqa: E402
 
-# name -> (plant overrides, controller overrides, simulation kwargs)
-CASES = {
-    "nominal": ({}, {}, {}),
-    "friction +30 %": (dict(friction__coulomb_n=390.0, friction__static_n=585.0), {}, {}),
-    "friction -30 %": (dict(friction__coulomb_n=210.0, friction__static_n=315.0), {}, {}),
-    "sigma0 x2": (dict(friction__sigma0_n_per_m=2.4e5), {}, {}),
-    "mass +20 %": (dict(cylinder__mass_kg=62.4), {}, {}),
-    "bulk modulus -30 %": (dict(cylinder__bulk_modulus_pa=4.9e8), {}, {}),
-    "internal leakage 1e-12": (dict(cylinder__internal_leakage_m3_per_s_pa=1e-12), {}, {}),
-    "external load 500 N": (dict(cylinder__external_load_n=500.0), {}, {}),
-    "spool 1 ms, modelled": (dict(valve__spool_time_constant_s=1e-3), dict(valve__spool_time_constant_s=1e-3), {}),
-    "spool 2 ms, modelled": (dict(valve__spool_time_constant_s=2e-3), dict(valve__spool_time_constant_s=2e-3), {}),
-    "spool 1.3 ms, modelled 1 ms": (dict(valve__spool_time_constant_s=1.3e-3), dict(valve__spool_time_constant_s=1e-3), {}),
-    "spool 1 ms, not modelled": (dict(valve__spool_time_constant_s=1e-3), {}, {}),
-    "delay 0.2 ms, not modelled": ({}, {}, dict(command_delay_s=2e-4)),
-    "delay 0.4 ms, not modelled": ({}, {}, dict(command_delay_s=4e-4)),
-    "delay 0.4 ms, modelled": ({}, dict(controller__command_delay_s=4e-4), dict(command_delay_s=4e-4)),
-    "delay 0.45 ms, modelled 0.25 ms": ({}, dict(controller__command_delay_s=2.5e-4), dict(command_delay_s=4.5e-4)),
-    "delay 0.4 ms, modelled 0.3 ms": ({}, dict(controller__command_delay_s=3e-4), dict(command_delay_s=4e-4)),
-    "delay 0.2 ms, modelled 0.4 ms": ({}, dict(controller__command_delay_s=4e-4), dict(command_delay_s=2e-4)),
-    "delay 0.3 ms, modelled 0.45 ms": ({}, dict(controller__command_delay_s=4.5e-4), dict(command_delay_s=3e-4)),
-    "2 kHz loop": ({}, {}, dict(period_s=5e-4)),
-    "2 kHz loop, delay 0.3 ms": ({}, {}, dict(period_s=5e-4, command_delay_s=3e-4)),
+PERIOD_S = 1e-3
+BASE = SystemParams()
+M = BASE.cylinder.mass_kg
+ZETA = BASE.friction.sigma1_ns_per_m / (2.0 * math.sqrt(BASE.friction.sigma0_n_per_m * M))
+SIGMA0 = (1.2e5, 1e6, 1e7, 1e8)
+FCFS = ((300.0, 450.0), (600.0, 900.0))
+
+SCENARIOS = {
+    "step 1 mm": lambda quick: scenarios.step(1e-3, 0.5),
+    "step 10 mm": lambda quick: scenarios.step(1e-2, 0.5),
+    "ramp 0.01 mm/s": lambda quick: scenarios.ramp(1e-5, 3.0 if quick else 10.0),
+    "ramp 1 mm/s": lambda quick: scenarios.ramp(1e-3, 1.0),
 }
-QUICK = ("nominal", "friction +30 %", "spool 1 ms, modelled", "delay 0.4 ms, modelled")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="a few cases and a 4 s ramp")
-    args = ap.parse_args()
-    base = SystemParams(sensors=SensorParams.realistic())
-    ramp = scenarios.ramp(duration_s=4.0) if args.quick else scenarios.ramp()
-    out = {"sensors": "realistic (1 nm, 125 Pa quantisation; 2 nm, 5 kPa noise)", "ramp_duration_s": ramp.duration_s, "cases": {}}
-    for name in QUICK if args.quick else CASES:
-        plant_over, ctl_over, sim_kw = CASES[name]
-        ctl_params = base.replace(**ctl_over) if ctl_over else base
-        plant_params = base.replace(**plant_over) if plant_over else base
-        row = {}
-        for kind in ("compensated", "uncompensated"):
-            s = simulate(scenarios.step(), kind, ctl_params, plant_params=plant_params, **sim_kw).metrics
-            r = simulate(ramp, kind, ctl_params, plant_params=plant_params, **sim_kw).metrics
-            row[kind] = {
-                "settling_time_s": s["settling_time_s"],
-                "overshoot_pct": round(s["overshoot_pct"], 3),
-                "steady_state_error_m": s["steady_state_error_m"],
-                "ramp_rms_tracking_error_m": r["rms_tracking_error_m"],
-                "ramp_stick_slip_events": r["stick_slip_events"],
-            }
-        out["cases"][name] = row
-        print(f"{name}: done", file=sys.stderr)
-    print(json.dumps(json_safe(out), indent=2))
+def controller_names() -> tuple[str, ...]:
+    try:
+        from ehs_hil.control_registry import controller_names as names
+
+        return tuple(names())
+    except ImportError:
+        from ehs_hil.controller import CONTROLLER_KINDS
+
+        return tuple(CONTROLLER_KINDS)
+
+
+def friction_row(sigma0: float, fc: float, fs: float) -> dict:
+    return {
+        "sigma0_n_per_m": sigma0,
+        "sigma1_ns_per_m": ZETA * 2.0 * math.sqrt(sigma0 * M),
+        "coulomb_n": fc,
+        "static_n": fs,
+    }
+
+
+def rows() -> list[dict]:
+    return [friction_row(s0, fc, fs) for s0 in SIGMA0 for fc, fs in FCFS]
+
+
+def cases() -> list[dict]:
+    """One-at-a-time variations from the nominal axis (dicts of what is varied)."""
+    out = [{"name": "nominal"}]
+    for lag in (1e-3, 2.5e-3, 5e-3):
+        for f in (0.8, 1.0, 1.2):
+            out.append({"name": f"spool {lag * 1e3:g} ms, modelled x{f:g}", "spool_lag_s": lag, "modelled_spool_lag_s": lag * f})
+    for d in (0.5e-3, 1e-3):
+        for err in (-0.25e-3, 0.0, 0.25e-3):
+            out.append({"name": f"delay {d * 1e3:g} ms, modelled {err * 1e3:+g} ms", "delay_s": d, "modelled_delay_s": d + err})
+        out.append({"name": f"delay {d * 1e3:g} ms, jitter 0.2 ms", "delay_s": d, "modelled_delay_s": d, "jitter_s": 2e-4})
+    for q in (1e-7, 1e-6):
+        out.append({"name": f"encoder {q * 1e6:g} um", "encoder_m": q})
+    for load in (500.0, -500.0):
+        out.append({"name": f"load {load:+g} N", "load_n": load})
+    out.append({"name": "controller Fc, Fs +30 %", "model_friction_factor": 1.3})
+    out.append({"name": "controller sigma0 x2", "model_sigma0_factor": 2.0})
+    out.append({"name": "controller sigma0 /2", "model_sigma0_factor": 0.5})
+    return out
+
+
+# The quick set: the hardest corners (stiffest rows, largest lags and delays, the coarse
+# encoder, the mis-modelled friction), every controller, every scenario.
+QUICK_ROWS = (friction_row(1e8, 600.0, 900.0), friction_row(1e7, 600.0, 900.0))
+QUICK_CASES = (
+    "nominal",
+    "spool 5 ms, modelled x0.8",
+    "delay 1 ms, jitter 0.2 ms",
+    "encoder 1 um",
+    "controller sigma0 /2",
+)
+
+
+def build(row: dict, case: dict) -> tuple[SystemParams, SystemParams, dict]:
+    """(controller's params, plant params, notes) of one cell."""
+    fr = {f"friction__{k}": v for k, v in row.items()}
+    plant = BASE.replace(**fr)
+    notes: dict = {}
+    if "spool_lag_s" in case:
+        plant = plant.replace(valve__spool_time_constant_s=case["spool_lag_s"])
+    if "delay_s" in case:
+        plant = plant.replace(delay__transport_delay_s=case["delay_s"], delay__jitter_s=case.get("jitter_s", 0.0),
+                              delay__jitter_seed=7)
+    if "encoder_m" in case:
+        plant = plant.replace(sensors__position_quantum_m=case["encoder_m"])
+    if "load_n" in case:
+        plant = plant.replace(cylinder__external_load_n=case["load_n"])
+    ctl = plant.replace(delay__transport_delay_s=0.0, delay__jitter_s=0.0)
+    if "modelled_spool_lag_s" in case:
+        ctl = ctl.replace(valve__spool_time_constant_s=case["modelled_spool_lag_s"])
+    if "modelled_delay_s" in case:
+        d = case["modelled_delay_s"]
+        ctl = ctl.replace(controller__command_delay_s=d)
+        notes["modelled_delay_s"] = d
+    if "model_friction_factor" in case:
+        k = case["model_friction_factor"]
+        ctl = ctl.replace(friction__coulomb_n=row["coulomb_n"] * k, friction__static_n=row["static_n"] * k)
+    if "model_sigma0_factor" in case:
+        ctl = ctl.replace(friction__sigma0_n_per_m=row["sigma0_n_per_m"] * case["model_sigma0_factor"])
+    return ctl, plant, notes
+
+
+def run_cell(task: tuple) -> list[dict]:
+    """All scenarios of one (row, case, controller): a list of cells."""
+    from ehs_hil.simulation import SimulationError, simulate
+
+    row, case, controller, quick = task
+    ctl, plant, notes = build(row, case)
+    case_doc = {**{k: v for k, v in case.items()}, **{f"friction_{k}": v for k, v in row.items()}}
+    out = []
+    for sc_name, make in SCENARIOS.items():
+        sc = make(quick)
+        cell = {"controller": controller, "case": dict(case_doc), "scenario": sc_name}
+        t0 = time.perf_counter()
+        try:
+            try:
+                res = simulate(sc, controller, ctl, plant_params=plant, period_s=PERIOD_S)
+            except ValueError as exc:
+                if "modelled_delay_s" not in notes or "delay" not in str(exc):
+                    raise
+                used = min(notes["modelled_delay_s"], 0.999 * PERIOD_S)
+                cell["case"]["modelled_delay_used_s"] = used
+                res = simulate(sc, controller, ctl.replace(controller__command_delay_s=used), plant_params=plant,
+                               period_s=PERIOD_S)
+            q = res.quality
+            cell.update(res.metrics)
+            cell.update(
+                stable=bool(q["stable"]),
+                limit_cycle=bool(q["limit_cycle"]),
+                sustained_saturation=bool(q["sustained_saturation"]),
+                diverged=bool(q["diverged"]),
+                hunting=bool(q["hunting"]),
+                quality=q["summary"],
+                tail_pp_m=q["position_pp_m"],
+                tail_command_rms_v=q["command_rms_v"],
+            )
+        except SimulationError as exc:
+            cell.update(stable=False, limit_cycle=False, diverged=True, quality="not finite", error=str(exc))
+        cell["wall_s"] = time.perf_counter() - t0
+        out.append(cell)
+    return out
+
+
+def tasks(quick: bool, controllers) -> list[tuple]:
+    all_cases = cases()
+    if quick:
+        by_name = {c["name"]: c for c in all_cases}
+        return [(r, by_name[n], c, True) for r in QUICK_ROWS for n in QUICK_CASES for c in controllers]
+    return [(r, case, c, False) for r in rows() for case in all_cases for c in controllers]
+
+
+def run_matrix(quick: bool, jobs: int, controllers=None, quiet: bool = False) -> dict:
+    controllers = tuple(controllers or controller_names())
+    todo = tasks(quick, controllers)
+    # Heaviest first (stiff friction rows integrate with many sub-steps) for a balanced pool.
+    todo.sort(key=lambda t: -t[0]["sigma0_n_per_m"])
+    cells: list[dict] = []
+    t0 = time.perf_counter()
+    with Progress(total=len(todo), label="robustness", quiet=quiet) as bar:
+        if jobs <= 1:
+            for t in todo:
+                cells.extend(run_cell(t))
+                bar.advance()
+        else:
+            with mp.get_context("fork" if hasattr(os, "fork") else "spawn").Pool(jobs) as pool:
+                for res in pool.imap_unordered(run_cell, todo, chunksize=1):
+                    cells.extend(res)
+                    bar.advance()
+    wall = time.perf_counter() - t0
+    key = lambda c: (c["controller"], c["case"]["friction_sigma0_n_per_m"], c["case"]["friction_coulomb_n"], c["case"]["name"], c["scenario"])
+    cells.sort(key=key)
+    return {
+        "schema": "ehs-hil/robustness/1",
+        "quick": quick,
+        "period_s": PERIOD_S,
+        "controllers": list(controllers),
+        "scenarios": {k: make(quick).describe() for k, make in SCENARIOS.items()},
+        "bristle_damping_ratio": ZETA,
+        "wall_s": wall,
+        "jobs": jobs,
+        "summary": summarise(cells, controllers),
+        "cells": cells,
+    }
+
+
+def summarise(cells: list[dict], controllers) -> dict:
+    out = {}
+    for c in controllers:
+        mine = [x for x in cells if x["controller"] == c]
+        out[c] = {
+            "cells": len(mine),
+            "stable": sum(1 for x in mine if x["stable"]),
+            "limit_cycle": sum(1 for x in mine if x.get("limit_cycle")),
+            "diverged_or_not_finite": sum(1 for x in mine if x.get("diverged") or "error" in x),
+        }
+    return out
+
+
+# --- presentation ------------------------------------------------------------------------
+
+def _row_label(case: dict) -> str:
+    return f"{case['friction_sigma0_n_per_m']:.2g} / {case['friction_coulomb_n']:g}-{case['friction_static_n']:g}"
+
+
+def _status(cell: dict) -> int:
+    """0 stable, 1 limit cycle or sustained saturation, 2 diverged / not finite."""
+    if cell.get("diverged") or "error" in cell:
+        return 2
+    if not cell["stable"]:
+        return 1
+    return 0
+
+
+def plot_heatmap(doc: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+    import numpy as np
+
+    cells = doc["cells"]
+    controllers = doc["controllers"]
+    case_names = list(dict.fromkeys(c["case"]["name"] for c in cells))
+    cols = list(dict.fromkeys((_row_label(c["case"]), c["scenario"]) for c in cells))
+    fig, axes = plt.subplots(len(controllers), 1, figsize=(max(8, 0.32 * len(cols) + 4), 0.3 * len(case_names) * len(controllers) + 2),
+                             squeeze=False)
+    cmap = ListedColormap(["#4caf50", "#ffb300", "#d32f2f"])
+    for ax, ctl in zip(axes[:, 0], controllers):
+        grid = np.full((len(case_names), len(cols)), np.nan)
+        for c in cells:
+            if c["controller"] != ctl:
+                continue
+            grid[case_names.index(c["case"]["name"]), cols.index((_row_label(c["case"]), c["scenario"]))] = _status(c)
+        ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, vmin=0, vmax=2, aspect="auto", interpolation="nearest")
+        ax.set_title(f"{ctl}: green stable, amber limit cycle / saturation, red diverged", fontsize=9)
+        ax.set_yticks(range(len(case_names)))
+        ax.set_yticklabels(case_names, fontsize=6)
+        ax.set_xticks(range(len(cols)))
+        ax.set_xticklabels([f"{r} {s}" for r, s in cols], rotation=90, fontsize=5)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fmt(v, scale=1.0, digits=3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v * scale:.{digits}g}"
+
+
+def markdown(doc: dict) -> str:
+    """Tables: per controller the count of stable / limit-cycling / diverging cells; the
+    nominal case on every friction row; the cells where a controller is not stable."""
+    cells = doc["cells"]
+    lines = []
+    lines.append("| controller | cells | stable | limit cycle | diverged / NaN |")
+    lines.append("|---|---:|---:|---:|---:|")
+    for c, s in doc["summary"].items():
+        lines.append(f"| {c} | {s['cells']} | {s['stable']} | {s['limit_cycle']} | {s['diverged_or_not_finite']} |")
+    lines.append("")
+    lines.append("Nominal case (matched model, ideal valve, no delay, 1 nm encoder) on every friction row: "
+                 "1 mm step settling time (s) / overshoot (%), 10 mm step overshoot (%), ramp RMS error (um) "
+                 "at 0.01 mm/s and 1 mm/s; `*` = not stable (limit cycle, saturation or divergence).")
+    lines.append("")
+    lines.append("| friction row sigma0 / Fc-Fs | controller | 1 mm settle | 1 mm OS | 10 mm OS | 0.01 mm/s RMS | 1 mm/s RMS |")
+    lines.append("|---|---|---:|---:|---:|---:|---:|")
+    nominal = [c for c in cells if c["case"]["name"] == "nominal"]
+    rowlabels = list(dict.fromkeys(_row_label(c["case"]) for c in nominal))
+    for rl in rowlabels:
+        for ctl in doc["controllers"]:
+            by = {c["scenario"]: c for c in nominal if c["controller"] == ctl and _row_label(c["case"]) == rl}
+            if not by:
+                continue
+
+            def f(sc, key, scale=1.0):
+                c = by.get(sc)
+                if c is None:
+                    return "-"
+                return _fmt(c.get(key), scale) + ("" if c["stable"] else "*")
+
+            lines.append(f"| {rl} | {ctl} | {f('step 1 mm', 'settling_time_s')} | {f('step 1 mm', 'overshoot_pct')} | "
+                         f"{f('step 10 mm', 'overshoot_pct')} | {f('ramp 0.01 mm/s', 'rms_tracking_error_m', 1e6)} | "
+                         f"{f('ramp 1 mm/s', 'rms_tracking_error_m', 1e6)} |")
+    lines.append("")
+    for ctl in doc["controllers"]:
+        bad = [c for c in cells if c["controller"] == ctl and not c["stable"]]
+        lines.append(f"Cells where `{ctl}` is not stable: {len(bad)} of {sum(1 for c in cells if c['controller'] == ctl)}.")
+        if bad:
+            by_case: dict[str, int] = {}
+            for c in bad:
+                by_case[c["case"]["name"]] = by_case.get(c["case"]["name"], 0) + 1
+            worst = sorted(by_case.items(), key=lambda kv: -kv[1])
+            lines.append("  By case (count of the row x scenario cells): " + "; ".join(f"{k}: {v}" for k, v in worst) + ".")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--quick", action="store_true", help="the hardest cells only (two stiff rows, five cases), a 3 s slow ramp")
+    ap.add_argument("--json", metavar="OUT.json", help="write the matrix here (default: print it)")
+    ap.add_argument("--png", metavar="OUT.png", help="write a heat map of cell status (matplotlib)")
+    ap.add_argument("--markdown", metavar="OUT.md", help="write the summary tables (Markdown)")
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    ap.add_argument("--controller", action="append", help="only this controller (repeatable; default: all registered)")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    if args.jobs < 1:
+        print("robustness: --jobs must be >= 1", file=sys.stderr)
+        return 2
+    known = controller_names()
+    for c in args.controller or ():
+        if c not in known:
+            print(f"robustness: unknown controller {c!r} (known: {', '.join(known)})", file=sys.stderr)
+            return 2
+    doc = json_safe(run_matrix(args.quick, args.jobs, args.controller, args.quiet))
+    text = json.dumps(doc, indent=1)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text + "\n")
+    else:
+        print(text)
+    if args.png:
+        plot_heatmap(doc, args.png)
+    if args.markdown:
+        Path(args.markdown).write_text(markdown(doc) + "\n")
+    print(json.dumps({"wall_s": round(doc["wall_s"], 1), "summary": doc["summary"]}), file=sys.stderr)
     return 0
 
 
