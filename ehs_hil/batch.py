@@ -9,14 +9,19 @@ tests/test_batch.py pins it to the scalar reference member by member.
     res["metrics"][i]                  # member i, same keys as simulate().metrics
     res["metrics_table"]["overshoot_pct"]  # (N,)
 
-Controllers: `BatchAdaptiveLuGreController` (compensated or, with `compensate=False`,
-uncompensated) and `BatchPIDController`, the same math as controller.py: prefilter,
-velocity observer, law, inner force loop by valve inversion, observers with exact
-exponential update, adaptation with projection. Their per-member constants (filter
-matrices, gains, bounds) are taken from scalar controllers built for each member, so the
-two can never be configured differently. Expressions keep the scalar evaluation order,
-so each member's arithmetic is the scalar arithmetic; the only known difference is
-numpy's SIMD `exp` against `math.exp` (at most one ulp), see sim_target/batch.py.
+Controllers. The paper's law ("paper") has a numpy restatement, `BatchPaperController`,
+the same math as controller.PaperAdaptiveLuGreController: prefilter, velocity observer,
+law, inner force loop by valve inversion, observers with exact exponential update,
+adaptation with projection. Its per-member constants (filter matrices, gains, bounds) are
+taken from scalar controllers built for each member, so the two can never be configured
+differently. Expressions keep the scalar evaluation order, so each member's arithmetic is
+the scalar arithmetic; the only known difference is numpy's SIMD `exp` against `math.exp`
+(at most one ulp), see sim_target/batch.py.
+
+Every other registered controller (compensated, uncompensated, static_ff, pid and any
+added later) runs as `LoopBatchController`: one scalar controller per member stepped in a
+Python loop. Correct by construction (it IS the scalar law) but not vectorised: about
+N x 15 us per period. A numpy restatement of the robust law is future work.
 
 Dependency direction as in simulation.py: the core never imports sim_target; only
 `simulate_batch`, the composition function, does (locally).
@@ -29,13 +34,20 @@ from typing import Sequence
 
 import numpy as np
 
-from .controller import CONTROLLER_KINDS, AdaptiveLuGreController, PIDController, make_controller
+from .controller import Measurement, PaperAdaptiveLuGreController, controller_names, make_controller
 from .metrics import scenario_metrics
 from .params import SystemParams
 from .scenarios import Scenario
 from .simulation import DEFAULT_PERIOD_S, TRACE_FIELDS
 
-BATCH_CONTROLLER_KINDS = CONTROLLER_KINDS  # compensated, uncompensated, pid
+
+
+def batch_controller_kinds() -> tuple[str, ...]:
+    """Every registered controller runs in batch (numpy for "paper", a loop otherwise)."""
+    return controller_names()
+
+
+BATCH_CONTROLLER_KINDS = batch_controller_kinds()
 
 
 @dataclass(frozen=True)
@@ -245,14 +257,14 @@ class _BatchBase:
         return out, sat
 
 
-class BatchAdaptiveLuGreController(_BatchBase):
-    """AdaptiveLuGreController over arrays; `compensate=False` is the uncompensated law."""
+class BatchPaperController(_BatchBase):
+    """PaperAdaptiveLuGreController over arrays; `compensate=False` drops its friction terms."""
 
     def __init__(self, params_list: Sequence[SystemParams], period_s: float, compensate: bool = True) -> None:
         params_list = list(params_list)
-        scalar = _scalar_controllers(lambda p: AdaptiveLuGreController(p, period_s, compensate=compensate), params_list)
+        scalar = _scalar_controllers(lambda p: PaperAdaptiveLuGreController(p, period_s, compensate=compensate), params_list)
         self.compensate = bool(compensate)
-        self.kind = "compensated" if compensate else "uncompensated"
+        self.kind = "paper" if compensate else "paper_uncompensated"
         self._h = _col([c._h for c in scalar])
         self._k = _col([c._k for c in scalar])
         self._kf = _col([c._kf for c in scalar])
@@ -328,7 +340,7 @@ class BatchAdaptiveLuGreController(_BatchBase):
         return out
 
     def _adapt(self, v, r, e2, T) -> None:
-        """AdaptiveLuGreController.adapt over arrays (projection and exponential observers).
+        """PaperAdaptiveLuGreController.adapt over arrays (projection and exponential observers).
 
         New arrays are bound each period (never written in place), so the arrays handed out
         in a BatchControlOutput stay valid.
@@ -358,63 +370,58 @@ class BatchAdaptiveLuGreController(_BatchBase):
         self.z1_hat = np.fmin(zmax, np.fmax(nzmax, zn1))
 
 
-class BatchPIDController(_BatchBase):
-    """PIDController over arrays."""
+class LoopBatchController:
+    """Any registered controller over N members: one scalar controller each, stepped in a
+    loop. The same interface as the numpy batch controllers; every output is exactly the
+    scalar controller's."""
 
-    kind = "pid"
-
-    def __init__(self, params_list: Sequence[SystemParams], period_s: float) -> None:
-        params_list = list(params_list)
-        scalar = _scalar_controllers(lambda p: PIDController(p, period_s), params_list)
-        self._kp = _col([c._kp for c in scalar])
-        self._ki = _col([c._ki for c in scalar])
-        self._kd = _col([c._kd for c in scalar])
-        super().__init__(params_list, period_s, scalar)
+    def __init__(self, kind: str, params_list: Sequence[SystemParams], period_s: float) -> None:
+        self.params_list = list(params_list)
+        self.n = len(self.params_list)
+        if self.n == 0:
+            raise ValueError("a batch controller needs at least one parameter set")
+        self.kind = kind
+        self.period_s = float(period_s)
+        self.controllers = [make_controller(kind, p, period_s) for p in self.params_list]
+        self.last_output: BatchControlOutput | None = None
 
     def reset(self, position_m) -> None:
-        super().reset(position_m)
-        self._integral = np.zeros(self.n)
+        x = np.broadcast_to(np.asarray(position_m, dtype=float), (self.n,))
+        for c, xi in zip(self.controllers, x):
+            c.reset(float(xi))
+        self.last_output = None
+
+    @property
+    def jd(self) -> np.ndarray:
+        return np.array([c.prefilter.jd for c in self.controllers])
 
     def update(self, position_m, p1_pa, p2_pa, setpoint_m, ps_pa=None) -> BatchControlOutput:
-        x = position_m
-        fg = self._ap * p1_pa - self._ah * p2_pa
-        v = self._velocity(x, fg)
-        pf = self._prefilter(setpoint_m)
-        xd, vd = pf[0], pf[1]
-        e = xd - x
-        u_raw = self._kp * e + self._ki * self._integral + self._kd * (vd - v)
-        u, sat = self._saturate(u_raw)
-        self._integral = np.where(sat, self._integral, self._integral + e * self.period_s)
-        zero = np.zeros(self.n)
-        out = BatchControlOutput(
-            command_v=u,
-            reference_m=xd,
-            tracking_error_m=-e,
-            velocity_estimate_m_per_s=v,
-            hydraulic_force_n=fg,
-            force_demand_n=zero,
-            friction_estimate_n=zero,
-            z0_hat_m=zero,
-            z1_hat_m=zero,
-            sigma0_hat=zero,
-            sigma1_hat=zero,
-            beta_hat=zero,
-            saturated=sat,
-        )
+        n = self.n
+        x = np.broadcast_to(np.asarray(position_m, dtype=float), (n,))
+        q1 = np.broadcast_to(np.asarray(p1_pa, dtype=float), (n,))
+        q2 = np.broadcast_to(np.asarray(p2_pa, dtype=float), (n,))
+        sp = np.broadcast_to(np.asarray(setpoint_m, dtype=float), (n,))
+        ps = None if ps_pa is None else np.broadcast_to(np.asarray(ps_pa, dtype=float), (n,))
+        outs = [
+            c.update(Measurement(float(x[i]), float(q1[i]), float(q2[i]), None if ps is None else float(ps[i])), float(sp[i]))
+            for i, c in enumerate(self.controllers)
+        ]
+        cols = {name: np.array([getattr(o, name) for o in outs], dtype=float) for name in _OUTPUT_FIELDS}
+        out = BatchControlOutput(saturated=np.array([o.saturated for o in outs], dtype=bool), **cols)
         self.last_output = out
         return out
 
 
+_OUTPUT_FIELDS = tuple(f for f in BatchControlOutput.__dataclass_fields__ if f != "saturated")
+
+
 def make_batch_controller(kind: str, params_list: Sequence[SystemParams], period_s: float):
-    """Batch controller by name: compensated, uncompensated or pid."""
-    if kind == "compensated":
-        return BatchAdaptiveLuGreController(params_list, period_s, compensate=True)
-    if kind == "uncompensated":
-        return BatchAdaptiveLuGreController(params_list, period_s, compensate=False)
-    if kind == "pid":
-        return BatchPIDController(params_list, period_s)
-    make_controller(kind, SystemParams(), period_s)  # raises the scalar module's error
-    raise ValueError(kind)  # pragma: no cover
+    """Batch controller by name: numpy for "paper", a loop of scalar controllers otherwise."""
+    if kind == "paper":
+        return BatchPaperController(params_list, period_s, compensate=True)
+    if kind not in controller_names():
+        make_controller(kind, SystemParams(), period_s)  # raises the registry's error
+    return LoopBatchController(kind, params_list, period_s)
 
 
 def simulate_batch(

@@ -352,7 +352,9 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
        hold (T/2), the modelled transport delay d and what the spool lead leaves of the spool
        lag (alpha tau): kf is the crossover with the asked phase margin (bisection), capped
        by force_loop_rad_per_s.
-    2. Outer loop: k = min(k_per_s, kf / outer_bandwidth_ratio), h = m k (double pole at -k).
+    2. Outer loop: k = min(k_per_s, kf / ratio), h = m k (double pole at -k); the ratio is
+       outer_bandwidth_ratio, or outer_bandwidth_ratio_spool with a modelled spool lag; 0.9 k
+       when the bristle mode sqrt(sigma0/m) is above 1/T.
     3. Integral action on e1 with its zero at k / integral_zero_ratio: Ki = h k^2 / ratio.
     4. Velocity observer bandwidth reduced for coarse encoders (quantum q).
     """
@@ -373,8 +375,14 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
             hi = mid
     kf = min(cp.force_loop_rad_per_s, lo)
     pm = 180.0 + force_loop_phase_deg(kf, delay, lag)
-    k = min(cp.k_per_s, kf / cp.outer_bandwidth_ratio)
+    ratio = cp.outer_bandwidth_ratio if tau <= 0.0 else cp.outer_bandwidth_ratio_spool
+    k = min(cp.k_per_s, kf / ratio)
     m = params.cylinder.mass_kg
+    # Stiff bristles: a presliding mode sqrt(sigma0/m) above 1/T cannot be followed by the
+    # loop; there the outer loop is slowed (measured: sigma0 = 1e8 limit-cycles at k = 300,
+    # not at 270; docs/controller.md).
+    if math.sqrt(params.friction.sigma0_n_per_m / m) * T > 1.0:
+        k *= cp.stiff_bristle_k_factor
     h = m * k
     ki = h * k * k / cp.integral_zero_ratio if cp.integral_zero_ratio > 0.0 else 0.0
     q = params.sensors.position_quantum_m

@@ -242,9 +242,11 @@ class ControllerParams:
     force_loop_phase_margin_deg: float = 55.0
     # Spool lag: partial lead (tau s + 1)/(alpha tau s + 1), high-frequency gain 1/alpha
     # at most, instead of the exact inversion (alpha -> 0).
-    spool_lead_ratio: float = 0.35
+    spool_lead_ratio: float = 0.2
     # Outer loop: k <= kf / outer_bandwidth_ratio (and <= k_per_s).
     outer_bandwidth_ratio: float = 2.6
+    # ... and with a modelled spool lag (the lead leaves a lag the linear margin misses).
+    outer_bandwidth_ratio_spool: float = 3.5
     # Integral action: zero at k / integral_zero_ratio, i.e. Ki = h k^2 / ratio (N/(m s));
     # clamped to +-integral_limit_n and frozen while the command saturates.
     integral_zero_ratio: float = 6.0
@@ -261,7 +263,9 @@ class ControllerParams:
     velocity_reference_quantum_m: float = 1e-8
     # z1 injection rate min(|v|/g, z1_injection_gain_ratio * h / sigma1_hat): the feedback
     # gain it adds through -sigma1_hat |v|/g z1_hat is then at most this fraction of h.
-    z1_injection_gain_ratio: float = 0.25
+    z1_injection_gain_ratio: float = 1.0
+    # Outer-loop factor when the bristle mode sqrt(sigma0/m) is above 1/T (stiff seals).
+    stiff_bristle_k_factor: float = 0.9
 
     def _check(self) -> None:
         _positive(
@@ -281,11 +285,13 @@ class ControllerParams:
             "force_loop_phase_margin_deg",
             "spool_lead_ratio",
             "outer_bandwidth_ratio",
+            "outer_bandwidth_ratio_spool",
             "integral_limit_n",
             "robust_lower_factor",
             "robust_upper_factor",
             "velocity_reference_quantum_m",
             "z1_injection_gain_ratio",
+            "stiff_bristle_k_factor",
         )
         _non_negative(self, "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta")
         if not self.force_loop_phase_margin_deg < 90.0:

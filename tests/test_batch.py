@@ -41,7 +41,7 @@ SETS = {
 }
 NAMES = list(SETS)
 PLIST = [SETS[k] for k in NAMES]
-KINDS = ("compensated", "uncompensated", "pid")
+KINDS = ("compensated", "uncompensated", "static_ff", "pid", "paper")
 SCENARIOS = {"step": scenarios.step(duration_s=0.3), "ramp": scenarios.ramp(duration_s=0.4)}
 COMPARED = ("position_m", "p1_pa", "p2_pa", "command_v")
 ATOL = {"position_m": 1e-12, "measured_position_m": 1e-12, "command_v": 1e-12, "p1_pa": 1e-6, "p2_pa": 1e-6}
@@ -128,18 +128,20 @@ def test_controller_and_plant_params_can_differ():
     # At the finer step the 1-ulp differences between numpy's and libm's exp stay below the
     # tolerance; at the default step this chaotic-ish compensated run amplifies them to
     # ~7e-12 m (0.007 nm). The equivalence under test does not depend on the step size.
-    batch = simulate_batch(sc, "compensated", [P, P], plant_params_list=plants, internal_dt_s=FINE_DT)
+    # "paper": the controller with a numpy restatement (the others run as a loop of the
+    # scalar controllers, exact by construction; their open-loop pin is below).
+    batch = simulate_batch(sc, "paper", [P, P], plant_params_list=plants, internal_dt_s=FINE_DT)
     for i, pp in enumerate(plants):
-        ref = simulate(sc, "compensated", P, plant_params=pp, internal_dt_s=FINE_DT)
+        ref = simulate(sc, "paper", P, plant_params=pp, internal_dt_s=FINE_DT)
         for field in COMPARED:
             assert_trace_close(ref.trace[field], batch["trace"][field][i], field, f"mismatch/{i}")
 
 
 def test_command_delay_matches_scalar():
     sc = SCENARIOS["step"]
-    batch = simulate_batch(sc, "compensated", [P, SETS["mass+20%"]], command_delay_s=3e-4, trace_fields=COMPARED, internal_dt_s=FINE_DT)
+    batch = simulate_batch(sc, "paper", [P, SETS["mass+20%"]], command_delay_s=3e-4, trace_fields=COMPARED, internal_dt_s=FINE_DT)
     for i, p in enumerate([P, SETS["mass+20%"]]):
-        ref = simulate(sc, "compensated", p, command_delay_s=3e-4, internal_dt_s=FINE_DT)
+        ref = simulate(sc, "paper", p, command_delay_s=3e-4, internal_dt_s=FINE_DT)
         for field in COMPARED:
             assert_trace_close(ref.trace[field], batch["trace"][field][i], field, f"delay/{i}")
 

@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..controller import CONTROLLER_KINDS
+from ..control_registry import controller_names
 from ..transport import add_bus_arguments
 from .main import CliError
 
@@ -242,8 +242,8 @@ def render(report: dict) -> list[str]:
 def _cmd(args: argparse.Namespace) -> int:
     from ..metrics import json_safe
 
-    if args.controller is not None and args.controller not in CONTROLLER_KINDS:
-        raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+    if args.controller is not None and args.controller not in controller_names():
+        raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(controller_names())}")
     if args.period_s is not None and not (0 < args.period_s <= 0.1):
         raise CliError(f"--period-s must be in (0, 0.1] s, got {args.period_s!r}")
     if args.json and Path(args.json).is_dir():
@@ -290,7 +290,8 @@ def register(subparsers) -> None:
     )
     p.add_argument("log", metavar="LOG", help="a controller's log (ehs-hil run --log, or can.logger output)")
     p.add_argument("--params", metavar="FILE.toml", help="parameter file applied over the sidecar's parameters")
-    p.add_argument("--controller", metavar="|".join(CONTROLLER_KINDS), help="another controller than the recorded one")
+    p.add_argument("--controller", metavar="NAME", help="another controller than the recorded one: "
+                   + ", ".join(controller_names()))
     p.add_argument("--scenario", metavar="step|ramp|FILE.csv", help="scenario (needed when the log has no sidecar)")
     p.add_argument("--mode", choices=("realtime", "lockstep"), help="timing mode (needed without a sidecar)")
     p.add_argument("--period-s", type=float, metavar="S", help="control period (default: sidecar, else 0.001)")

@@ -371,7 +371,7 @@ def register(subparsers) -> None:
         help="result files or CAN logs (.log .asc .blf .csv .trc; default: run the simulations)",
     )
     p.add_argument("--scenario", default=None, help="for logs without a sidecar JSON: step, ramp or FILE.csv")
-    p.add_argument("--controller", default=None, help="for logs without a sidecar JSON: compensated, uncompensated or pid")
+    p.add_argument("--controller", default=None, help="for logs without a sidecar JSON: a registered controller (ehs-hil simulate --controller list)")
     p.add_argument("--dbc", default=None, metavar="FILE", help="DBC for decoding logs (default: the project's)")
     p.add_argument("--out", default=DEFAULT_OUT_DIR, metavar="DIR", help=f"output directory (default {DEFAULT_OUT_DIR})")
     add_common_options(p)

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..controller import CONTROLLER_KINDS
+from ..control_registry import controller_names
 from ..transport import add_bus_arguments
 from .main import CliError
 
@@ -213,8 +213,9 @@ def run_session(session, bus, recorder=None, stop: _Stop | None = None, spin_s: 
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    if args.controller not in CONTROLLER_KINDS:
-        raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+    if args.controller not in controller_names():
+        raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(controller_names())} "
+                       "(ehs-hil simulate --controller list describes them)")
     for opt in ("period_s", "connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles",
                 "status_timeout_cycles", "trace_limit"):
         value = getattr(args, opt)
@@ -444,8 +445,9 @@ def register(subparsers) -> None:
     )
     p.add_argument("--scenario", required=True, metavar="step|ramp|FILE.csv",
                    help="step: 1 mm, 0.5 s; ramp: 0.01 mm/s for 10 s; FILE.csv: columns time_s,position_m")
-    p.add_argument("--controller", required=True, metavar="|".join(CONTROLLER_KINDS),
-                   help="compensated (the paper's adaptive LuGre compensator), uncompensated, or pid")
+    p.add_argument("--controller", required=True, metavar="NAME",
+                   help="a registered controller: " + ", ".join(controller_names())
+                   + " (ehs-hil simulate --controller list describes them)")
     add_bus_arguments(p)
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
                    help="timing mode (default realtime); the drive must use the same")

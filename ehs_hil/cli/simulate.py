@@ -11,7 +11,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-from ..controller import CONTROLLER_KINDS
+from ..control_registry import controller_names, describe_controllers
 from ..params import SensorParams, SystemParams, load_params
 from ..results import METRIC_DISPLAY, Result, format_metric, from_simulation, save_result
 from ..simulation import DEFAULT_PERIOD_S
@@ -103,9 +103,21 @@ def check_period(period_s: float) -> float:
 
 
 def check_controller(name: str) -> str:
-    if name not in CONTROLLER_KINDS:
-        raise CliError(f"unknown controller {name!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+    if name not in controller_names():
+        raise CliError(f"unknown controller {name!r}: choose one of {', '.join(controller_names())} "
+                       "(--controller list describes them)")
     return name
+
+
+def controller_list_text() -> str:
+    """`--controller list`: every registered controller with its one-line description."""
+    rows = describe_controllers()
+    width = max(len(n) for n, _ in rows)
+    return "\n".join(f"{n:<{width}}  {d}" for n, d in rows)
+
+
+def controller_help() -> str:
+    return "one of " + ", ".join(controller_names()) + "; 'list' prints each with a one-line description"
 
 
 def run_one(scenario, controller: str, params: SystemParams, period_s: float, extra: dict | None = None,
@@ -156,6 +168,11 @@ def summary_lines(result: Result) -> list[str]:
 def _cmd(args: argparse.Namespace) -> int:
     from ..scenarios import by_name
 
+    if args.controller == "list":
+        print(controller_list_text())
+        return 0
+    if args.scenario is None:
+        raise CliError("--scenario is required (step, ramp or FILE.csv)")
     controller = check_controller(args.controller)
     period_s = check_period(args.period_s)
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
@@ -218,7 +235,6 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--scenario",
-        required=True,
         metavar="step|ramp|FILE.csv",
         help="step: 1 mm step, 0.5 s; ramp: 0.01 mm/s for 10 s; FILE.csv: a trajectory with columns "
         "time_s,position_m (relative to the start position)",
@@ -226,9 +242,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--controller",
         default="compensated",
-        metavar="|".join(CONTROLLER_KINDS),
-        help="compensated: the paper's dual-observer adaptive LuGre compensator; uncompensated: the same "
-        "law without friction compensation; pid: a PID baseline (default compensated)",
+        metavar="NAME",
+        help=controller_help() + " (default compensated)",
     )
     add_common_options(p)
     p.add_argument(
