@@ -30,8 +30,9 @@ T = 1e-3
 P = SystemParams()
 F, C = P.friction, P.controller
 NOMINAL = (F.sigma0_n_per_m, F.sigma1_ns_per_m, F.sigma1_ns_per_m + F.sigma2_ns_per_m)
-LO = tuple(C.param_lower_factor * n for n in NOMINAL)
-HI = tuple(C.param_upper_factor * n for n in NOMINAL)
+# The robust law's projection box (ControllerParams.robust_lower/upper_factor).
+LO = tuple(C.robust_lower_factor * n for n in NOMINAL)
+HI = tuple(C.robust_upper_factor * n for n in NOMINAL)
 Z_MAX = C.z_bound_factor * F.static_n / F.sigma0_n_per_m
 PS_MAX = 32_767_875.0  # the wire's pressure range (P1, P2: 18 bits x 125 Pa)
 
@@ -49,7 +50,7 @@ def assert_in_bounds(s0, s1, b, z0, z1, where=""):
 
 def test_the_stated_bounds():
     assert Z_MAX == pytest.approx(11.25e-3)
-    assert LO[0] == pytest.approx(0.2 * 1.2e5) and HI[0] == pytest.approx(5 * 1.2e5)
+    assert LO[0] == pytest.approx(0.5 * 1.2e5) and HI[0] == pytest.approx(2 * 1.2e5)
 
 
 def test_bounds_hold_under_adversarial_measurements():
@@ -60,6 +61,7 @@ def test_bounds_hold_under_adversarial_measurements():
     rng = random.Random(5)
     ctl = AdaptiveLuGreController(P, T)
     x = 0.0
+    reached = False
     for k in range(20_000):
         r = rng.random()
         if r < 0.01:
@@ -74,8 +76,10 @@ def test_bounds_hold_under_adversarial_measurements():
         assert math.isfinite(out.command_v) and abs(out.command_v) <= P.valve.saturation_v
         assert math.isfinite(out.velocity_estimate_m_per_s)
         assert_in_bounds(ctl.sigma0_hat, ctl.sigma1_hat, ctl.beta_hat, ctl.z0_hat, ctl.z1_hat, f"at {k}")
-    # the box was reached (the test exercises the projection, not just the nominal region)
-    assert ctl.sigma0_hat in (LO[0], HI[0]) or abs(ctl.z0_hat) == Z_MAX or abs(ctl.z1_hat) == Z_MAX
+        reached = reached or ctl.sigma0_hat in (LO[0], HI[0]) or Z_MAX in (abs(ctl.z0_hat), abs(ctl.z1_hat))
+    # the box was reached at some point (the test exercises the projection, not just the
+    # nominal region; the sigma-modification leaks the estimates back afterwards)
+    assert reached
 
 
 WIRE = st.tuples(st.floats(-0.09, 0.09), st.floats(0.0, PS_MAX), st.floats(0.0, PS_MAX), st.floats(0.0, PS_MAX),
@@ -202,7 +206,7 @@ def test_integrators_reset_on_entering_active_and_stop_when_the_drive_leaves_it(
 
 
 def test_pid_integral_is_frozen_while_saturated():
-    params = P.replace(controller__pid_ki_v_per_m_s=50.0, controller__pid_kp_v_per_m=1000.0)
+    params = P.replace(controller__pid_ki_v_per_m_s=50.0, controller__pid_kp_v_per_m=1000.0, controller__pid_auto_tune=False)
     pid = PIDController(params, T)
     pid.reset(0.0)
     frozen = None

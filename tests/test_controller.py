@@ -5,7 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from ehs_hil.controller import AdaptiveLuGreController, Measurement, make_controller
+from ehs_hil.controller import (
+    AdaptiveLuGreController,
+    Measurement,
+    PaperAdaptiveLuGreController,
+    make_controller,
+)
 from ehs_hil.filters import Prefilter, VelocityObserver, zoh
 from ehs_hil.friction import LuGre
 from ehs_hil.params import FrictionParams, SystemParams
@@ -15,7 +20,9 @@ P = SystemParams()
 
 
 def _rigid_body_lyapunov_run(flip_tau0=False, t_end=1.0, dt=2e-5):
-    """Rigid-body model (force applied instantly), true LuGre differs from the nominal.
+    """The paper's law (PaperAdaptiveLuGreController: observers on the velocity, unit
+    injections, no dead zone or leak) on a rigid-body model (force applied instantly), true
+    LuGre differs from the nominal.
 
     g(v) stays identical (Fc, Fs scaled with sigma0), as the paper's proof assumes.
     Returns V(t) and the integral of the dissipation h e2^2 + sigma0 r z0~^2 + sigma1 r z1~^2.
@@ -31,7 +38,7 @@ def _rigid_body_lyapunov_run(flip_tau0=False, t_end=1.0, dt=2e-5):
     )
     plant_f = LuGre(true_f)
     params = P.replace(controller__gamma0=2e9, controller__gamma1=2e5, controller__gamma_beta=2e5)
-    ctl = AdaptiveLuGreController(params, period_s=dt)
+    ctl = PaperAdaptiveLuGreController(params, period_s=dt)
     assert plant_f.g(0.01) == pytest.approx(ctl.friction.g(0.01), rel=1e-12)
     m, h, k = P.cylinder.mass_kg, params.controller.h_ns_per_m, params.controller.k_per_s
     s0, s1, beta = true_f.sigma0_n_per_m, true_f.sigma1_ns_per_m, true_f.sigma1_ns_per_m + true_f.sigma2_ns_per_m
@@ -199,7 +206,7 @@ def test_reset_clears_integrators():
 
 
 def test_unknown_controller_name_is_a_clear_error():
-    with pytest.raises(ValueError, match="unknown controller 'pd'.*compensated, uncompensated, pid"):
+    with pytest.raises(ValueError, match="unknown controller 'pd'.*compensated, uncompensated, static_ff, pid, paper"):
         make_controller("pd", P, 1e-3)
 
 
@@ -263,3 +270,123 @@ def test_fourth_order_prefilter_has_continuous_jerk():
     # continuous: per 10 us step it changes by about p*dt = 0.35 % of its peak per unit, never jumps
     assert max(np.abs(np.diff(jerks))) < 0.05 * max(np.abs(jerks))
     assert fourth.xd == pytest.approx(1e-3, rel=0.01)  # 30 ms in: within 1 %
+
+
+# --- the robust law's changes (docs/controller.md), one property each ----------------------
+
+from ehs_hil.controller import (  # noqa: E402
+    StaticFrictionController,
+    UncompensatedController,
+    _SpoolLead,
+    design_cascade,
+    force_loop_phase_deg,
+)
+
+
+@pytest.mark.parametrize("tau, delay", [(0.0, 0.0), (1e-3, 0.0), (2.5e-3, 0.0), (5e-3, 0.0), (0.0, 5e-4), (2.5e-3, 9e-4)])
+def test_inner_force_loop_has_the_designed_phase_margin_on_the_linearised_model(tau, delay):
+    p = P.replace(valve__spool_time_constant_s=tau, controller__command_delay_s=delay)
+    d = design_cascade(p, 1e-3)
+    lag = d.lead_ratio * d.spool_tau_s
+    pm = 180.0 + force_loop_phase_deg(d.kf_rad_per_s, d.loop_delay_s, lag)
+    assert pm >= P.controller.force_loop_phase_margin_deg - 1e-6
+    assert d.kf_rad_per_s <= P.controller.force_loop_rad_per_s
+    # with the exact inversion's lag (none) left out, the margin really is against the residual
+    # lag: the unmodelled part of the spool would eat it
+    if tau > 0.0:
+        assert 180.0 + force_loop_phase_deg(d.kf_rad_per_s, d.loop_delay_s, tau) < pm
+    # outer loop below the inner one
+    assert d.k_per_s * P.controller.outer_bandwidth_ratio <= d.kf_rad_per_s + 1e-9
+
+
+@pytest.mark.parametrize("tau", [1e-3, 2.5e-3, 5e-3])
+def test_spool_lead_gain_is_bounded_and_reaches_the_asked_opening(tau):
+    alpha = P.controller.spool_lead_ratio
+    lead = _SpoolLead(tau, alpha, 1e-3)
+    exact = 1.0 / (1.0 - math.exp(-1e-3 / tau))  # the exact one-period inversion's gain
+    assert 1.0 < lead.gain <= 1.0 / alpha + 1e-12 and lead.gain < exact
+    # held request: the modelled spool converges to it (unity DC gain, no overshoot)
+    sp = []
+    for _ in range(200):
+        u = lead.command(1.0)
+        lead.sent(u)
+        sp.append(lead.sp0)
+    assert sp[-1] == pytest.approx(1.0, abs=1e-9) and max(sp) <= 1.0 + 1e-12
+
+
+def test_z1_injection_and_bristle_term_are_bounded():
+    stiff = P.replace(friction__sigma0_n_per_m=1e8, friction__sigma1_ns_per_m=21920.0)
+    ctl = AdaptiveLuGreController(stiff, 1e-3)
+    rng = np.random.default_rng(3)
+    for _ in range(3000):
+        vd = float(rng.normal(0.0, 0.1))
+        e1 = float(rng.normal(0.0, 1e-4))
+        e2 = float(rng.normal(0.0, 0.05))
+        ctl.adapt(vd, e1, e2, 1e-3)
+        # |vd|/g z1 bounded by |vd| in the friction estimate ...
+        assert abs(ctl.bristle_rate_term(vd)) <= abs(vd) + 1e-15
+        # ... so the friction estimate is bounded by sigma0_hat z_max + (sigma1_hat + beta_hat)|vd|
+        bound = ctl.sigma0_hat * ctl._z_max + (ctl.sigma1_hat + ctl.beta_hat) * abs(vd)
+        assert abs(ctl.friction_estimate(vd)) <= bound * (1 + 1e-12)
+    # the z1 injection adds at most z1_injection_gain_ratio * h of feedback gain
+    assert ctl._rho_max / ctl.sigma1_hat * ctl.sigma1_hat <= stiff.controller.z1_injection_gain_ratio * ctl._h + 1e-9
+    # the z0 path's integral gain is the designed Ki whatever sigma0 (paper: sigma0 k)
+    assert ctl.sigma0_hat * ctl.injection_scale() * ctl._k == pytest.approx(min(ctl.sigma0_hat * ctl._k, ctl._ki))
+
+
+def test_adaptation_dead_zone_leak_and_freeze():
+    q = 1e-6
+    p = P.replace(sensors__position_quantum_m=q)
+    ctl = AdaptiveLuGreController(p, 1e-3)
+    ctl.z0_hat, ctl.z1_hat = 1e-4, 1e-4
+    nominal = (ctl.sigma0_hat, ctl.sigma1_hat, ctl.beta_hat)
+    # e2 inside the dead zone (sensor floor): only the leak acts, and it is zero at nominal
+    ctl.adapt(0.01, 0.0, 0.5 * ctl._dz2, 1e-3)
+    assert (ctl.sigma0_hat, ctl.sigma1_hat, ctl.beta_hat) == nominal
+    # saturated: nothing adapts, no injection (z0 only follows the reference model)
+    ctl.sigma0_hat *= 1.5
+    s0, z0 = ctl.sigma0_hat, ctl.z0_hat
+    ctl.adapt(0.0, 1e-3, 1.0, 1e-3, saturated=True)
+    assert ctl.sigma0_hat == s0 and ctl.z0_hat == z0
+    # the leak pulls a displaced estimate back towards nominal when e2 is in the dead zone
+    for _ in range(2000):
+        ctl.adapt(0.0, 0.0, 0.0, 1e-3)
+    assert abs(ctl.sigma0_hat - nominal[0]) < 0.5 * abs(s0 - nominal[0])
+
+
+@pytest.mark.parametrize("cls", [UncompensatedController, StaticFrictionController])
+def test_integral_anti_windup_freezes_while_saturated_and_is_clamped(cls):
+    ctl = cls(P, 1e-3)
+    p1, p2 = P.cylinder.rest_pressures_pa()
+    frozen = None
+    for _ in range(3000):  # 50 mm away and the piston never moves: saturated at once
+        out = ctl.update(Measurement(0.0, p1, p2), 0.05)
+        if out.saturated:
+            frozen = ctl.integral_n if frozen is None else frozen
+            assert ctl.integral_n == frozen
+        assert abs(ctl.integral_n) <= P.controller.integral_limit_n
+    # small error, unsaturated: integrates to the clamp and stays there
+    ctl.reset(0.0)
+    for _ in range(20000):
+        ctl.update(Measurement(-1e-5, p1, p2), 0.0)
+    assert ctl.integral_n == pytest.approx(P.controller.integral_limit_n)
+
+
+def test_velocity_observer_is_sized_for_the_encoder():
+    fine = design_cascade(P, 1e-3)
+    coarse = design_cascade(P.replace(sensors__position_quantum_m=1e-6), 1e-3)
+    assert fine.velocity_rad_per_s == P.controller.velocity_observer_rad_per_s
+    assert coarse.velocity_rad_per_s == pytest.approx(P.controller.velocity_observer_rad_per_s * 0.1)
+
+
+def test_registry_lists_every_controller_with_a_description_and_builds_each():
+    from ehs_hil.control_registry import controller_names, describe_controllers
+
+    names = controller_names()
+    assert set(("compensated", "uncompensated", "static_ff", "pid", "paper")) <= set(names)
+    for name, text in describe_controllers():
+        assert text and "\n" not in text
+        c = make_controller(name, P, 1e-3)
+        c.reset(0.0)
+        out = c.update(Measurement(0.0, 1e7, 1e7), 1e-3)
+        assert math.isfinite(out.command_v) and isinstance(c.diagnostics(), dict)
