@@ -31,7 +31,7 @@ _RK4_SAFE_LAMBDA_DT = 2.0
 # LuGre relaxation |v|*sigma0/g(v)) shape every stiff-seal trajectory, so they get an
 # accuracy limit, not only a stability one: halving the step then changes the step and
 # ramp metrics by under 1 % at sigma0 = 1e8 N/m (tests/test_plant.py).
-_RK4_ACCURATE_LAMBDA_DT = 0.5
+_RK4_ACCURATE_LAMBDA_DT = 0.3
 
 
 class PlantDiverged(ArithmeticError):

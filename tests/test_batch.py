@@ -316,3 +316,43 @@ def test_bad_arguments():
         simulate_batch(SCENARIOS["step"], "pid", [P], plant_params_list=[P, P])
     with pytest.raises(ValueError):
         simulate_batch(SCENARIOS["step"], "pid", [P], trace_fields=("nope",))
+
+
+def test_batch_plant_follows_the_stiff_friction_substep_rule_member_by_member():
+    # sigma0 = 1e8 next to the paper's seal: the friction modes give the stiff member many
+    # more sub-steps than the soft one; 'member' mode must still give each member its
+    # scalar trajectory, and the counts must be the scalar rule's.
+    s1 = 759.3 / (2.0 * math.sqrt(1.2e5 * 52.0)) * 2.0 * math.sqrt(1e8 * 52.0)
+    stiff = P.replace(friction__sigma0_n_per_m=1e8, friction__sigma1_ns_per_m=s1)
+    plist = [P, stiff, stiff.replace(valve__spool_time_constant_s=2e-3)]
+    bp = BatchPlant(plist, substeps="member")
+    plants = [CylinderPlant(p) for p in plist]
+    seen = set()
+    for k in range(120):
+        u = 10.0 if (k // 15) % 2 == 0 else -10.0
+        cmds = np.array([u * 0.3, u, u])
+        for i, pl in enumerate(plants):
+            pl.step(float(cmds[i]), 1e-3)
+        bp.step(cmds, 1e-3)
+        seen.update((i, pl.last_substeps) for i, pl in enumerate(plants))
+        st = bp.state
+        for i, pl in enumerate(plants):
+            ref = pl.state
+            assert st.position_m[i] == pytest.approx(ref.position_m, rel=1e-9, abs=1e-12), (k, i)
+            assert st.z_m[i] == pytest.approx(ref.z_m, rel=1e-9, abs=1e-15), (k, i)
+            assert st.p1_pa[i] == pytest.approx(ref.p1_pa, rel=1e-9, abs=1e-3), (k, i)
+        assert bp.last_substeps == max(pl.last_substeps for pl in plants)
+    assert max(n for i, n in seen if i == 1) > 10 * max(n for i, n in seen if i == 0)
+
+
+def test_batch_plant_raises_on_a_non_finite_member():
+    from sim_target.batch import BatchPlantState
+    from sim_target.plant import PlantDiverged
+
+    bp = BatchPlant([P, P])
+    st = bp.state
+    v = st.velocity_m_per_s.copy()
+    v[1] = np.nan
+    bp.set_state(BatchPlantState(st.position_m, v, st.p1_pa, st.p2_pa, st.z_m, st.spool_v))
+    with pytest.raises(PlantDiverged, match="member\\(s\\) 1"):
+        bp.step(np.zeros(2), 1e-3)

@@ -176,3 +176,114 @@ def test_substeps_follow_a_spool_still_open_after_the_command_dropped():
         plant.step(10.0, 1e-3)
     assert plant.state.spool_v > 9.0
     assert plant._substeps(0.0, 1e-3) == plant._substeps(plant.state.spool_v, 1e-3) > 2
+
+
+# --- stiff friction: the sub-step rule and non-finite states ------------------------------
+
+ZETA = P.friction.sigma1_ns_per_m / (2.0 * math.sqrt(P.friction.sigma0_n_per_m * P.cylinder.mass_kg))
+
+
+def _stiff(sigma0=1e8, fc=600.0, fs=900.0):
+    """A seal with sigma0 (N/m) and the paper's bristle damping ratio."""
+    s1 = ZETA * 2.0 * math.sqrt(sigma0 * P.cylinder.mass_kg)
+    return P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=s1,
+                     friction__coulomb_n=fc, friction__static_n=fs)
+
+
+def test_substeps_follow_the_bristle_mode_and_the_lugre_relaxation():
+    from sim_target.plant import _RK4_ACCURATE_LAMBDA_DT, PlantState
+
+    stiff = _stiff()
+    plant = CylinderPlant(stiff)
+    m = P.cylinder.mass_kg
+    # At rest: the bristle oscillation sqrt(sigma0/m) = 1387 rad/s decides.
+    assert plant._substeps(0.0, 1e-3) == math.ceil(math.sqrt(1e8 / m) * 1e-3 / _RK4_ACCURATE_LAMBDA_DT)
+    # Sliding at 0.1 m/s: the relaxation rate |v| sigma0/Fc = 1.7e4 /s decides.
+    s = plant.state
+    plant.set_state(PlantState(s.position_m, 0.1, s.p1_pa, s.p2_pa, 600.0 / 1e8, 0.0))
+    assert plant._substeps(0.0, 1e-3) == math.ceil(0.1 * 1e8 / 600.0 * 1e-3 / _RK4_ACCURATE_LAMBDA_DT)
+    # ... and the speed the call can reach counts: an acceleration of 100 m/s^2 adds 0.1 m/s.
+    assert plant._substeps(0.0, 1e-3, dv=100.0) == math.ceil(0.2 * 1e8 / 600.0 * 1e-3 / _RK4_ACCURATE_LAMBDA_DT)
+    # The paper's soft seal keeps the base count of 2 per millisecond.
+    assert CylinderPlant(P)._substeps(0.0, 1e-3) == 2
+    # Halving internal_dt_s halves the friction-driven sub-steps too.
+    at_rest = math.sqrt(1e8 / m) * 1e-3 / _RK4_ACCURATE_LAMBDA_DT
+    assert CylinderPlant(stiff, internal_dt_s=2.5e-4)._substeps(0.0, 1e-3) == math.ceil(2 * at_rest)
+
+
+def _p_loop(params, internal_dt_s, scenario, kp=7.0):
+    """A plain proportional position loop written here (independent of ehs_hil.controller),
+    1 kHz, on the plant alone: stiction, stick-slip and the hydraulic resonance included."""
+    from ehs_hil.metrics import scenario_metrics
+
+    plant = CylinderPlant(params, internal_dt_s=internal_dt_s)
+    n = int(round(scenario.duration_s / 1e-3)) + 1
+    t, x, r, u_log = [], [], [], []
+    for k in range(n):
+        tk = k * 1e-3
+        ref = scenario.setpoint(tk)
+        u = max(-10.0, min(10.0, kp * (ref - plant.state.position_m)))
+        t.append(tk), x.append(plant.state.position_m), r.append(ref), u_log.append(u)
+        plant.step(u, 1e-3)
+    return scenario_metrics(scenario, t, x, r, u_log)
+
+
+def _assert_within_1_percent(a: dict, b: dict) -> None:
+    finite = 0
+    for key in a:
+        if isinstance(a[key], float) and math.isnan(a[key]):
+            assert math.isnan(b[key]), key  # "never settled" in both
+            continue
+        finite += 1
+        assert abs(a[key] - b[key]) <= 0.01 * abs(b[key]) + 1e-12, (key, a[key], b[key])
+    assert finite >= 3
+
+
+@pytest.mark.parametrize("loop", ["own P loop", "uncompensated"])
+@pytest.mark.parametrize("which", ["step 1 mm", "step 10 mm", "ramp 1 mm/s"])
+def test_halving_the_step_changes_metrics_under_1_percent_at_sigma0_1e8(which, loop):
+    from ehs_hil import scenarios
+    from ehs_hil.simulation import simulate
+    from sim_target.plant import DEFAULT_INTERNAL_DT_S
+
+    sc = {"step 1 mm": scenarios.step(1e-3, 0.3), "step 10 mm": scenarios.step(1e-2, 0.3),
+          "ramp 1 mm/s": scenarios.ramp(1e-3, 0.5)}[which]
+    stiff = _stiff()
+    if loop == "own P loop":
+        a = _p_loop(stiff, DEFAULT_INTERNAL_DT_S, sc)
+        b = _p_loop(stiff, DEFAULT_INTERNAL_DT_S / 2, sc)
+    else:  # the cascade baseline of ehs_hil, its model matched to the stiff seal
+        a = simulate(sc, loop, stiff, internal_dt_s=DEFAULT_INTERNAL_DT_S).metrics
+        b = simulate(sc, loop, stiff, internal_dt_s=DEFAULT_INTERNAL_DT_S / 2).metrics
+    _assert_within_1_percent(a, b)
+
+
+def test_stiff_seal_bang_bang_stays_finite_and_converges():
+    # A +-10 V square wave at 50 Hz: the piston breaks away and re-sticks 100 times a second
+    # on a sigma0 = 1e8 seal. Every state stays finite, and halving the step moves the
+    # final position by under 0.1 % of the travel.
+    def run(dt):
+        plant = CylinderPlant(_stiff(), internal_dt_s=dt)
+        lo = hi = 0.0
+        for k in range(200):
+            plant.step(10.0 if (k // 10) % 2 == 0 else -10.0, 1e-3)
+            s = plant.state
+            assert all(math.isfinite(v) for v in (s.position_m, s.velocity_m_per_s, s.p1_pa, s.p2_pa, s.z_m))
+            lo, hi = min(lo, s.position_m), max(hi, s.position_m)
+        return plant.state.position_m, hi - lo
+
+    (xa, travel), (xb, _) = run(5e-4), run(2.5e-4)
+    assert travel > 1e-3
+    assert abs(xa - xb) < 1e-3 * travel
+
+
+def test_a_non_finite_state_raises_and_leaves_the_state_as_it_was():
+    from sim_target.plant import PlantDiverged, PlantState
+
+    plant = CylinderPlant(P)
+    s = plant.state
+    plant.set_state(PlantState(s.position_m, float("inf"), s.p1_pa, s.p2_pa, 0.0, 0.0))
+    before = plant.state
+    with pytest.raises(PlantDiverged, match="not finite"):
+        plant.step(0.1, 1e-3)
+    assert plant.state == before and plant.time_s == 0.0
