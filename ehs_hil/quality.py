@@ -19,6 +19,8 @@ Over the final `window_s` (0.2 s) of the record, i.e. after the move has settled
 - not finite: any NaN or infinite sample (then nothing else is judged and no metric may be
   reported from the trace).
 
+A record shorter than the window is not judged (`judged: false`, `ok` stays true).
+
 Motion: `stop_go_events` counts stop-go cycles of a ramp with a velocity window long
 enough to span several encoder quanta (metrics.stick_slip_window_s), so a position that
 toggles between two adjacent codes is never taken for stopping and going; `hunting` is
@@ -45,7 +47,7 @@ DIVERGENCE_FACTOR = 1.5
 DIVERGENCE_MIN_QUANTA = 100.0
 DEFAULT_QUANTUM_M = 1e-9  # the wire's position resolution (docs/protocol.md)
 
-PROBLEMS = ("not_finite", "too_short", "diverged", "limit_cycle", "sustained_saturation")
+PROBLEMS = ("not_finite", "diverged", "limit_cycle", "sustained_saturation")
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,7 @@ class QualityReport:
     ok: bool
     problems: tuple[str, ...]
     finite: bool
+    judged: bool = True  # False: the record is shorter than the window (nothing to judge; ok stays True)
     limit_cycle: bool = False
     sustained_saturation: bool = False
     diverged: bool = False
@@ -82,6 +85,8 @@ class QualityReport:
     @property
     def summary(self) -> str:
         """'ok' or the problems, e.g. 'limit_cycle (pp 37 quanta, command rms 0.81 V)'."""
+        if self.ok and not self.judged:
+            return f"not judged (record shorter than the {self.window_s:g} s window)"
         if self.ok:
             return "ok" + (", hunting" if self.hunting else "")
         parts = []
@@ -177,8 +182,8 @@ def assess(
         return QualityReport(ok=False, problems=("not_finite",), finite=False, quantum_m=q, window_s=window_s)
     dt = float(np.median(np.diff(t))) if t.size > 1 else math.nan
     if t.size < 10 or not (dt > 0) or t[-1] - t[0] < window_s + dt:
-        return QualityReport(ok=False, problems=("too_short",), finite=True, quantum_m=q, window_s=window_s,
-                             notes=(f"the record must be longer than the {window_s:g} s window",))
+        return QualityReport(ok=True, problems=(), finite=True, judged=False, quantum_m=q, window_s=window_s,
+                             notes=(f"the record must be longer than the {window_s:g} s window to be judged",))
     sel = t >= t[-1] - window_s + 0.5 * dt
     tw, xw, rw, uw = t[sel], x[sel], r[sel], u[sel]
     e = xw - rw

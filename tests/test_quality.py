@@ -95,9 +95,9 @@ def test_non_finite_trace_is_never_judged_nor_given_metrics():
         scenario_metrics(scenarios.step(AMP, 0.5), T, x, np.full_like(T, AMP), np.zeros_like(T))
 
 
-def test_too_short_a_record_is_not_ok():
+def test_too_short_a_record_is_not_judged():
     r = assess(T[:150], _settled_step()[:150], np.full(150, AMP), np.zeros(150), saturation_v=10.0)
-    assert r.problems == ("too_short",)
+    assert r.ok and not r.judged and r.problems == () and "not judged" in r.summary
 
 
 # --- stop-go versus sub-quantum hunting --------------------------------------------------
@@ -275,3 +275,31 @@ def test_cli_nan_stops_with_exit_1_and_no_result(tmp_path, capsys):
     assert main(["simulate", "--scenario", str(traj), "--json", str(out)]) == 1
     assert "non-finite" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_run_over_the_bus_reports_quality_and_exits_3(tmp_path):
+    # The bus path (ehs-hil run, lock step, against ehs-hil target): a drive whose valve has
+    # a 10 ms spool lag the PID does not know hunts around the setpoint (stick-slip, bounded
+    # well inside the soft limits).
+    from test_bridge import start_run, start_target, stop_process, unique_group
+
+    from ehs_hil.results import read_result
+
+    heavy = tmp_path / "slow_valve.toml"
+    heavy.write_text("[valve]\nspool_time_constant_s = 0.01\n")
+    group = unique_group()
+    target, log = start_target(["-c", group, "--mode", "lockstep", "--params", str(heavy)], tmp_path)
+    try:
+        common = ["--mode", "lockstep", "--scenario", "step", "--duration-s", "0.4", "--controller", "pid"]
+        run = start_run(["-c", group], tmp_path, *common, "--json", str(tmp_path / "run.json"))
+        out, err = run.communicate(timeout=60)
+        assert run.returncode == 3, (out, err, log.read_text())
+        assert "POOR QUALITY" in out.splitlines()[0] and "poor control quality" in err
+        res = read_result(tmp_path / "run.json")
+        assert res.quality["limit_cycle"] and not res.quality["ok"]
+        assert res.extra["status"] == "completed"
+        run = start_run(["-c", group], tmp_path, *common, "--allow-poor-quality", "-q")
+        out, err = run.communicate(timeout=60)
+        assert run.returncode == 0, (out, err)
+    finally:
+        assert stop_process(target) == 0, log.read_text()

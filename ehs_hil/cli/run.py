@@ -29,6 +29,7 @@ from typing import Any
 from ..control_registry import controller_names
 from ..transport import add_bus_arguments
 from .main import CliError
+from .simulate import EXIT_POOR_QUALITY, add_quality_option
 
 log = logging.getLogger(__name__)
 
@@ -401,6 +402,9 @@ def _cmd(args: argparse.Namespace) -> int:
             print(f"wrote {args.json}")
         if args.plot:
             print(f"wrote {args.plot}")
+    if session.exit_status == 0 and not saved.quality.get("ok", True) and not args.allow_poor_quality:
+        print(f"ehs-hil run: poor control quality: {saved.quality.get('summary')}", file=sys.stderr)
+        return EXIT_POOR_QUALITY
     return session.exit_status
 
 
@@ -418,6 +422,9 @@ def _save(result: dict, session, params, json_path=None, plot_path=None):
     res = Result(kind="run", scenario=session.scenario.describe(), controller=session.controller_kind,
                  period_s=session.period_s, metrics=result["metrics"], params=doc_params,
                  trace=session.trace(), versions=library_versions(), created_utc=utc_now_iso(), extra=extra)
+    res.quality = _quality(res, params, sensors["position_quantum_m"])
+    if not res.quality.get("finite", True):
+        res.metrics = {}  # never metrics of a broken trace
     if json_path:
         save_result(res, json_path)
     if plot_path and res.trace["time_s"].size >= 2:
@@ -430,6 +437,22 @@ def _save(result: dict, session, params, json_path=None, plot_path=None):
     return res
 
 
+def _quality(res, params, quantum_m: float) -> dict:
+    """ehs_hil.quality over the run's trace (measured position, as the controller saw it);
+    {} when the trace is too short to judge (a run that faulted early)."""
+    from ..quality import assess_trace
+
+    tr = res.trace
+    if tr.get("time_s") is None or tr["time_s"].size < 10:
+        return {}
+    start = float(res.extra.get("start_position_m") or 0.0)
+    trace = {"time_s": tr["time_s"], "position_m": tr["position_m"] - start, "setpoint_m": tr["setpoint_m"] - start,
+             "command_v": tr["command_v"]}
+    q = assess_trace(trace, res.scenario, saturation_v=params.valve.saturation_v, quantum_m=quantum_m,
+                     noise_std_m=params.sensors.position_noise_std_m)
+    return q.to_dict()
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "run",
@@ -440,6 +463,8 @@ def register(subparsers) -> None:
             "report the metrics of `ehs-hil simulate` plus loop timing. Supervises its inputs: "
             "missing, invalid or stale sensor frames give a null command and a FAULT within three "
             "cycles. Exit 0 when the scenario completed, 1 on a fault (one line on stderr), "
+            "3 when it completed with poor control quality (limit cycle, sustained saturation, divergence; "
+            "--allow-poor-quality to accept), "
             "130/143 on SIGINT/SIGTERM after the null command and DISABLE went out."
         ),
     )
@@ -457,6 +482,7 @@ def register(subparsers) -> None:
     p.add_argument("--duration-s", type=float, default=None, metavar="S", help="override the scenario's duration")
     p.add_argument("--json", metavar="OUT.json", help="write the result JSON (+ OUT.trace.csv), also on a fault")
     p.add_argument("--plot", metavar="OUT.png", help="plot the run (needs matplotlib)")
+    add_quality_option(p)
     add_log_arguments(p)
     p.add_argument("--connect-timeout-s", type=float, default=5.0, metavar="S",
                    help="give up when no DriveStatus arrives within S seconds (default 5)")
