@@ -262,35 +262,49 @@ def _status(cell: dict) -> int:
 
 
 def plot_heatmap(doc: dict, path: str) -> None:
+    """One panel per controller: rows the cases, columns friction row x scenario, colour the
+    status (green stable, amber limit cycle / sustained saturation, red diverged / NaN)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.colors import ListedColormap
     import numpy as np
+    from matplotlib.colors import ListedColormap
 
     cells = doc["cells"]
     controllers = doc["controllers"]
     case_names = list(dict.fromkeys(c["case"]["name"] for c in cells))
-    cols = list(dict.fromkeys((_row_label(c["case"]), c["scenario"]) for c in cells))
-    fig, axes = plt.subplots(len(controllers), 1, figsize=(max(8, 0.32 * len(cols) + 4), 0.3 * len(case_names) * len(controllers) + 2),
+    rows_ = list(dict.fromkeys(_row_label(c["case"]) for c in cells))
+    scen = list(SCENARIOS)
+    cols = [(r, s) for r in rows_ for s in scen]
+    short = {"step 1 mm": "1", "step 10 mm": "10", "ramp 0.01 mm/s": "r.01", "ramp 1 mm/s": "r1"}
+    h_panel = 0.16 * len(case_names) + 0.9
+    fig, axes = plt.subplots(len(controllers), 1, figsize=(max(7.0, 0.22 * len(cols) + 3.5), h_panel * len(controllers) + 0.6),
                              squeeze=False)
     cmap = ListedColormap(["#4caf50", "#ffb300", "#d32f2f"])
     for ax, ctl in zip(axes[:, 0], controllers):
         grid = np.full((len(case_names), len(cols)), np.nan)
         for c in cells:
-            if c["controller"] != ctl:
-                continue
-            grid[case_names.index(c["case"]["name"]), cols.index((_row_label(c["case"]), c["scenario"]))] = _status(c)
+            if c["controller"] == ctl:
+                grid[case_names.index(c["case"]["name"]), cols.index((_row_label(c["case"]), c["scenario"]))] = _status(c)
         ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, vmin=0, vmax=2, aspect="auto", interpolation="nearest")
-        ax.set_title(f"{ctl}: green stable, amber limit cycle / saturation, red diverged", fontsize=9)
+        s = doc["summary"][ctl]
+        ax.set_title(f"{ctl}: {s['stable']}/{s['cells']} stable", fontsize=8, loc="left")
         ax.set_yticks(range(len(case_names)))
-        ax.set_yticklabels(case_names, fontsize=6)
+        ax.set_yticklabels(case_names, fontsize=5)
         ax.set_xticks(range(len(cols)))
-        ax.set_xticklabels([f"{r} {s}" for r, s in cols], rotation=90, fontsize=5)
+        ax.set_xticklabels([short.get(sc, sc) for _, sc in cols], fontsize=5)
+        for i in range(1, len(rows_)):
+            ax.axvline(i * len(scen) - 0.5, color="white", lw=1.5)
+        sec = ax.secondary_xaxis("top")
+        sec.set_xticks([i * len(scen) + (len(scen) - 1) / 2 for i in range(len(rows_))])
+        sec.set_xticklabels(rows_, fontsize=5)
+    fig.suptitle("robustness matrix (tools/robustness.py): green stable, amber limit cycle / saturation, red diverged\n"
+                 "columns: friction row sigma0 (N/m) / Fc-Fs (N) x scenario (1 = 1 mm step, 10 = 10 mm step, "
+                 "r.01 / r1 = 0.01 / 1 mm/s ramp)", fontsize=6)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
