@@ -26,8 +26,8 @@ metrics (docs/metrics.md has the exact definitions):
     settling_time_s       last entry into the +-2 % band (null/"not settled" if never)
     steady_state_error_m  mean error over the last 10 % of the record
   ramp (0.01 mm/s):
-    stick_slip_events     stop-go cycles of a 100 ms windowed velocity
-                          (stopped < 25 %, moving > 75 % of the ramp speed)
+    stick_slip_events     stop-go cycles of a 100 ms windowed velocity (longer on a
+                          coarse encoder; stopped < 25 %, moving > 75 % of the ramp speed)
     rms/max_tracking_error_m  from t = min(1 s, 10 % of the record): break-away excluded
   all scenarios:
     rms_tracking_error_m, max_tracking_error_m  |x - raw setpoint|
