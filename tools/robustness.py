@@ -11,7 +11,8 @@ controller's model is the plant's own parameter set unless the case says otherwi
                  bristle damping ratio sigma1 / (2 sqrt(sigma0 m)) = 0.152) x Fc/Fs in
                  {300/450, 600/900} N
   scenarios      1 mm and 10 mm steps (0.5 s), 0.01 mm/s ramp (10 s), 1 mm/s ramp (1 s)
-  cases          nominal (ideal valve, no delay, 1 nm encoder, no load, matched model);
+  cases          nominal (ideal valve, no delay, 1 nm encoder and 125 Pa pressure
+                 quantisation without noise, no load, matched model);
                  spool lag {1, 2.5, 5} ms modelled x {0.8, 1, 1.2}; transport delay
                  {0.5, 1} ms modelled with {-0.25, 0, +0.25} ms error, and with +-0.2 ms
                  seeded jitter (modelled at the mean); encoder {0.1 um, 1 um}; external
@@ -51,7 +52,8 @@ from ehs_hil.params import SystemParams  # noqa: E402
 from ehs_hil.progress import Progress  # noqa: E402
 
 PERIOD_S = 1e-3
-BASE = SystemParams()
+# The nominal axis: the paper's, with sensors at the wire's resolution (1 nm encoder, 125 Pa), no noise.
+BASE = SystemParams().replace(sensors__position_quantum_m=1e-9, sensors__pressure_quantum_pa=125.0)
 M = BASE.cylinder.mass_kg
 ZETA = BASE.friction.sigma1_ns_per_m / (2.0 * math.sqrt(BASE.friction.sigma0_n_per_m * M))
 SIGMA0 = (1.2e5, 1e6, 1e7, 1e8)
