@@ -20,11 +20,12 @@ derives the laws, lists every design rule and gives the equations as implemented
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
 
-from .filters import Prefilter, VelocityObserver
+from .filters import Prefilter, SpoolLead, VelocityObserver
 from .friction import LuGre
 from .hydraulics import regularised_sqrt
 from .params import SystemParams
@@ -330,6 +331,7 @@ class CascadeDesign:
     loop_delay_s: float  # T/2 (zero-order hold) + modelled transport delay
     spool_tau_s: float  # modelled spool time constant
     lead_ratio: float  # alpha: the spool lead leaves a lag of alpha*tau
+    effective_delay_s: float  # what the partial delay correction leaves: T/2 + (1 - gamma) d
     kf_rad_per_s: float  # inner force loop crossover
     force_phase_margin_deg: float  # achieved on the linearised inner loop
     k_per_s: float
@@ -352,9 +354,10 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
        hold (T/2), the modelled transport delay d and what the spool lead leaves of the spool
        lag (alpha tau): kf is the crossover with the asked phase margin (bisection), capped
        by force_loop_rad_per_s.
-    2. Outer loop: k = min(k_per_s, kf / ratio), h = m k (double pole at -k); the ratio is
-       outer_bandwidth_ratio, or outer_bandwidth_ratio_spool with a modelled spool lag; 0.9 k
-       when the bristle mode sqrt(sigma0/m) is above 1/T.
+    2. Outer loop: k_cap = min(k_per_s, kf / ratio) (ratio outer_bandwidth_ratio, or
+       outer_bandwidth_ratio_spool with a modelled spool lag), then the largest k <= k_cap
+       for which the linearised sampled-data loop is stable with gain margin
+       outer_gain_margin on every model of the robustness set (_stable_k); h = m k.
     3. Integral action on e1 with its zero at k / integral_zero_ratio: Ki = h k^2 / ratio.
     4. Velocity observer bandwidth reduced for coarse encoders (quantum q).
     """
@@ -365,75 +368,66 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
     alpha = cp.spool_lead_ratio if tau > 0.0 else 1.0
     lag = alpha * tau
     delay = 0.5 * T + d
+    eff_delay = 0.5 * T + (1.0 - cp.delay_compensation) * d  # what the partial correction leaves
     target = -180.0 + cp.force_loop_phase_margin_deg
     lo, hi = 1.0, 1e6
     for _ in range(80):
         mid = math.sqrt(lo * hi)
-        if force_loop_phase_deg(mid, delay, lag) > target:
+        if force_loop_phase_deg(mid, eff_delay, lag) > target:
             lo = mid
         else:
             hi = mid
     kf = min(cp.force_loop_rad_per_s, lo)
-    pm = 180.0 + force_loop_phase_deg(kf, delay, lag)
+    pm = 180.0 + force_loop_phase_deg(kf, eff_delay, lag)
     ratio = cp.outer_bandwidth_ratio if tau <= 0.0 else cp.outer_bandwidth_ratio_spool
-    k = min(cp.k_per_s, kf / ratio)
+    k_cap = min(cp.k_per_s, kf / ratio)
     m = params.cylinder.mass_kg
-    # Stiff bristles: a presliding mode sqrt(sigma0/m) above 1/T cannot be followed by the
-    # loop; there the outer loop is slowed (measured: sigma0 = 1e8 limit-cycles at k = 300,
-    # not at 270; docs/controller.md).
-    if math.sqrt(params.friction.sigma0_n_per_m / m) * T > 1.0:
-        k *= cp.stiff_bristle_k_factor
-    h = m * k
-    ki = h * k * k / cp.integral_zero_ratio if cp.integral_zero_ratio > 0.0 else 0.0
     q = params.sensors.position_quantum_m
     wv = cp.velocity_observer_rad_per_s
     if q > cp.velocity_reference_quantum_m:
         wv *= math.sqrt(cp.velocity_reference_quantum_m / q)
-    return CascadeDesign(T, delay, tau, alpha, kf, pm, k, h, ki, cp.integral_limit_n, wv, q)
-
-
-class _SpoolLead:
-    """Partial compensation of a first-order spool lag: (tau s + 1) / (alpha tau s + 1).
-
-    The command is chosen so the modelled spool ends the period where a spool of time
-    constant alpha*tau would: sp(T) = o + (sp0 - o) e_a with e_a = exp(-T/(alpha tau)),
-    which gives u = (o (1 - e_a) + sp0 (e_a - e)) / (1 - e), e = exp(-T/tau). Its gain on
-    the new opening is (1 - e_a)/(1 - e) <= about 1/alpha, where the exact inversion
-    (alpha -> 0) multiplies it by 1/(1 - e) (3.5x at tau = 3 ms, T = 1 ms) and amplifies
-    every error of the modelled tau. alpha = 1 or tau = 0: identity.
-    """
-
-    __slots__ = ("ideal", "_e", "_ga", "_gs", "sp0", "_tau", "_t", "_alpha")
-
-    def __init__(self, tau_s: float, alpha: float, period_s: float) -> None:
-        self._tau, self._t, self._alpha = tau_s, period_s, alpha
-        self.ideal = tau_s <= 0.0 or alpha >= 1.0
-        if self.ideal:
-            self._e = self._ga = self._gs = 0.0
+    k = k_cap
+    if cp.outer_gain_margin > 0.0:
+        # the largest stable k; if none down to outer_gain_min_fraction of the cap, a slower
+        # inner loop (kf x 0.85, up to 6 times) and again
+        for _ in range(7):
+            k = _stable_k(params, T, d, kf, min(k_cap, kf / ratio), wv, alpha)
+            if k > 0.0:
+                break
+            kf *= 0.85
         else:
-            e = math.exp(-period_s / tau_s)
-            ea = math.exp(-period_s / (alpha * tau_s))
-            self._e = e
-            self._ga = (1.0 - ea) / (1.0 - e)
-            self._gs = (ea - e) / (1.0 - e)
-        self.sp0 = 0.0
+            k = cp.outer_gain_min_fraction * min(k_cap, kf / ratio)
+        pm = 180.0 + force_loop_phase_deg(kf, eff_delay, lag)
+    h = m * k
+    ki = h * k * k / cp.integral_zero_ratio if cp.integral_zero_ratio > 0.0 else 0.0
+    return CascadeDesign(T, delay, tau, alpha, eff_delay, kf, pm, k, h, ki, cp.integral_limit_n, wv, q)
 
-    @property
-    def gain(self) -> float:
-        """High-frequency gain on the requested opening (1 = no lead)."""
-        return 1.0 if self.ideal else self._ga
 
-    def reset(self) -> None:
-        self.sp0 = 0.0
+@functools.lru_cache(maxsize=256)
+def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float, wv: float, alpha: float) -> float:
+    """The largest k <= k_cap stable on the linearised sampled-data loop (ehs_hil.loop_design)
+    with gain margin outer_gain_margin, for the robustness set of plant models: bristles
+    stuck (sigma0 x1, x2, /2) or sliding, modelled spool +-20 %, modelled delay +-0.25 ms."""
+    from .loop_design import LinearController, LinearPlant, force_constants, stable_outer_gain
 
-    def command(self, opening_v: float) -> float:
-        if self.ideal:
-            return opening_v
-        return self._ga * opening_v + self._gs * self.sp0
+    cp, f = params.controller, params.friction
+    m = params.cylinder.mass_kg
+    kq, kh = force_constants(params)
+    tau = params.valve.spool_time_constant_s
+    taus = (tau,) if tau <= 0.0 else (0.8 * tau, 1.2 * tau)
+    delays = (d,) if d <= 0.0 else tuple(sorted({max(0.0, d - 2.5e-4), d, min(0.95 * T, d + 2.5e-4)}))
+    frictions = [(s0, f.sigma1_ns_per_m + f.sigma2_ns_per_m) for s0 in (f.sigma0_n_per_m, 2.0 * f.sigma0_n_per_m,
+                                                                        0.5 * f.sigma0_n_per_m)]
+    frictions.append((0.0, f.sigma2_ns_per_m))
+    plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
 
-    def sent(self, u: float) -> None:
-        if not self.ideal:
-            self.sp0 = u + (self.sp0 - u) * self._e
+    def make(k: float) -> LinearController:
+        ki = m * k**3 / cp.integral_zero_ratio if cp.integral_zero_ratio > 0.0 else 0.0
+        return LinearController(T, m, k, kf, ki, wv, tau, alpha, kq, kh, d, cp.delay_compensation)
+
+    return stable_outer_gain(plants, make, k_cap, cp.outer_gain_min_fraction * k_cap, cp.outer_gain_margin)
+
+
 
 
 def _deadzone(x: float, width: float) -> float:
@@ -461,7 +455,7 @@ class _Cascade(_Base):
         self.design = dsg = design_cascade(params, period_s)
         super().__init__(params, period_s, velocity_rad_per_s=dsg.velocity_rad_per_s)
         self._apply_design(dsg)
-        self._lead = _SpoolLead(dsg.spool_tau_s, dsg.lead_ratio, period_s)
+        self._lead = SpoolLead(dsg.spool_tau_s, dsg.lead_ratio, period_s)
         self._delay_s = params.controller.command_delay_s
         self._q = dsg.position_quantum_m
         self.integral_n = 0.0
@@ -470,11 +464,15 @@ class _Cascade(_Base):
         self.design = dsg
         self._h, self._k, self._kf = dsg.h_ns_per_m, dsg.k_per_s, dsg.kf_rad_per_s
         self._ki, self._ilim = dsg.ki_n_per_m_s, dsg.integral_limit_n
+        d, T = dsg.loop_delay_s - 0.5 * dsg.period_s, dsg.period_s
+        gamma = self.params.controller.delay_compensation
+        self._dgain = gamma * min(1.0, d / (T - d)) if d > 1e-12 else 0.0
 
     def reset(self, position_m: float) -> None:
         super().reset(position_m)
         self._lead.reset()
         self.integral_n = 0.0
+        self._u_prev = 0.0
 
     def set_command_delay(self, delay_s: float) -> None:
         """Re-run the design for a new transport-delay estimate; states carry over."""
@@ -518,8 +516,14 @@ class _Cascade(_Base):
         fd_rate = h * ad + m * jd + m * k * ad - h * k * vd
         fdot = fd_rate - self._kf * (fg - fd)
         opening = self._force_to_command(fdot, x, v, p1, p2, ps)
-        u, sat = self._saturate(self._lead.command(opening))
+        ul = self._lead.command(opening)
+        if self._dgain > 0.0:
+            # transport delay: the previous command holds for d; part of the average-opening
+            # correction (gamma d/(T-d)) (u - u_prev), gamma = delay_compensation < 1
+            ul += self._dgain * (ul - self._u_prev)
+        u, sat = self._saturate(ul)
         self._lead.sent(u)
+        self._u_prev = u
         if self.has_integral and not sat and self._ki > 0.0:
             fi = self.integral_n - self._ki * _deadzone(e1, self._q) * self.period_s
             lim = self._ilim
@@ -592,7 +596,7 @@ class AdaptiveLuGreController(_Cascade):
     """
 
     kind = "compensated"
-    has_integral = False  # the z0 path is the integral action (designed gain)
+    has_integral = True  # the paper's z0 injection (integral gain sigma0 k) -> designed Ki
 
     def __new__(cls, params: SystemParams, period_s: float, compensate: bool = True):
         if not compensate and cls is AdaptiveLuGreController:
@@ -614,6 +618,7 @@ class AdaptiveLuGreController(_Cascade):
         self._leak = cp.adaptation_leak_per_s
         self._dz2 = cp.adaptation_deadzone_quanta * self._k * self._q
         self._rho_max = cp.z1_injection_gain_ratio * self._h
+        self._f_cap = cp.static_feedforward_fraction * f.static_n
         self.reset(0.0)
 
     def _apply_design(self, dsg: CascadeDesign) -> None:
@@ -643,21 +648,22 @@ class AdaptiveLuGreController(_Cascade):
     def _b(self) -> float:
         return self.beta_hat
 
-    def injection_scale(self) -> float:
-        """lambda0 = min(1, Ki / (k sigma0_hat)): the z0 path's integral gain is
-        sigma0_hat * lambda0 * k = min(sigma0_hat k, Ki)."""
-        s = self.sigma0_hat * self._k
-        return 1.0 if s <= self._ki else self._ki / s
-
     def bristle_rate_term(self, vd: float) -> float:
         """(|vd|/g(vd)) z1_hat bounded to +-|vd| (its physical range for |z1| <= g)."""
         rz = self.friction.rate(vd) * self.z1_hat
         a = abs(vd)
         return a if rz > a else (-a if rz < -a else rz)
 
+    def bristle_force(self) -> float:
+        """sigma0^ z0^, bounded to +-kappa Fs: at rest the law never feeds forward the whole
+        breakaway force (which would hold a stiff axis on the edge of sliding)."""
+        f = self.sigma0_hat * self.z0_hat
+        c = self._f_cap
+        return c if f > c else (-c if f < -c else f)
+
     def friction_estimate(self, vd: float) -> float:
-        """sigma0^ z0^ - sigma1^ sat(|vd|/g z1^) + beta^ vd: the friction the law feeds forward."""
-        return self.sigma0_hat * self.z0_hat - self.sigma1_hat * self.bristle_rate_term(vd) + self.beta_hat * vd
+        """sat(sigma0^ z0^) - sigma1^ sat(|vd|/g z1^) + beta^ vd: the friction fed forward."""
+        return self.bristle_force() - self.sigma1_hat * self.bristle_rate_term(vd) + self.beta_hat * vd
 
     def _friction(self, v: float, vd: float, e1: float, e2: float) -> float:
         return self.friction_estimate(vd)
@@ -686,17 +692,16 @@ class AdaptiveLuGreController(_Cascade):
             self.sigma0_hat = min(hi[0], max(lo[0], s0))
             self.sigma1_hat = min(hi[1], max(lo[1], s1))
             self.beta_hat = min(hi[2], max(lo[2], bb))
-            inj0 = -self.injection_scale() * self._k * _deadzone(e1, self._q)
             inj1 = min(r, self._rho_max / self.sigma1_hat) * e2a
         else:
-            inj0 = inj1 = 0.0
-        self.z0_hat = min(zmax, max(-zmax, fr.step_z(vd, z0, T, injection=inj0)))
+            inj1 = 0.0
+        self.z0_hat = min(zmax, max(-zmax, fr.step_z(vd, z0, T)))
         self.z1_hat = min(zmax, max(-zmax, fr.step_z(vd, z1, T, injection=inj1)))
 
     def diagnostics(self) -> dict[str, Any]:
         d = super().diagnostics()
         d.update(z0_hat_m=self.z0_hat, z1_hat_m=self.z1_hat, sigma0_hat=self.sigma0_hat,
-                 sigma1_hat=self.sigma1_hat, beta_hat=self.beta_hat, injection_scale=self.injection_scale())
+                 sigma1_hat=self.sigma1_hat, beta_hat=self.beta_hat, bristle_force_n=self.bristle_force())
         return d
 
 

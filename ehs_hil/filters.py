@@ -6,6 +6,8 @@ once with numpy); `update` runs on plain floats so a call costs a few microsecon
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -151,3 +153,47 @@ class VelocityObserver:
         self.v = p10 * x + p11 * v + p12 * d + g1 * acc
         # d is constant in the model.
         return v_now
+
+
+class SpoolLead:
+    """Partial compensation of a first-order spool lag: (tau s + 1) / (alpha tau s + 1).
+
+    The command is chosen so the modelled spool ends the period where a spool of time
+    constant alpha*tau would: sp(T) = o + (sp0 - o) e_a with e_a = exp(-T/(alpha tau)),
+    which gives u = (o (1 - e_a) + sp0 (e_a - e)) / (1 - e), e = exp(-T/tau). Its gain on
+    the new opening is (1 - e_a)/(1 - e) <= about 1/alpha, where the exact inversion
+    (alpha -> 0) multiplies it by 1/(1 - e) (3.5x at tau = 3 ms, T = 1 ms) and amplifies
+    every error of the modelled tau. alpha = 1 or tau = 0: identity.
+    """
+
+    __slots__ = ("ideal", "_e", "_ga", "_gs", "sp0", "_tau", "_t", "_alpha")
+
+    def __init__(self, tau_s: float, alpha: float, period_s: float) -> None:
+        self._tau, self._t, self._alpha = tau_s, period_s, alpha
+        self.ideal = tau_s <= 0.0 or alpha >= 1.0
+        if self.ideal:
+            self._e = self._ga = self._gs = 0.0
+        else:
+            e = math.exp(-period_s / tau_s)
+            ea = math.exp(-period_s / (alpha * tau_s))
+            self._e = e
+            self._ga = (1.0 - ea) / (1.0 - e)
+            self._gs = (ea - e) / (1.0 - e)
+        self.sp0 = 0.0
+
+    @property
+    def gain(self) -> float:
+        """High-frequency gain on the requested opening (1 = no lead)."""
+        return 1.0 if self.ideal else self._ga
+
+    def reset(self) -> None:
+        self.sp0 = 0.0
+
+    def command(self, opening_v: float) -> float:
+        if self.ideal:
+            return opening_v
+        return self._ga * opening_v + self._gs * self.sp0
+
+    def sent(self, u: float) -> None:
+        if not self.ideal:
+            self.sp0 = u + (self.sp0 - u) * self._e

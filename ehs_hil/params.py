@@ -249,7 +249,7 @@ class ControllerParams:
     outer_bandwidth_ratio_spool: float = 3.5
     # Integral action: zero at k / integral_zero_ratio, i.e. Ki = h k^2 / ratio (N/(m s));
     # clamped to +-integral_limit_n and frozen while the command saturates.
-    integral_zero_ratio: float = 6.0
+    integral_zero_ratio: float = 35.0
     integral_limit_n: float = 2000.0
     # Adaptation of the robust law: tighter projection, sigma-modification (leak towards
     # nominal, 1/s), dead zone on e2 of adaptation_deadzone_quanta encoder quanta times k.
@@ -264,8 +264,16 @@ class ControllerParams:
     # z1 injection rate min(|v|/g, z1_injection_gain_ratio * h / sigma1_hat): the feedback
     # gain it adds through -sigma1_hat |v|/g z1_hat is then at most this fraction of h.
     z1_injection_gain_ratio: float = 1.0
-    # Outer-loop factor when the bristle mode sqrt(sigma0/m) is above 1/T (stiff seals).
-    stiff_bristle_k_factor: float = 0.9
+    # Outer gain search on the linearised sampled-data loop (ehs_hil.loop_design): stable
+    # with this gain margin on every model of the robustness set; 0 switches the search off.
+    # The search goes no lower than outer_gain_min_fraction * the cap.
+    outer_gain_margin: float = 1.5
+    # The bristle-force feedforward sigma0_hat z0_hat is bounded to this fraction of Fs.
+    static_feedforward_fraction: float = 0.99
+    # Transport delay d (command_delay_s): the command gets gamma * d/(T-d) * (u - u_prev)
+    # added, gamma this fraction of the exact average-opening correction (gamma = 1).
+    delay_compensation: float = 0.5
+    outer_gain_min_fraction: float = 0.25
 
     def _check(self) -> None:
         _positive(
@@ -291,9 +299,13 @@ class ControllerParams:
             "robust_upper_factor",
             "velocity_reference_quantum_m",
             "z1_injection_gain_ratio",
-            "stiff_bristle_k_factor",
+            "outer_gain_min_fraction",
+            "static_feedforward_fraction",
         )
-        _non_negative(self, "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta")
+        if not 0.0 <= self.delay_compensation <= 1.0:
+            raise ParameterError("controller.delay_compensation must be in [0, 1]")
+        _non_negative(self, "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta",
+                      "outer_gain_margin")
         if not self.force_loop_phase_margin_deg < 90.0:
             raise ParameterError("controller.force_loop_phase_margin_deg must be in (0, 90)")
         if self.spool_lead_ratio > 1.0:

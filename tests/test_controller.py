@@ -277,7 +277,7 @@ def test_fourth_order_prefilter_has_continuous_jerk():
 from ehs_hil.controller import (  # noqa: E402
     StaticFrictionController,
     UncompensatedController,
-    _SpoolLead,
+    SpoolLead as _SpoolLead,
     design_cascade,
     force_loop_phase_deg,
 )
@@ -288,15 +288,40 @@ def test_inner_force_loop_has_the_designed_phase_margin_on_the_linearised_model(
     p = P.replace(valve__spool_time_constant_s=tau, controller__command_delay_s=delay)
     d = design_cascade(p, 1e-3)
     lag = d.lead_ratio * d.spool_tau_s
-    pm = 180.0 + force_loop_phase_deg(d.kf_rad_per_s, d.loop_delay_s, lag)
+    pm = 180.0 + force_loop_phase_deg(d.kf_rad_per_s, d.effective_delay_s, lag)
     assert pm >= P.controller.force_loop_phase_margin_deg - 1e-6
     assert d.kf_rad_per_s <= P.controller.force_loop_rad_per_s
     # with the exact inversion's lag (none) left out, the margin really is against the residual
     # lag: the unmodelled part of the spool would eat it
     if tau > 0.0:
-        assert 180.0 + force_loop_phase_deg(d.kf_rad_per_s, d.loop_delay_s, tau) < pm
+        assert 180.0 + force_loop_phase_deg(d.kf_rad_per_s, d.effective_delay_s, tau) < pm
     # outer loop below the inner one
     assert d.k_per_s * P.controller.outer_bandwidth_ratio <= d.kf_rad_per_s + 1e-9
+
+
+@pytest.mark.parametrize("sigma0", [1.2e5, 1e7, 1e8])
+def test_designed_outer_gain_is_stable_on_the_linearised_sampled_loop_and_the_next_step_is_not_always(sigma0):
+    from ehs_hil.loop_design import LinearController, LinearPlant, force_constants, spectral_radius
+
+    p = P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5))
+    d = design_cascade(p, 1e-3)
+    kq, kh = force_constants(p)
+    m, f = p.cylinder.mass_kg, p.friction
+
+    def ctl(k):
+        return LinearController(1e-3, m, k, d.kf_rad_per_s, m * k**3 / P.controller.integral_zero_ratio,
+                                d.velocity_rad_per_s, 0.0, 1.0, kq, kh)
+
+    stuck = LinearPlant(m, f.sigma0_n_per_m, f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, 0.0, 0.0)
+    sliding = LinearPlant(m, 0.0, f.sigma2_ns_per_m, kq, kh, 0.0, 0.0)
+    for plant in (stuck, sliding):
+        assert spectral_radius(plant, ctl(d.k_per_s)) < 1.0
+        assert spectral_radius(plant, ctl(d.k_per_s), P.controller.outer_gain_margin) < 1.0
+    if sigma0 >= 1e8:
+        # stiff seals: the cap k = 300 itself is unstable on the stuck model (the 124 Hz
+        # limit cycle of issue 8), which is why the search came down
+        assert d.k_per_s < P.controller.k_per_s
+        assert spectral_radius(stuck, ctl(P.controller.k_per_s)) > 1.0
 
 
 @pytest.mark.parametrize("tau", [1e-3, 2.5e-3, 5e-3])
@@ -330,8 +355,8 @@ def test_z1_injection_and_bristle_term_are_bounded():
         assert abs(ctl.friction_estimate(vd)) <= bound * (1 + 1e-12)
     # the z1 injection adds at most z1_injection_gain_ratio * h of feedback gain
     assert ctl._rho_max / ctl.sigma1_hat * ctl.sigma1_hat <= stiff.controller.z1_injection_gain_ratio * ctl._h + 1e-9
-    # the z0 path's integral gain is the designed Ki whatever sigma0 (paper: sigma0 k)
-    assert ctl.sigma0_hat * ctl.injection_scale() * ctl._k == pytest.approx(min(ctl.sigma0_hat * ctl._k, ctl._ki))
+    # the bristle-force feedforward never reaches the whole breakaway force
+    assert abs(ctl.bristle_force()) <= stiff.controller.static_feedforward_fraction * stiff.friction.static_n
 
 
 def test_adaptation_dead_zone_leak_and_freeze():

@@ -1,0 +1,138 @@
+"""The cascade's linearised sampled-data model and the outer-loop gain search (pure numpy).
+
+`design_cascade` (ehs_hil.controller) uses `stable_outer_gain` to pick the largest outer
+gain k for which the closed loop -- the plant linearised at rest (mass, bristle spring and
+damping or free sliding, chamber force dynamics, first-order spool, transport delay, hold)
+and the controller exactly as discretised (extended-state velocity observer, outer law,
+inner force loop by inversion, spool lead, integral action) -- is stable with a gain margin,
+for every model variant in a robustness set (stuck and sliding bristles, sigma0 x2 and /2,
+spool time constant +-20 %). docs/controller.md, "Design procedure".
+
+The model is linear: it says nothing of stick-slip or saturation; it is what keeps the fast,
+lightly damped presliding mode sqrt(sigma0/m) (220 Hz at sigma0 = 1e8 N/m) out of the loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .filters import SpoolLead, VelocityObserver, zoh
+
+
+@dataclass(frozen=True)
+class LinearPlant:
+    """The plant linearised at rest, mid stroke."""
+
+    mass_kg: float
+    stiffness_n_per_m: float  # sigma0 with stuck bristles, 0 sliding
+    damping_ns_per_m: float  # sigma1 + sigma2 stuck, sigma2 sliding
+    force_rate_per_v: float  # Kq: dFg/dt per volt of spool opening (N/(s V))
+    hydraulic_stiffness_n_per_m: float  # Kh = beta (Ap^2/V1 + Ah^2/V2)
+    spool_tau_s: float
+    delay_s: float  # transport delay (the previous command holds this long into a period)
+
+
+@dataclass(frozen=True)
+class LinearController:
+    period_s: float
+    mass_kg: float
+    k_per_s: float
+    kf_rad_per_s: float
+    ki_n_per_m_s: float
+    velocity_rad_per_s: float
+    lead_tau_s: float
+    lead_ratio: float
+    force_rate_per_v: float
+    hydraulic_stiffness_n_per_m: float
+    delay_model_s: float = 0.0  # the transport delay the controller corrects for
+    delay_compensation: float = 0.0  # gamma: fraction of the average-opening correction
+
+
+def force_constants(params) -> tuple[float, float]:
+    """Kq (N/(s V)) and Kh (N/m) at the rest pressures: dFg/dt = Kq u - Kh v (17), linearised."""
+    cyl, val = params.cylinder, params.valve
+    p1, p2 = cyl.rest_pressures_pa()
+    ap, ah = cyl.area_cap_m2, cyl.area_rod_m2
+    v1, v2 = cyl.chamber1_dead_volume_m3, cyl.chamber2_dead_volume_m3
+    nu = ap * math.sqrt(cyl.supply_pressure_pa - p1) / v1 + ah * math.sqrt(p2 - cyl.tank_pressure_pa) / v2
+    kq = cyl.bulk_modulus_pa * val.orifice_coefficient(cyl) * nu
+    kh = cyl.bulk_modulus_pa * (ap * ap / v1 + ah * ah / v2)
+    return kq, kh
+
+
+def loop_matrix(plant: LinearPlant, ctl: LinearController, gain: float = 1.0) -> np.ndarray:
+    """One control period of the linearised closed loop: X+ = M X.
+
+    X = (x, v, Fg, spool, observer x, v, d predictions, integral, modelled spool, previous u).
+    `gain` multiplies the command (gain margin). Built by pushing the identity's columns
+    through the loop's (linear) arithmetic.
+    """
+    T, m = ctl.period_s, plant.mass_kg
+    tau, d = plant.spool_tau_s, plant.delay_s
+    a = np.zeros((4, 4))
+    b = np.zeros((4, 1))
+    a[0, 1] = 1.0
+    a[1, 0] = -plant.stiffness_n_per_m / m
+    a[1, 1] = -plant.damping_ns_per_m / m
+    a[1, 2] = 1.0 / m
+    a[2, 1] = -plant.hydraulic_stiffness_n_per_m
+    if tau > 0.0:
+        a[2, 3] = plant.force_rate_per_v
+        a[3, 3] = -1.0 / tau
+        b[3, 0] = 1.0 / tau
+    else:
+        b[2, 0] = plant.force_rate_per_v
+        a[3, 3] = -1.0 / T  # unused state, decays
+    ar, br = zoh(a, b, T - d)
+    if d > 0.0:
+        ad, bd = zoh(a, b, d)
+    obs = VelocityObserver(ctl.velocity_rad_per_s, T, ctl.mass_kg)
+    phi, gam, lg = np.array(obs._phi), np.array(obs._gam), np.array(obs._gain)
+    lead = SpoolLead(ctl.lead_tau_s, ctl.lead_ratio, T)
+    n = 10
+    X = np.eye(n)
+    x, fg = X[0], X[2]
+    s = X[0:4]
+    est = X[4:7] + np.outer(lg, x - X[4])
+    vnow = est[1]
+    est_next = phi @ est + np.outer(gam, fg / ctl.mass_kg)
+    k, mm = ctl.k_per_s, ctl.mass_kg
+    h = mm * k
+    fd = -h * (vnow + k * x) - mm * k * vnow + X[7]
+    fdot = -ctl.kf_rad_per_s * (fg - fd)
+    opening = fdot / ctl.force_rate_per_v + ctl.hydraulic_stiffness_n_per_m / ctl.force_rate_per_v * vnow
+    ul = opening if lead.ideal else lead._ga * opening + lead._gs * X[8]
+    dm = ctl.delay_model_s
+    if dm > 0.0 and ctl.delay_compensation > 0.0:
+        ul = ul + ctl.delay_compensation * min(1.0, dm / (T - dm)) * (ul - X[9])
+    u = gain * ul
+    sp_next = np.zeros(n) if lead.ideal else u + (X[8] - u) * lead._e
+    i_next = X[7] - ctl.ki_n_per_m_s * T * x
+    if d > 0.0:
+        s = ad @ s + np.outer(bd[:, 0], X[9])
+    s = ar @ s + np.outer(br[:, 0], u)
+    return np.vstack([s, est_next, i_next, sp_next, u])
+
+
+def spectral_radius(plant: LinearPlant, ctl: LinearController, gain: float = 1.0) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(loop_matrix(plant, ctl, gain)))))
+
+
+def stable_outer_gain(plants: list[LinearPlant], make_ctl, k_max: float, k_min: float, gain_margin: float) -> float:
+    """Largest k on the grid k_max * 0.96^i (>= k_min) with every plant stable at loop gains 1
+    and gain_margin; 0 if none is. A grid, not a bisection: stability need not be
+    monotonic in k. make_ctl(k) -> LinearController."""
+
+    def ok(k: float) -> bool:
+        c = make_ctl(k)
+        return all(spectral_radius(p, c, g) < 1.0 for p in plants for g in (1.0, gain_margin))
+
+    k = k_max
+    while k > k_min:
+        if ok(k):
+            return k
+        k *= 0.96
+    return 0.0  # none
