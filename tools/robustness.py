@@ -209,15 +209,23 @@ def run_matrix(quick: bool, jobs: int, controllers=None, quiet: bool = False) ->
     cells: list[dict] = []
     t0 = time.perf_counter()
     with Progress(total=len(todo), label="robustness", quiet=quiet) as bar:
+        step = max(1, len(todo) // 20)
+
+        def done(res) -> None:
+            cells.extend(res)
+            bar.advance()
+            # Off a terminal the bar is silent: a line every 5 % for logs.
+            if not quiet and not bar.enabled and int(bar.done) % step == 0:
+                print(f"robustness: {int(bar.done)}/{len(todo)} tasks, {time.perf_counter() - t0:.0f} s", file=sys.stderr,
+                      flush=True)
+
         if jobs <= 1:
             for t in todo:
-                cells.extend(run_cell(t))
-                bar.advance()
+                done(run_cell(t))
         else:
             with mp.get_context("fork" if hasattr(os, "fork") else "spawn").Pool(jobs) as pool:
                 for res in pool.imap_unordered(run_cell, todo, chunksize=1):
-                    cells.extend(res)
-                    bar.advance()
+                    done(res)
     wall = time.perf_counter() - t0
     key = lambda c: (c["controller"], c["case"]["friction_sigma0_n_per_m"], c["case"]["friction_coulomb_n"], c["case"]["name"], c["scenario"])
     cells.sort(key=key)
