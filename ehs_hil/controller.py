@@ -118,13 +118,18 @@ class _Base:
 
     kind = "base"
 
-    def __init__(self, params: SystemParams, period_s: float, velocity_rad_per_s: float | None = None) -> None:
+    def __init__(self, params: SystemParams, period_s: float, velocity_rad_per_s: float | None = None,
+                 feasible_reference: bool = False) -> None:
         if not (period_s > 0 and math.isfinite(period_s)):
             raise ValueError(f"control period must be > 0 s, got {period_s!r}")
         self.params = params
         self.period_s = float(period_s)
         cp, cyl, val = params.controller, params.cylinder, params.valve
-        self.prefilter = Prefilter(cp.prefilter_rad_per_s, period_s, cp.prefilter_order)
+        # The robust laws keep the reference within the axis' force: peak acceleration at most
+        # reference_accel_fraction * Ap (ps - pt) / m (Prefilter, the move's pole latched).
+        a_max = (cp.reference_accel_fraction * cyl.area_cap_m2 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa)
+                 / cyl.mass_kg) if feasible_reference else 0.0
+        self.prefilter = Prefilter(cp.prefilter_rad_per_s, period_s, cp.prefilter_order, a_max)
         wv = cp.velocity_observer_rad_per_s if velocity_rad_per_s is None else velocity_rad_per_s
         self.velocity = VelocityObserver(wv, period_s, cyl.mass_kg)
         self._wv = float(wv)
@@ -239,6 +244,12 @@ class PaperAdaptiveLuGreController(_Base):
         self._z_max = cp.z_bound_factor * self.friction.z_bound()
         self.reset(0.0)
 
+    def _z1_ratio(self) -> float:
+        """z1_injection_gain_ratio, scaled with the velocity observer's bandwidth (the
+        injection is a velocity-error feedback: coarse encoders get less of it)."""
+        cp = self.params.controller
+        return cp.z1_injection_gain_ratio * self.design.velocity_rad_per_s / cp.velocity_observer_rad_per_s
+
     def reset(self, position_m: float) -> None:
         super().reset(position_m)
         self.z0_hat = 0.0
@@ -347,7 +358,8 @@ def force_loop_phase_deg(w: float, loop_delay_s: float, lag_s: float) -> float:
     return -90.0 - math.degrees(w * loop_delay_s + math.atan(w * lag_s))
 
 
-def design_cascade(params: SystemParams, period_s: float, command_delay_s: float | None = None) -> CascadeDesign:
+def design_cascade(params: SystemParams, period_s: float, command_delay_s: float | None = None,
+                   sliding_e2_gain_ratio: float = 0.0) -> CascadeDesign:
     """The tuning procedure, run per plant from the parameter file (docs/controller.md).
 
     1. Inner force loop, after the nonlinear valve inversion an integrator kf/s behind the
@@ -391,7 +403,7 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
         # the largest stable k; if none down to outer_gain_min_fraction of the cap, a slower
         # inner loop (kf x 0.85, up to 6 times) and again
         for _ in range(7):
-            k = _stable_k(params, T, d, kf, min(k_cap, kf / ratio), wv, alpha)
+            k = _stable_k(params, T, d, kf, min(k_cap, kf / ratio), wv, alpha, sliding_e2_gain_ratio)
             if k > 0.0:
                 break
             kf *= 0.85
@@ -404,7 +416,8 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
 
 
 @functools.lru_cache(maxsize=256)
-def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float, wv: float, alpha: float) -> float:
+def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float, wv: float, alpha: float,
+              sliding_e2_gain_ratio: float = 0.0) -> float:
     """The largest k <= k_cap stable on the linearised sampled-data loop (ehs_hil.loop_design)
     with gain margin outer_gain_margin, for the robustness set of plant models: bristles
     stuck (sigma0 x1, x2, /2) or sliding, modelled spool +-20 %, modelled delay +-0.25 ms."""
@@ -423,9 +436,10 @@ def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float,
 
     def make(k: float) -> LinearController:
         ki = m * k**3 / cp.integral_zero_ratio if cp.integral_zero_ratio > 0.0 else 0.0
-        return LinearController(T, m, k, kf, ki, wv, tau, alpha, kq, kh, d, cp.delay_compensation)
+        return LinearController(T, m, k, kf, ki, wv, tau, alpha, kq, kh, d, cp.delay_compensation, sliding_e2_gain_ratio)
 
-    return stable_outer_gain(plants, make, k_cap, cp.outer_gain_min_fraction * k_cap, cp.outer_gain_margin)
+    return stable_outer_gain(plants, make, k_cap, cp.outer_gain_min_fraction * k_cap, cp.outer_gain_margin,
+                             cp.sliding_damping_min)
 
 
 
@@ -452,8 +466,8 @@ class _Cascade(_Base):
     has_integral = True
 
     def __init__(self, params: SystemParams, period_s: float) -> None:
-        self.design = dsg = design_cascade(params, period_s)
-        super().__init__(params, period_s, velocity_rad_per_s=dsg.velocity_rad_per_s)
+        self.design = dsg = design_cascade(params, period_s, sliding_e2_gain_ratio=self._e2_ratio(params))
+        super().__init__(params, period_s, velocity_rad_per_s=dsg.velocity_rad_per_s, feasible_reference=True)
         self._apply_design(dsg)
         self._lead = SpoolLead(dsg.spool_tau_s, dsg.lead_ratio, period_s)
         self._delay_s = params.controller.command_delay_s
@@ -479,7 +493,7 @@ class _Cascade(_Base):
         if not 0.0 <= delay_s < self.period_s:
             raise ValueError(f"controller.command_delay_s must be in [0, period), got {delay_s!r}")
         self._delay_s = float(delay_s)
-        self._apply_design(design_cascade(self.params, self.period_s, delay_s))
+        self._apply_design(design_cascade(self.params, self.period_s, delay_s, self._e2_ratio(self.params)))
 
     @property
     def command_delay_s(self) -> float:
@@ -492,6 +506,11 @@ class _Cascade(_Base):
                  k_per_s=dsg.k_per_s, h_ns_per_m=dsg.h_ns_per_m, ki_n_per_m_s=dsg.ki_n_per_m_s,
                  spool_lead_gain=self._lead.gain, integral_n=self.integral_n)
         return d
+
+    @staticmethod
+    def _e2_ratio(params: SystemParams) -> float:
+        """Extra e2 feedback gain (in units of h) the law adds while sliding (design model)."""
+        return 0.0
 
     # Friction feedforward and its per-period bookkeeping: overridden by the laws.
     def _friction(self, v: float, vd: float, e1: float, e2: float) -> float:
@@ -563,7 +582,8 @@ class StaticFrictionController(_Cascade):
     """Baseline (b): the cascade plus static friction feedforward from the parameter file.
 
     Ff_ff = (Fc + (Fs - Fc) exp(-(vd/vs)^2)) tanh(vd / v_eps) + sigma2 vd on the reference
-    velocity vd (feedforward: it adds no loop gain), v_eps = 1 % of vs. What industry does
+    velocity vd (feedforward: it adds no loop gain), v_eps = static_ff_velocity_eps_m_per_s
+    (1 um/s: a tenth of the slow ramp's speed; vd is smooth, so no chatter). What industry does
     first; the integral action takes what the static model misses.
     """
 
@@ -574,7 +594,7 @@ class StaticFrictionController(_Cascade):
         f = params.friction
         self._fc, self._dfs, self._s2 = f.coulomb_n, f.static_n - f.coulomb_n, f.sigma2_ns_per_m
         self._inv_vs2 = 1.0 / (f.stribeck_velocity_m_per_s**2)
-        self._inv_veps = 1.0 / (0.01 * f.stribeck_velocity_m_per_s)
+        self._inv_veps = 1.0 / params.controller.static_ff_velocity_eps_m_per_s
         self._last_ff = 0.0
 
     def _friction(self, v: float, vd: float, e1: float, e2: float) -> float:
@@ -617,15 +637,22 @@ class AdaptiveLuGreController(_Cascade):
         self._z_max = cp.z_bound_factor * self.friction.z_bound()
         self._leak = cp.adaptation_leak_per_s
         self._dz2 = cp.adaptation_deadzone_quanta * self._k * self._q
-        self._rho_max = cp.z1_injection_gain_ratio * self._h
+        self._rho_max = self._z1_ratio() * self._h
         self._f_cap = cp.static_feedforward_fraction * f.static_n
         self.reset(0.0)
+
 
     def _apply_design(self, dsg: CascadeDesign) -> None:
         super()._apply_design(dsg)
         if hasattr(self, "_q"):
             self._dz2 = self.params.controller.adaptation_deadzone_quanta * self._k * self._q
-            self._rho_max = self.params.controller.z1_injection_gain_ratio * self._h
+            self._rho_max = self._z1_ratio() * self._h
+
+    def _z1_ratio(self) -> float:
+        """z1_injection_gain_ratio, scaled with the velocity observer's bandwidth (the
+        injection is a velocity-error feedback: coarse encoders get less of it)."""
+        cp = self.params.controller
+        return cp.z1_injection_gain_ratio * self.design.velocity_rad_per_s / cp.velocity_observer_rad_per_s
 
     def reset(self, position_m: float) -> None:
         super().reset(position_m)
@@ -754,7 +781,7 @@ class PIDController(_Base):
     kind = "pid"
 
     def __init__(self, params: SystemParams, period_s: float) -> None:
-        super().__init__(params, period_s)
+        super().__init__(params, period_s, feasible_reference=True)
         self.design = d = design_pid(params, period_s)
         self._kp, self._ki, self._kd, self._kff = d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kff_v_s_per_m
         self._q = params.sensors.position_quantum_m

@@ -45,38 +45,85 @@ class Prefilter:
     gain, no overshoot. Order 4 (the default) also makes the jerk continuous: the force
     demand then starts from zero rate instead of jumping, so the valve command does not
     swing from sample to sample after a step.
+
+    With `accel_limit_m_per_s2` > 0 the reference stays feasible for large moves: when the
+    raw setpoint changes, the pole for the move is latched at
+    p_move = min(p, sqrt(a_max / (c A))), A = |setpoint - xd| the distance still to go and
+    c the peak acceleration of the unit-pole step response (0.131 for order 4), so the
+    step's peak acceleration c p^2 A stays below a_max. Small steps and ramps keep p.
     """
 
-    __slots__ = ("_ad", "_bd", "_a_last", "_gain", "_order", "_state", "xd", "vd", "ad", "jd")
+    __slots__ = ("_ad", "_bd", "_a_last", "_gain", "_order", "_state", "xd", "vd", "ad", "jd",
+                 "_p", "_dt", "_amax", "_c", "_cache", "_p_now", "_last_sp")
 
-    def __init__(self, pole_rad_per_s: float, dt_s: float, order: int = 4) -> None:
+    def __init__(self, pole_rad_per_s: float, dt_s: float, order: int = 4, accel_limit_m_per_s2: float = 0.0) -> None:
         if order not in (3, 4):
             raise ValueError("prefilter order must be 3 or 4")
-        p = float(pole_rad_per_s)
         self._order = order
-        self._gain = p**order
-        # Companion form of p^n / (s + p)^n.
-        coeffs = np.poly([-p] * order)[1:]  # s^n + c1 s^(n-1) + ... + cn
-        a = np.zeros((order, order))
-        a[:-1, 1:] = np.eye(order - 1)
-        a[-1, :] = -coeffs[::-1]
-        b = np.zeros((order, 1))
-        b[-1, 0] = p**order
-        ad, bd = zoh(a, b, dt_s)
-        self._ad = tuple(tuple(float(v) for v in row) for row in ad)
-        self._bd = tuple(float(v) for v in bd[:, 0])
-        self._a_last = tuple(float(v) for v in a[-1, :])
+        self._p = float(pole_rad_per_s)
+        self._dt = float(dt_s)
+        self._amax = float(accel_limit_m_per_s2)
+        self._cache: dict = {}
+        self._set_pole(self._p)
+        self._c = self._unit_peak_accel() if self._amax > 0.0 else 0.0
         self.reset(0.0)
+
+    def _set_pole(self, p: float) -> None:
+        m = self._cache.get(p)
+        if m is None:
+            order = self._order
+            coeffs = np.poly([-p] * order)[1:]  # s^n + c1 s^(n-1) + ... + cn (companion form of p^n/(s+p)^n)
+            a = np.zeros((order, order))
+            a[:-1, 1:] = np.eye(order - 1)
+            a[-1, :] = -coeffs[::-1]
+            b = np.zeros((order, 1))
+            b[-1, 0] = p**order
+            ad, bd = zoh(a, b, self._dt)
+            m = self._cache[p] = (
+                tuple(tuple(float(v) for v in row) for row in ad),
+                tuple(float(v) for v in bd[:, 0]),
+                tuple(float(v) for v in a[-1, :]),
+                p**order,
+            )
+        self._ad, self._bd, self._a_last, self._gain = m
+        self._p_now = p
+
+    def _unit_peak_accel(self) -> float:
+        """Peak |d2xd/dt2| of the unit step response over p^2 (order 4: 0.131; order 3: 0.212)."""
+        u = np.linspace(0.0, 12.0, 24001)
+        if self._order == 4:  # d/dt of the impulse response p^4 t^3 e^{-pt} / 6, in units of p^2
+            acc = np.exp(-u) * (3.0 * u**2 - u**3) / 6.0
+        else:  # p^3 t^2 e^{-pt} / 2
+            acc = np.exp(-u) * (2.0 * u - u**2) / 2.0
+        return float(np.max(np.abs(acc)))
+
+    @property
+    def pole_rad_per_s(self) -> float:
+        """The pole in use (the latched move pole with an acceleration limit)."""
+        return self._p_now
 
     def reset(self, position_m: float) -> None:
         self._state = [float(position_m)] + [0.0] * (self._order - 1)
         self.xd, self.vd, self.ad, self.jd = float(position_m), 0.0, 0.0, 0.0
+        self._last_sp = float(position_m)
+        if self._p_now != self._p:
+            self._set_pole(self._p)
 
     def update(self, setpoint_m: float) -> tuple[float, float, float]:
         """Advance one period with the raw setpoint held; returns (xd, dxd, d2xd) after it.
 
         The jerk d3xd/dt3 at that instant (setpoint still held) is left in `jd`.
         """
+        if self._amax > 0.0 and setpoint_m != self._last_sp:
+            self._last_sp = setpoint_m
+            dist = abs(setpoint_m - self._state[0])
+            p = self._p
+            if dist > 0.0:
+                p_move = math.sqrt(self._amax / (self._c * dist))
+                if p_move < p:
+                    p = float(np.round(p_move, 0)) or 1.0  # whole rad/s: a small cache
+            if p != self._p_now:
+                self._set_pole(p)
         st = self._state
         new = [sum(a * x for a, x in zip(row, st)) + b * setpoint_m for row, b in zip(self._ad, self._bd)]
         self._state = new

@@ -49,6 +49,7 @@ class LinearController:
     hydraulic_stiffness_n_per_m: float
     delay_model_s: float = 0.0  # the transport delay the controller corrects for
     delay_compensation: float = 0.0  # gamma: fraction of the average-opening correction
+    sliding_e2_gain_ratio: float = 0.0  # extra -c h e2 while sliding (the robust law's bounded z1 injection)
 
 
 def force_constants(params) -> tuple[float, float]:
@@ -101,7 +102,8 @@ def loop_matrix(plant: LinearPlant, ctl: LinearController, gain: float = 1.0) ->
     est_next = phi @ est + np.outer(gam, fg / ctl.mass_kg)
     k, mm = ctl.k_per_s, ctl.mass_kg
     h = mm * k
-    fd = -h * (vnow + k * x) - mm * k * vnow + X[7]
+    e2_gain = h * (1.0 + (ctl.sliding_e2_gain_ratio if plant.stiffness_n_per_m == 0.0 else 0.0))
+    fd = -e2_gain * (vnow + k * x) - mm * k * vnow + X[7]
     fdot = -ctl.kf_rad_per_s * (fg - fd)
     opening = fdot / ctl.force_rate_per_v + ctl.hydraulic_stiffness_n_per_m / ctl.force_rate_per_v * vnow
     ul = opening if lead.ideal else lead._ga * opening + lead._gs * X[8]
@@ -121,14 +123,30 @@ def spectral_radius(plant: LinearPlant, ctl: LinearController, gain: float = 1.0
     return float(np.max(np.abs(np.linalg.eigvals(loop_matrix(plant, ctl, gain)))))
 
 
-def stable_outer_gain(plants: list[LinearPlant], make_ctl, k_max: float, k_min: float, gain_margin: float) -> float:
+def min_damping(plant: LinearPlant, ctl: LinearController, gain: float = 1.0, min_rad_per_s: float = 20.0) -> float:
+    """Smallest damping ratio -Re(s)/|s| of the closed-loop poles s = ln(z)/T faster than
+    min_rad_per_s (the slow integral pole is left out)."""
+    lam = np.linalg.eigvals(loop_matrix(plant, ctl, gain))
+    lam = lam[np.abs(lam) > 1e-9].astype(complex)
+    s = np.log(lam) / ctl.period_s
+    fast = np.abs(s) > min_rad_per_s
+    if not fast.any():
+        return 1.0
+    return float(np.min(-s.real[fast] / np.abs(s[fast])))
+
+
+def stable_outer_gain(plants: list[LinearPlant], make_ctl, k_max: float, k_min: float, gain_margin: float,
+                      sliding_damping: float = 0.0) -> float:
     """Largest k on the grid k_max * 0.96^i (>= k_min) with every plant stable at loop gains 1
-    and gain_margin; 0 if none is. A grid, not a bisection: stability need not be
-    monotonic in k. make_ctl(k) -> LinearController."""
+    and gain_margin, and the sliding plants (stiffness 0) damped at least `sliding_damping`;
+    0 if none is. A grid, not a bisection: stability need not be monotonic in k.
+    make_ctl(k) -> LinearController."""
 
     def ok(k: float) -> bool:
         c = make_ctl(k)
-        return all(spectral_radius(p, c, g) < 1.0 for p in plants for g in (1.0, gain_margin))
+        if not all(spectral_radius(p, c, g) < 1.0 for p in plants for g in (1.0, gain_margin)):
+            return False
+        return all(min_damping(p, c) >= sliding_damping for p in plants if p.stiffness_n_per_m == 0.0)
 
     k = k_max
     while k > k_min:

@@ -273,6 +273,13 @@ class ControllerParams:
     # Transport delay d (command_delay_s): the command gets gamma * d/(T-d) * (u - u_prev)
     # added, gamma this fraction of the exact average-opening correction (gamma = 1).
     delay_compensation: float = 0.5
+    # Feasible reference (robust laws and pid): the prefilter's peak acceleration stays below
+    # this fraction of Ap (ps - pt) / m (0 = off; the paper law never limits).
+    reference_accel_fraction: float = 0.4
+    # The outer gain search also asks the sliding model's poles for this damping ratio.
+    sliding_damping_min: float = 0.0
+    # static_ff: sign(vd) smoothed as tanh(vd / eps).
+    static_ff_velocity_eps_m_per_s: float = 1e-6
     outer_gain_min_fraction: float = 0.25
 
     def _check(self) -> None:
@@ -301,11 +308,12 @@ class ControllerParams:
             "z1_injection_gain_ratio",
             "outer_gain_min_fraction",
             "static_feedforward_fraction",
+            "static_ff_velocity_eps_m_per_s",
         )
         if not 0.0 <= self.delay_compensation <= 1.0:
             raise ParameterError("controller.delay_compensation must be in [0, 1]")
         _non_negative(self, "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta",
-                      "outer_gain_margin")
+                      "outer_gain_margin", "reference_accel_fraction", "sliding_damping_min")
         if not self.force_loop_phase_margin_deg < 90.0:
             raise ParameterError("controller.force_loop_phase_margin_deg must be in (0, 90)")
         if self.spool_lead_ratio > 1.0:
