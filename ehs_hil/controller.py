@@ -370,12 +370,15 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
        outer_bandwidth_ratio_spool with a modelled spool lag), then the largest k <= k_cap
        for which the linearised sampled-data loop is stable with gain margin
        outer_gain_margin on every model of the robustness set (_stable_k); h = m k.
-    3. Integral action on e1 with its zero at k / integral_zero_ratio: Ki = h k^2 / ratio.
+    3. Integral action on e1 with its zero at k / n, Ki = h k^2 / n, n = integral_ratio():
+       slow on soft seals (overshoot), faster where stiff bristles hold the axis short.
     4. Velocity observer bandwidth reduced for coarse encoders (quantum q).
     """
     cp, val = params.controller, params.valve
     T = float(period_s)
     d = cp.command_delay_s if command_delay_s is None else float(command_delay_s)
+    if not 0.0 <= d < T:
+        raise ValueError(f"controller.command_delay_s must be in [0, period), got {d!r}")
     tau = val.spool_time_constant_s
     alpha = cp.spool_lead_ratio if tau > 0.0 else 1.0
     lag = alpha * tau
@@ -411,8 +414,21 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
             k = cp.outer_gain_min_fraction * min(k_cap, kf / ratio)
         pm = 180.0 + force_loop_phase_deg(kf, eff_delay, lag)
     h = m * k
-    ki = h * k * k / cp.integral_zero_ratio if cp.integral_zero_ratio > 0.0 else 0.0
+    n_i = integral_ratio(params, k)
+    ki = h * k * k / n_i if n_i > 0.0 else 0.0
     return CascadeDesign(T, delay, tau, alpha, eff_delay, kf, pm, k, h, ki, cp.integral_limit_n, wv, q)
+
+
+def integral_ratio(params: SystemParams, k: float) -> float:
+    """n in Ki = h k^2 / n: integral_zero_ratio / (1 + sigma0 / (h k)), at least
+    integral_zero_ratio_min. A soft seal (sigma0 << h k: the paper's, 0.026) keeps the slow
+    integral its overshoot needs; stiff bristles (sigma0 > h k) hold the axis short of the
+    target until the integral has built the breakaway force, so they get a faster one."""
+    cp = params.controller
+    if cp.integral_zero_ratio <= 0.0:
+        return 0.0
+    hk = params.cylinder.mass_kg * k * k
+    return max(cp.integral_zero_ratio_min, cp.integral_zero_ratio / (1.0 + params.friction.sigma0_n_per_m / hk))
 
 
 @functools.lru_cache(maxsize=256)
@@ -435,7 +451,8 @@ def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float,
     plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
 
     def make(k: float) -> LinearController:
-        ki = m * k**3 / cp.integral_zero_ratio if cp.integral_zero_ratio > 0.0 else 0.0
+        n_i = integral_ratio(params, k)
+        ki = m * k**3 / n_i if n_i > 0.0 else 0.0
         return LinearController(T, m, k, kf, ki, wv, tau, alpha, kq, kh, d, cp.delay_compensation, sliding_e2_gain_ratio)
 
     return stable_outer_gain(plants, make, k_cap, cp.outer_gain_min_fraction * k_cap, cp.outer_gain_margin,

@@ -250,6 +250,7 @@ class ControllerParams:
     # Integral action: zero at k / integral_zero_ratio, i.e. Ki = h k^2 / ratio (N/(m s));
     # clamped to +-integral_limit_n and frozen while the command saturates.
     integral_zero_ratio: float = 35.0
+    integral_zero_ratio_min: float = 15.0  # the stiff-seal end (controller.integral_ratio)
     integral_limit_n: float = 2000.0
     # Adaptation of the robust law: tighter projection, sigma-modification (leak towards
     # nominal, 1/s), dead zone on e2 of adaptation_deadzone_quanta encoder quanta times k.
@@ -301,6 +302,7 @@ class ControllerParams:
             "spool_lead_ratio",
             "outer_bandwidth_ratio",
             "outer_bandwidth_ratio_spool",
+            "integral_zero_ratio_min",
             "integral_limit_n",
             "robust_lower_factor",
             "robust_upper_factor",
