@@ -428,7 +428,13 @@ def integral_ratio(params: SystemParams, k: float) -> float:
     if cp.integral_zero_ratio <= 0.0:
         return 0.0
     hk = params.cylinder.mass_kg * k * k
-    return max(cp.integral_zero_ratio_min, cp.integral_zero_ratio / (1.0 + params.friction.sigma0_n_per_m / hk))
+    # the floor rises with a coarse encoder (observer bandwidth w_v below w0): a quantised
+    # error must not drive a fast integral into hunting (measured: 140 um p-p at rest at
+    # sigma0 = 1e8 with 1 um and n = 15)
+    q = params.sensors.position_quantum_m
+    slow = math.sqrt(q / cp.velocity_reference_quantum_m) if q > cp.velocity_reference_quantum_m else 1.0
+    floor = min(cp.integral_zero_ratio, cp.integral_zero_ratio_min * slow)
+    return max(floor, cp.integral_zero_ratio / (1.0 + params.friction.sigma0_n_per_m / hk))
 
 
 @functools.lru_cache(maxsize=256)

@@ -18,7 +18,9 @@ Prints one JSON object:
   batch                     `simulate_batch` of the step scenario with N = 1, 16, 64, 256
                             members (plants with friction +-30 %, mass +-20 %): wall time,
                             aggregate real-time multiple N * simulated s / wall s, and its
-                            ratio to the scalar closed loop's factor
+                            ratio to the scalar closed loop's factor; for the compensated
+                            law (a loop of scalar controllers in batch) and, as
+                            batch_numpy_paper, the paper law (numpy batch controller)
 
 Timing: time.perf_counter, gc disabled inside timing loops, medians over repeats. No
 assertions on timing: the figures are reported, not judged. `--quick` for a fast run.
@@ -42,8 +44,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from ehs_hil import scenarios  # noqa: E402
-from ehs_hil.batch import simulate_batch  # noqa: E402
-from ehs_hil.controller import CONTROLLER_KINDS, Measurement, make_controller  # noqa: E402
+from ehs_hil.batch import make_batch_controller, simulate_batch  # noqa: E402
+from ehs_hil.controller import Measurement, controller_names, make_controller  # noqa: E402
 from ehs_hil.metrics import json_safe  # noqa: E402
 from ehs_hil.params import SystemParams  # noqa: E402
 from ehs_hil.simulation import DEFAULT_PERIOD_S, simulate  # noqa: E402
@@ -98,7 +100,7 @@ def bench_controller(calls: int, repeats: int, warmup: int) -> dict:
     overhead = _timer_overhead_s()
     out = {"calls_per_repeat": calls, "repeats": repeats, "timer_overhead_us": overhead * 1e6}
     pc = time.perf_counter
-    for kind in CONTROLLER_KINDS:
+    for kind in controller_names():
         meas, sps = _recorded_inputs(kind, params, calls)
         ctl = make_controller(kind, params, PERIOD)
         upd = ctl.update
@@ -223,7 +225,7 @@ def _sweep_params(n: int, seed: int = 2024) -> list[SystemParams]:
     return out
 
 
-def bench_batch(sizes, repeats: int, scalar_factor: float) -> dict:
+def bench_batch(sizes, repeats: int, scalar_factor: float, controller: str = "compensated") -> dict:
     sc = scenarios.step()
     base = SystemParams()
     rows = []
@@ -235,7 +237,7 @@ def bench_batch(sizes, repeats: int, scalar_factor: float) -> dict:
         for _ in range(repeats):
             with _NoGC():
                 t0 = pc()
-                res = simulate_batch(sc, "compensated", ctls, plant_params_list=plants)
+                res = simulate_batch(sc, controller, ctls, plant_params_list=plants)
                 walls.append(pc() - t0)
         wall = statistics.median(walls)
         agg = n * sc.duration_s / wall
@@ -250,7 +252,8 @@ def bench_batch(sizes, repeats: int, scalar_factor: float) -> dict:
         )
     return {
         "scenario": sc.describe(),
-        "controller": "compensated",
+        "controller": controller,
+        "controller_batch_mode": type(make_batch_controller(controller, [base], 1e-3)).__name__,
         "includes": "setup, closed loop, full traces and per-member metrics",
         "scalar_loop_realtime_factor": scalar_factor,
         "sizes": rows,
@@ -273,7 +276,11 @@ def main(argv=None) -> int:
     result["plant_realtime_factor"] = plant
     result["internal_step_convergence"] = bench_convergence(ramp_s=3.0 if q else 10.0)
     sizes = (1, 16, 64, 256) if q else (1, 16, 64, 256, 1024)
-    result["batch"] = bench_batch(sizes, repeats=1 if q else 3, scalar_factor=plant["closed_loop_simulate"]["median"])
+    factor = plant["closed_loop_simulate"]["median"]
+    # compensated runs as a loop of scalar controllers in batch (ehs_hil/batch.py); the paper
+    # law has the numpy restatement
+    result["batch"] = bench_batch(sizes, repeats=1 if q else 3, scalar_factor=factor, controller="compensated")
+    result["batch_numpy_paper"] = bench_batch(sizes, repeats=1 if q else 3, scalar_factor=factor, controller="paper")
     print(json.dumps(json_safe(result), indent=2))
     return 0
 
