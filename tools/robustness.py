@@ -201,12 +201,28 @@ def tasks(quick: bool, controllers) -> list[tuple]:
     return [(r, case, c, False) for r in rows() for case in all_cases for c in controllers]
 
 
+def source_state() -> dict:
+    """The commit the matrix ran on, and whether the tree had uncommitted changes."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": head or None, "dirty": bool(dirty), "modified": dirty.splitlines() if dirty else []}
+
+
 def run_matrix(quick: bool, jobs: int, controllers=None, quiet: bool = False) -> dict:
     controllers = tuple(controllers or controller_names())
+    source = source_state()
     todo = tasks(quick, controllers)
     # Heaviest first (stiff friction rows integrate with many sub-steps) for a balanced pool.
     todo.sort(key=lambda t: -t[0]["sigma0_n_per_m"])
     cells: list[dict] = []
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     t0 = time.perf_counter()
     with Progress(total=len(todo), label="robustness", quiet=quiet) as bar:
         step = max(1, len(todo) // 20)
@@ -232,6 +248,8 @@ def run_matrix(quick: bool, jobs: int, controllers=None, quiet: bool = False) ->
     return {
         "schema": "ehs-hil/robustness/1",
         "quick": quick,
+        "source": source,
+        "started_utc": started,
         "period_s": PERIOD_S,
         "controllers": list(controllers),
         "scenarios": {k: make(quick).describe() for k, make in SCENARIOS.items()},
