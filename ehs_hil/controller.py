@@ -496,6 +496,7 @@ class _Cascade(_Base):
         self._delay_s = params.controller.command_delay_s
         self._q = dsg.position_quantum_m
         self.integral_n = 0.0
+        self._u_prev = 0.0
 
     def _apply_design(self, dsg: CascadeDesign) -> None:
         self.design = dsg
