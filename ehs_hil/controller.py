@@ -359,7 +359,7 @@ def force_loop_phase_deg(w: float, loop_delay_s: float, lag_s: float) -> float:
 
 
 def design_cascade(params: SystemParams, period_s: float, command_delay_s: float | None = None,
-                   sliding_e2_gain_ratio: float = 0.0) -> CascadeDesign:
+                   sliding_e2_gain_ratio: float = 0.0, k_max: float | None = None) -> CascadeDesign:
     """The tuning procedure, run per plant from the parameter file (docs/controller.md).
 
     1. Inner force loop, after the nonlinear valve inversion an integrator kf/s behind the
@@ -402,7 +402,11 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
     if q > cp.velocity_reference_quantum_m:
         wv *= math.sqrt(cp.velocity_reference_quantum_m / q)
     k = k_cap
-    if cp.outer_gain_margin > 0.0:
+    if k_max is not None:
+        # cheap re-design (real time, a new delay estimate): no search, k never above the
+        # searched one
+        k = min(k_cap, k_max)
+    elif cp.outer_gain_margin > 0.0:
         # the largest stable k; if none down to outer_gain_min_fraction of the cap, a slower
         # inner loop (kf x 0.85, up to 6 times) and again
         for _ in range(7):
@@ -450,7 +454,8 @@ def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float,
     kq, kh = force_constants(params)
     tau = params.valve.spool_time_constant_s
     taus = (tau,) if tau <= 0.0 else (0.8 * tau, 1.2 * tau)
-    delays = (d,) if d <= 0.0 else tuple(sorted({max(0.0, d - 2.5e-4), d, min(0.95 * T, d + 2.5e-4)}))
+    e = cp.delay_error_s
+    delays = (d,) if d <= 0.0 else tuple(sorted({max(0.0, d - e), d, min(0.95 * T, d + e)}))
     frictions = [(s0, f.sigma1_ns_per_m + f.sigma2_ns_per_m) for s0 in (f.sigma0_n_per_m, 2.0 * f.sigma0_n_per_m,
                                                                         0.5 * f.sigma0_n_per_m)]
     frictions.append((0.0, f.sigma2_ns_per_m))
@@ -494,6 +499,7 @@ class _Cascade(_Base):
         self._apply_design(dsg)
         self._lead = SpoolLead(dsg.spool_tau_s, dsg.lead_ratio, period_s)
         self._delay_s = params.controller.command_delay_s
+        self._k_searched = dsg.k_per_s
         self._q = dsg.position_quantum_m
         self.integral_n = 0.0
         self._u_prev = 0.0
@@ -517,7 +523,11 @@ class _Cascade(_Base):
         if not 0.0 <= delay_s < self.period_s:
             raise ValueError(f"controller.command_delay_s must be in [0, period), got {delay_s!r}")
         self._delay_s = float(delay_s)
-        self._apply_design(design_cascade(self.params, self.period_s, delay_s, self._e2_ratio(self.params)))
+        # No sampled-data search here: it takes tens of milliseconds and this runs inside the
+        # real-time loop. kf follows the new delay (phase-margin rule); k stays at most the
+        # value searched for the configured delay.
+        self._apply_design(design_cascade(self.params, self.period_s, delay_s, self._e2_ratio(self.params),
+                                          k_max=self._k_searched))
 
     @property
     def command_delay_s(self) -> float:

@@ -274,6 +274,9 @@ class ControllerParams:
     # Transport delay d (command_delay_s): the command gets gamma * d/(T-d) * (u - u_prev)
     # added, gamma this fraction of the exact average-opening correction (gamma = 1).
     delay_compensation: float = 0.5
+    # The outer gain search covers the modelled delay +- this error (0.25 ms: every
+    # +-0.25 ms case stable but 3 ms slower with a matched delay; 0.15 ms: at most 0.068 s).
+    delay_error_s: float = 1.5e-4
     # Feasible reference (robust laws and pid): the prefilter's peak acceleration stays below
     # this fraction of Ap (ps - pt) / m (0 = off; the paper law never limits).
     reference_accel_fraction: float = 0.4
@@ -315,7 +318,7 @@ class ControllerParams:
         if not 0.0 <= self.delay_compensation <= 1.0:
             raise ParameterError("controller.delay_compensation must be in [0, 1]")
         _non_negative(self, "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta",
-                      "outer_gain_margin", "reference_accel_fraction", "sliding_damping_min")
+                      "outer_gain_margin", "reference_accel_fraction", "sliding_damping_min", "delay_error_s")
         if not self.force_loop_phase_margin_deg < 90.0:
             raise ParameterError("controller.force_loop_phase_margin_deg must be in (0, 90)")
         if self.spool_lead_ratio > 1.0:
