@@ -446,7 +446,7 @@ def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float,
               sliding_e2_gain_ratio: float = 0.0) -> float:
     """The largest k <= k_cap stable on the linearised sampled-data loop (ehs_hil.loop_design)
     with gain margin outer_gain_margin, for the robustness set of plant models: bristles
-    stuck (sigma0 x1, x2, /2) or sliding, modelled spool +-20 %, modelled delay +-0.25 ms."""
+    stuck (sigma0 x1, x2, /2) or sliding, modelled spool +-20 %, modelled delay +-delay_error_s."""
     from .loop_design import LinearController, LinearPlant, force_constants, stable_outer_gain
 
     cp, f = params.controller, params.friction

@@ -6,7 +6,7 @@ damping or free sliding, chamber force dynamics, first-order spool, transport de
 and the controller exactly as discretised (extended-state velocity observer, outer law,
 inner force loop by inversion, spool lead, integral action) -- is stable with a gain margin,
 for every model variant in a robustness set (stuck and sliding bristles, sigma0 x2 and /2,
-spool time constant +-20 %). docs/controller.md, "Design procedure".
+spool time constant +-20 %, modelled delay +- delay_error_s). docs/controller.md, "Design procedure".
 
 The model is linear: it says nothing of stick-slip or saturation; it is what keeps the fast,
 lightly damped presliding mode sqrt(sigma0/m) (220 Hz at sigma0 = 1e8 N/m) out of the loop.
