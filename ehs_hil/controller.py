@@ -28,7 +28,7 @@ from typing import Any
 from .filters import Prefilter, SpoolLead, VelocityObserver
 from .friction import LuGre
 from .hydraulics import regularised_sqrt
-from .params import SystemParams
+from .params import FrictionParams, SystemParams
 
 from .control_registry import controller_names, make_controller as _registry_make, register_controller
 
@@ -635,6 +635,9 @@ class StaticFrictionController(_Cascade):
         return (self._fc + self._dfs * math.exp(-vd * vd * self._inv_vs2)) * math.tanh(vd * self._inv_veps) + self._s2 * vd
 
 
+_PAPER_FRICTION = FrictionParams()
+
+
 class AdaptiveLuGreController(_Cascade):
     """Robust dual-observer adaptive LuGre compensator (docs/controller.md, "Equations").
 
@@ -662,10 +665,16 @@ class AdaptiveLuGreController(_Cascade):
         self.compensate = True
         cp = params.controller
         self.friction = LuGre(params.friction)
-        self._g0, self._g1, self._gb = cp.gamma0, cp.gamma1, cp.gamma_beta
         f = params.friction
         nominal = (f.sigma0_n_per_m, f.sigma1_ns_per_m, f.sigma1_ns_per_m + f.sigma2_ns_per_m)
         self._nominal = nominal
+        # Normalised adaptation: gamma_i (theta_i / theta_i,paper)^2, so the relative rate
+        # theta_i'/theta_i does not depend on the seal (the gains were chosen on the
+        # paper's sigma0 = 1.2e5; at 1e8 the raw gains would adapt 7e5 times slower).
+        ref = _PAPER_FRICTION
+        refs = (ref.sigma0_n_per_m, ref.sigma1_ns_per_m, ref.sigma1_ns_per_m + ref.sigma2_ns_per_m)
+        scale = [(n / r) ** 2 if cp.normalised_adaptation else 1.0 for n, r in zip(nominal, refs)]
+        self._g0, self._g1, self._gb = cp.gamma0 * scale[0], cp.gamma1 * scale[1], cp.gamma_beta * scale[2]
         self._lo = tuple(cp.robust_lower_factor * n for n in nominal)
         self._hi = tuple(cp.robust_upper_factor * n for n in nominal)
         self._z_max = cp.z_bound_factor * self.friction.z_bound()

@@ -257,6 +257,9 @@ class ControllerParams:
     robust_lower_factor: float = 0.5
     robust_upper_factor: float = 2.0
     adaptation_leak_per_s: float = 0.5
+    # Robust law: gamma_i scaled by (nominal_i / paper nominal_i)^2 (seal-independent rates).
+    # Off: measured no better on the stiff cells (1e8 with 2.5 ms spool: 6.9 % instead of 0.1 %).
+    normalised_adaptation: bool = False
     adaptation_deadzone_quanta: float = 2.0
     # Velocity observer sized for the encoder: bandwidth w = min(velocity_observer_rad_per_s,
     # velocity_observer_rad_per_s * (velocity_reference_quantum_m / q)^0.5), q the sensors'
