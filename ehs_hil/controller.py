@@ -362,6 +362,10 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
                    sliding_e2_gain_ratio: float = 0.0, k_max: float | None = None) -> CascadeDesign:
     """The tuning procedure, run per plant from the parameter file (docs/controller.md).
 
+    `sliding_e2_gain_ratio`: extra e2 feedback (units of h) put into the sliding design
+    model (the z1 injection's); 0 by default (measured: it slowed the paper case).
+    `k_max`: skip the search, k = min(cap, k_max) (the cheap real-time re-design).
+
     1. Inner force loop, after the nonlinear valve inversion an integrator kf/s behind the
        hold (T/2), the modelled transport delay d and what the spool lead leaves of the spool
        lag (alpha tau): kf is the crossover with the asked phase margin (bisection), capped
@@ -494,7 +498,7 @@ class _Cascade(_Base):
     has_integral = True
 
     def __init__(self, params: SystemParams, period_s: float) -> None:
-        self.design = dsg = design_cascade(params, period_s, sliding_e2_gain_ratio=self._e2_ratio(params))
+        self.design = dsg = design_cascade(params, period_s)
         super().__init__(params, period_s, velocity_rad_per_s=dsg.velocity_rad_per_s, feasible_reference=True)
         self._apply_design(dsg)
         self._lead = SpoolLead(dsg.spool_tau_s, dsg.lead_ratio, period_s)
@@ -526,8 +530,7 @@ class _Cascade(_Base):
         # No sampled-data search here: it takes tens of milliseconds and this runs inside the
         # real-time loop. kf follows the new delay (phase-margin rule); k stays at most the
         # value searched for the configured delay.
-        self._apply_design(design_cascade(self.params, self.period_s, delay_s, self._e2_ratio(self.params),
-                                          k_max=self._k_searched))
+        self._apply_design(design_cascade(self.params, self.period_s, delay_s, k_max=self._k_searched))
 
     @property
     def command_delay_s(self) -> float:
@@ -540,11 +543,6 @@ class _Cascade(_Base):
                  k_per_s=dsg.k_per_s, h_ns_per_m=dsg.h_ns_per_m, ki_n_per_m_s=dsg.ki_n_per_m_s,
                  spool_lead_gain=self._lead.gain, integral_n=self.integral_n)
         return d
-
-    @staticmethod
-    def _e2_ratio(params: SystemParams) -> float:
-        """Extra e2 feedback gain (in units of h) the law adds while sliding (design model)."""
-        return 0.0
 
     # Friction feedforward and its per-period bookkeeping: overridden by the laws.
     def _friction(self, v: float, vd: float, e1: float, e2: float) -> float:
