@@ -215,7 +215,7 @@ def source_state() -> dict:
     return {"commit": head or None, "dirty": bool(dirty), "modified": dirty.splitlines() if dirty else []}
 
 
-def run_matrix(quick: bool, jobs: int, controllers=None, quiet: bool = False) -> dict:
+def run_matrix(quick: bool, jobs: int, controllers=None, quiet: bool = False, partial_path: str | None = None) -> dict:
     controllers = tuple(controllers or controller_names())
     source = source_state()
     todo = tasks(quick, controllers)
@@ -231,9 +231,14 @@ def run_matrix(quick: bool, jobs: int, controllers=None, quiet: bool = False) ->
             cells.extend(res)
             bar.advance()
             # Off a terminal the bar is silent: a line every 5 % for logs.
-            if not quiet and not bar.enabled and int(bar.done) % step == 0:
-                print(f"robustness: {int(bar.done)}/{len(todo)} tasks, {time.perf_counter() - t0:.0f} s", file=sys.stderr,
-                      flush=True)
+            if int(bar.done) % step == 0:
+                if not quiet and not bar.enabled:
+                    print(f"robustness: {int(bar.done)}/{len(todo)} tasks, {time.perf_counter() - t0:.0f} s",
+                          file=sys.stderr, flush=True)
+                if partial_path:  # what is done so far, in case the run is cut short
+                    part = {"schema": "ehs-hil/robustness/1", "partial": True, "tasks_done": int(bar.done),
+                            "tasks": len(todo), "source": source, "started_utc": started, "cells": cells}
+                    Path(partial_path).write_text(json.dumps(json_safe(part)) + "\n")
 
         if jobs <= 1:
             for t in todo:
@@ -408,7 +413,12 @@ def main(argv=None) -> int:
         if c not in known:
             print(f"robustness: unknown controller {c!r} (known: {', '.join(known)})", file=sys.stderr)
             return 2
-    doc = json_safe(run_matrix(args.quick, args.jobs, args.controller, args.quiet))
+    partial = (args.json[: -len(".json")] if args.json.endswith(".json") else args.json) + ".partial.json" if args.json else None
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    doc = json_safe(run_matrix(args.quick, args.jobs, args.controller, args.quiet, partial_path=partial))
+    if partial:
+        Path(partial).unlink(missing_ok=True)
     text = json.dumps(doc, indent=1)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
