@@ -119,7 +119,7 @@ class _Base:
     kind = "base"
 
     def __init__(self, params: SystemParams, period_s: float, velocity_rad_per_s: float | None = None,
-                 feasible_reference: bool = False) -> None:
+                 feasible_reference: bool = False, prefilter_rad_per_s: float | None = None) -> None:
         if not (period_s > 0 and math.isfinite(period_s)):
             raise ValueError(f"control period must be > 0 s, got {period_s!r}")
         self.params = params
@@ -129,7 +129,8 @@ class _Base:
         # reference_accel_fraction * Ap (ps - pt) / m (Prefilter, the move's pole latched).
         a_max = (cp.reference_accel_fraction * cyl.area_cap_m2 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa)
                  / cyl.mass_kg) if feasible_reference else 0.0
-        self.prefilter = Prefilter(cp.prefilter_rad_per_s, period_s, cp.prefilter_order, a_max)
+        p = cp.prefilter_rad_per_s if prefilter_rad_per_s is None else prefilter_rad_per_s
+        self.prefilter = Prefilter(p, period_s, cp.prefilter_order, a_max)
         wv = cp.velocity_observer_rad_per_s if velocity_rad_per_s is None else velocity_rad_per_s
         self.velocity = VelocityObserver(wv, period_s, cyl.mass_kg)
         self._wv = float(wv)
@@ -499,7 +500,12 @@ class _Cascade(_Base):
 
     def __init__(self, params: SystemParams, period_s: float) -> None:
         self.design = dsg = design_cascade(params, period_s)
-        super().__init__(params, period_s, velocity_rad_per_s=dsg.velocity_rad_per_s, feasible_reference=True)
+        # the reference no faster than the loop can follow: p <= prefilter_k_ratio * k
+        cp = params.controller
+        p = cp.prefilter_rad_per_s if cp.prefilter_k_ratio <= 0.0 else min(cp.prefilter_rad_per_s,
+                                                                           cp.prefilter_k_ratio * dsg.k_per_s)
+        super().__init__(params, period_s, velocity_rad_per_s=dsg.velocity_rad_per_s, feasible_reference=True,
+                         prefilter_rad_per_s=p)
         self._apply_design(dsg)
         self._lead = SpoolLead(dsg.spool_tau_s, dsg.lead_ratio, period_s)
         self._delay_s = params.controller.command_delay_s
