@@ -502,8 +502,9 @@ class _Cascade(_Base):
         self.design = dsg = design_cascade(params, period_s)
         # the reference no faster than the loop can follow: p <= prefilter_k_ratio * k
         cp = params.controller
-        p = cp.prefilter_rad_per_s if cp.prefilter_k_ratio <= 0.0 else min(cp.prefilter_rad_per_s,
-                                                                           cp.prefilter_k_ratio * dsg.k_per_s)
+        p = cp.prefilter_rad_per_s
+        if cp.prefilter_k_ratio > 0.0 and dsg.spool_tau_s >= cp.prefilter_k_ratio_min_spool_s:
+            p = min(p, cp.prefilter_k_ratio * dsg.k_per_s)
         super().__init__(params, period_s, velocity_rad_per_s=dsg.velocity_rad_per_s, feasible_reference=True,
                          prefilter_rad_per_s=p)
         self._apply_design(dsg)

@@ -223,10 +223,13 @@ class ControllerParams:
     # Reference prefilter: critically damped, all poles at -prefilter_rad_per_s, order 3 or 4.
     prefilter_rad_per_s: float = 350.0
     prefilter_order: int = 4
-    # Robust laws: the prefilter pole is at most this times the designed k (0 = off): a
-    # reference faster than the loop winds the integral up during the move (5 ms spool).
-    # 1.5 cost 5-10 ms on the 2.5 ms spool cells; 2 leaves every k >= 175 1/s untouched.
+    # Robust laws, slow valves (modelled spool lag >= prefilter_k_ratio_min_spool_s): the
+    # prefilter pole is at most prefilter_k_ratio times the designed k (0 = off). A reference
+    # faster than the loop winds the integral up during the move; measured: with 5 ms the
+    # 1 mm step settles in 0.04-0.08 s on sigma0 <= 1e7 instead of not at all, while with
+    # 1-2.5 ms the slower reference cost more than it gave (1e8: 0.039 -> 0.047 s).
     prefilter_k_ratio: float = 2.0
+    prefilter_k_ratio_min_spool_s: float = 4e-3
     # PID baseline (parallel form, derivative on the velocity estimate). Gains from
     # tools/tune_pid.py: the best 2 % settling on the 1 mm step has Ki = Kd = 0 -- the
     # valve already integrates (it is a velocity source) and integral action only makes
@@ -324,7 +327,7 @@ class ControllerParams:
         )
         if not 0.0 <= self.delay_compensation <= 1.0:
             raise ParameterError("controller.delay_compensation must be in [0, 1]")
-        _non_negative(self, "prefilter_k_ratio", "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta",
+        _non_negative(self, "prefilter_k_ratio", "prefilter_k_ratio_min_spool_s", "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta",
                       "outer_gain_margin", "reference_accel_fraction", "sliding_damping_min", "delay_error_s")
         if not self.force_loop_phase_margin_deg < 90.0:
             raise ParameterError("controller.force_loop_phase_margin_deg must be in (0, 90)")
