@@ -51,6 +51,15 @@ class SimulationError(ArithmeticError):
     stopped there, and no metrics are computed from it."""
 
 
+class SimulationAborted(RuntimeError):
+    """The run was stopped because the error passed `abort_error_m` (a runaway): it is
+    unstable, and its truncated record gives no metrics."""
+
+    def __init__(self, message: str, t_s: float, error_m: float) -> None:
+        super().__init__(message)
+        self.t_s, self.error_m = t_s, error_m
+
+
 @dataclass
 class SimulationResult:
     scenario: Scenario
@@ -112,6 +121,7 @@ def simulate(
     internal_dt_s: float | None = None,
     command_delay_s: float | None = None,
     delay_jitter_s: float | None = None,
+    abort_error_m: float | None = None,
 ) -> SimulationResult:
     """Run one scenario in process.
 
@@ -123,7 +133,9 @@ def simulate(
     allowed, also longer than the period (DelayLine).
 
     A NaN or infinite value in the plant state or the controller's output raises
-    SimulationError (never metrics of a broken trace).
+    SimulationError (never metrics of a broken trace). `abort_error_m`: stop with
+    SimulationAborted as soon as |true position - setpoint| exceeds it (sweeps use it to
+    cut runaways short: a diverging loop on a stiff seal costs hundreds of sub-steps a period).
     """
     # Local import keeps the dependency direction: ehs_hil's core never imports sim_target;
     # only this composition module does.
@@ -177,6 +189,10 @@ def simulate(
             raise SimulationError(f"{controller} / {scenario.name}: non-finite {', '.join(bad)} at t = {t:.6g} s; run stopped")
         for col, value in zip(col_list, row):
             col[k] = value
+        if abort_error_m is not None and abs(st.position_m - r) > abort_error_m:
+            raise SimulationAborted(
+                f"{controller} / {scenario.name}: |x - r| = {abs(st.position_m - r):.3g} m > {abort_error_m:g} m at t = {t:.6g} s; "
+                "run stopped (runaway)", t, abs(st.position_m - r))
         try:
             if line is None:
                 plant.step(out.command_v, period_s)

@@ -154,7 +154,7 @@ def build(row: dict, case: dict) -> tuple[SystemParams, SystemParams, dict]:
 
 def run_cell(task: tuple) -> list[dict]:
     """All scenarios of one (row, case, controller): a list of cells."""
-    from ehs_hil.simulation import SimulationError, simulate
+    from ehs_hil.simulation import SimulationAborted, SimulationError, simulate
 
     row, case, controller, quick = task
     ctl, plant, notes = build(row, case)
@@ -163,17 +163,20 @@ def run_cell(task: tuple) -> list[dict]:
     for sc_name, make in SCENARIOS.items():
         sc = make(quick)
         cell = {"controller": controller, "case": dict(case_doc), "scenario": sc_name}
+        # A runaway is cut short: 5 times the largest excursion the scenario asks for, at least 5 mm.
+        excursion = abs(sc.step_amplitude_m) if sc.name == "step" else abs(sc.ramp_rate_m_per_s) * sc.duration_s
+        abort = max(5.0 * excursion, 5e-3)
         t0 = time.perf_counter()
         try:
             try:
-                res = simulate(sc, controller, ctl, plant_params=plant, period_s=PERIOD_S)
+                res = simulate(sc, controller, ctl, plant_params=plant, period_s=PERIOD_S, abort_error_m=abort)
             except ValueError as exc:
                 if "modelled_delay_s" not in notes or "delay" not in str(exc):
                     raise
                 used = min(notes["modelled_delay_s"], 0.999 * PERIOD_S)
                 cell["case"]["modelled_delay_used_s"] = used
                 res = simulate(sc, controller, ctl.replace(controller__command_delay_s=used), plant_params=plant,
-                               period_s=PERIOD_S)
+                               period_s=PERIOD_S, abort_error_m=abort)
             q = res.quality
             cell.update(res.metrics)
             cell.update(
@@ -188,6 +191,9 @@ def run_cell(task: tuple) -> list[dict]:
             )
         except SimulationError as exc:
             cell.update(stable=False, limit_cycle=False, diverged=True, quality="not finite", error=str(exc))
+        except SimulationAborted as exc:
+            cell.update(stable=False, limit_cycle=False, diverged=True, quality=f"runaway at t = {exc.t_s:.3g} s",
+                        error=str(exc))
         cell["wall_s"] = time.perf_counter() - t0
         out.append(cell)
     return out
