@@ -303,3 +303,13 @@ def test_run_over_the_bus_reports_quality_and_exits_3(tmp_path):
         assert run.returncode == 0, (out, err)
     finally:
         assert stop_process(target) == 0, log.read_text()
+
+
+def test_abort_error_stops_a_runaway_early():
+    from ehs_hil.simulation import SimulationAborted
+
+    sc = scenarios.step(duration_s=0.3)
+    with pytest.raises(SimulationAborted) as info:
+        simulate(sc, "uncompensated", P, abort_error_m=0.5e-3)  # the 1 mm step's own error at t = 0
+    assert info.value.t_s == 0.0 and info.value.error_m == pytest.approx(1e-3)
+    assert simulate(sc, "uncompensated", P, abort_error_m=5e-3).metrics  # a sound run is not cut

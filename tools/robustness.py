@@ -25,8 +25,9 @@ to just below the period and the cell says so (`case.modelled_delay_used_s`).
 
 Each cell: controller, case (dict of what was varied, friction row included), scenario,
 the metrics of docs/metrics.md, `stable` and `limit_cycle` (ehs_hil.quality: over the
-last 0.2 s), the quality summary; a run that turned NaN/inf is `stable: false` with
-`error`. Cells run in a process pool (--jobs, default 2 = both cores).
+last 0.2 s), the quality summary; a run that turned NaN/inf, or ran away (|x - r| above
+5 times the scenario's excursion and at least 5 mm: cut short, no metrics), is
+`stable: false`, `diverged: true`, with `error`. Cells run in a process pool (--jobs, default 2 = both cores).
 
     python3 tools/robustness.py --quick --json out/robustness-quick.json   # ~1-2 minutes
     python3 tools/robustness.py --json out/robustness.json --png docs/robustness.png \
