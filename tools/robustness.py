@@ -354,6 +354,63 @@ def _fmt(v, scale=1.0, digits=3) -> str:
     return f"{v * scale:.{digits}g}"
 
 
+def _num(v) -> float:
+    return math.nan if v is None else float(v)
+
+
+def acceptance(doc: dict, controller: str = "compensated") -> list[dict]:
+    """The issue's "what it must show" checks that the matrix can decide, for one controller.
+
+    Baselines for the ramp ratio: every other controller except "paper" (the old law).
+    Each entry: criterion, cells checked, cells failing, passed, and up to three failures.
+    """
+    cells = [c for c in doc["cells"] if c["controller"] == controller]
+    if not cells:
+        return []
+    out = []
+
+    def check(name, sel, ok):
+        chosen = [c for c in cells if sel(c)]
+        bad = [c for c in chosen if not ok(c)]
+        out.append({"criterion": name, "checked": len(chosen), "failing": len(bad), "passed": (not bad) if chosen else None,
+                    "examples": [f"{_row_label(c['case'])} / {c['case']['name']} / {c['scenario']}: {c.get('quality')}, "
+                                 f"settle {_fmt(c.get('settling_time_s'))} s, OS {_fmt(c.get('overshoot_pct'))} %"
+                                 for c in bad[:3]]})
+
+    matched_lag = {"nominal", "spool 1 ms, modelled x1", "spool 2.5 ms, modelled x1"}
+    check("1 mm step, matched, spool <= 2.5 ms modelled: settles (2 %) <= 0.04 s, overshoot <= 5 %",
+          lambda c: c["case"]["name"] in matched_lag and c["scenario"] == "step 1 mm",
+          lambda c: c["stable"] and _num(c.get("settling_time_s")) <= 0.04 and _num(c.get("overshoot_pct")) <= 5.0)
+    check("10 mm step, matched, spool <= 2.5 ms modelled: overshoot <= 5 %",
+          lambda c: c["case"]["name"] in matched_lag and c["scenario"] == "step 10 mm",
+          lambda c: c["stable"] and _num(c.get("overshoot_pct")) <= 5.0)
+    check("1 mm step, 5 ms spool lag modelled: settles <= 0.08 s",
+          lambda c: c["case"]["name"] == "spool 5 ms, modelled x1" and c["scenario"] == "step 1 mm",
+          lambda c: c["stable"] and _num(c.get("settling_time_s")) <= 0.08)
+    check("no cell unstable, diverging or limit-cycling", lambda c: True, lambda c: c["stable"])
+    check("controller friction off (Fc, Fs +30 %, sigma0 x2, /2): stable, 1 mm step settles <= 0.08 s",
+          lambda c: c["case"]["name"].startswith("controller ") and c["scenario"] == "step 1 mm",
+          lambda c: c["stable"] and _num(c.get("settling_time_s")) <= 0.08)
+    check("at rest with a 1 um encoder (1 mm step, last 0.2 s): hunting <= 2 quanta p-p, command rms <= 20 mV",
+          lambda c: c["case"]["name"] == "encoder 1 um" and c["scenario"] == "step 1 mm",
+          lambda c: _num(c.get("tail_pp_m")) <= 2e-6 * (1 + 1e-9) and _num(c.get("tail_command_rms_v")) <= 0.02)
+    check("0.01 mm/s ramp: no stop-go events",
+          lambda c: c["scenario"] == "ramp 0.01 mm/s", lambda c: c.get("stick_slip_events") == 0)
+    baselines = [b for b in doc["controllers"] if b not in (controller, "paper")]
+    if baselines:
+        best = {}
+        for c in doc["cells"]:
+            if c["controller"] in baselines and c["scenario"] == "ramp 0.01 mm/s":
+                key = (_row_label(c["case"]), c["case"]["name"])
+                best[key] = min(best.get(key, math.inf), _num(c.get("rms_tracking_error_m")))
+        for case, ratio in (("nominal", 0.2), ("encoder 0.1 um", 0.2), ("encoder 1 um", 0.5)):
+            check(f"0.01 mm/s ramp, {case}: RMS error <= {ratio:g} x the best baseline ({', '.join(baselines)})",
+                  lambda c, case=case: c["case"]["name"] == case and c["scenario"] == "ramp 0.01 mm/s",
+                  lambda c, ratio=ratio: _num(c.get("rms_tracking_error_m"))
+                  <= ratio * best.get((_row_label(c["case"]), c["case"]["name"]), math.nan))
+    return out
+
+
 def markdown(doc: dict) -> str:
     """Tables: per controller the count of stable / limit-cycling / diverging cells; the
     nominal case on every friction row; the cells where a controller is not stable."""
@@ -388,6 +445,14 @@ def markdown(doc: dict) -> str:
                          f"{f('step 10 mm', 'overshoot_pct')} | {f('ramp 0.01 mm/s', 'rms_tracking_error_m', 1e6)} | "
                          f"{f('ramp 1 mm/s', 'rms_tracking_error_m', 1e6)} |")
     lines.append("")
+    target = "compensated" if "compensated" in doc["controllers"] else doc["controllers"][0]
+    lines.append(f"The issue's acceptance checks the matrix decides, for `{target}`:")
+    lines.append("")
+    lines.append("| criterion | cells | failing | met |")
+    lines.append("|---|---:|---:|---|")
+    for a in acceptance(doc, target):
+        lines.append(f"| {a['criterion']} | {a['checked']} | {a['failing']} | {'n/a' if a['passed'] is None else ('yes' if a['passed'] else 'no')} |")
+    lines.append("")
     for ctl in doc["controllers"]:
         bad = [c for c in cells if c["controller"] == ctl and not c["stable"]]
         lines.append(f"Cells where `{ctl}` is not stable: {len(bad)} of {sum(1 for c in cells if c['controller'] == ctl)}.")
@@ -411,7 +476,16 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--controller", action="append", help="only this controller (repeatable; default: all registered)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--from", dest="from_json", metavar="IN.json",
+                    help="do not run: render --png / --markdown from a matrix written earlier")
     args = ap.parse_args(argv)
+    if args.from_json:
+        doc = json.loads(Path(args.from_json).read_text())
+        if args.png:
+            plot_heatmap(doc, args.png)
+        if args.markdown:
+            Path(args.markdown).write_text(markdown(doc) + "\n")
+        return 0
     if args.jobs < 1:
         print("robustness: --jobs must be >= 1", file=sys.stderr)
         return 2
