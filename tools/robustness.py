@@ -273,6 +273,17 @@ def run_matrix(quick: bool, jobs: int, controllers=None, quiet: bool = False, pa
     }
 
 
+SMALL_CYCLE_QUANTA = 20.0  # for the breakdown only: not part of the quality rule
+
+
+def _small_cycle(x: dict) -> bool:
+    """A limit cycle of under 20 quanta p-p with a command under 50 mV rms (jitter of a few
+    quanta): reported apart so the table shows how many flagged cells are that."""
+    q = max(x["case"].get("encoder_m", 1e-9), 1e-9)
+    return bool(x.get("limit_cycle")) and (x.get("tail_pp_m") or 0.0) < SMALL_CYCLE_QUANTA * q \
+        and (x.get("tail_command_rms_v") or 0.0) < 0.05 and not x.get("sustained_saturation")
+
+
 def summarise(cells: list[dict], controllers) -> dict:
     out = {}
     for c in controllers:
@@ -281,6 +292,7 @@ def summarise(cells: list[dict], controllers) -> dict:
             "cells": len(mine),
             "stable": sum(1 for x in mine if x["stable"]),
             "limit_cycle": sum(1 for x in mine if x.get("limit_cycle")),
+            "limit_cycle_under_20_quanta": sum(1 for x in mine if _small_cycle(x)),
             "diverged_or_not_finite": sum(1 for x in mine if x.get("diverged") or "error" in x),
         }
     return out
@@ -293,11 +305,12 @@ def _row_label(case: dict) -> str:
 
 
 def _status(cell: dict) -> int:
-    """0 stable, 1 limit cycle or sustained saturation, 2 diverged / not finite."""
+    """0 stable, 1 limit cycle under 20 quanta / 50 mV, 2 larger limit cycle or sustained
+    saturation, 3 diverged / runaway / not finite."""
     if cell.get("diverged") or "error" in cell:
-        return 2
+        return 3
     if not cell["stable"]:
-        return 1
+        return 1 if _small_cycle(cell) else 2
     return 0
 
 
@@ -321,13 +334,13 @@ def plot_heatmap(doc: dict, path: str) -> None:
     h_panel = 0.16 * len(case_names) + 0.9
     fig, axes = plt.subplots(len(controllers), 1, figsize=(max(7.0, 0.22 * len(cols) + 3.5), h_panel * len(controllers) + 0.6),
                              squeeze=False)
-    cmap = ListedColormap(["#4caf50", "#ffb300", "#d32f2f"])
+    cmap = ListedColormap(["#4caf50", "#fff176", "#ff9800", "#d32f2f"])
     for ax, ctl in zip(axes[:, 0], controllers):
         grid = np.full((len(case_names), len(cols)), np.nan)
         for c in cells:
             if c["controller"] == ctl:
                 grid[case_names.index(c["case"]["name"]), cols.index((_row_label(c["case"]), c["scenario"]))] = _status(c)
-        ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, vmin=0, vmax=2, aspect="auto", interpolation="nearest")
+        ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, vmin=-0.5, vmax=3.5, aspect="auto", interpolation="nearest")
         s = doc["summary"][ctl]
         ax.set_title(f"{ctl}: {s['stable']}/{s['cells']} stable", fontsize=8, loc="left")
         ax.set_yticks(range(len(case_names)))
@@ -339,12 +352,13 @@ def plot_heatmap(doc: dict, path: str) -> None:
         sec = ax.secondary_xaxis("top")
         sec.set_xticks([i * len(scen) + (len(scen) - 1) / 2 for i in range(len(rows_))])
         sec.set_xticklabels(rows_, fontsize=5)
-    fig.suptitle("robustness matrix (tools/robustness.py): green stable, amber limit cycle / saturation, red diverged\n"
+    fig.suptitle("robustness matrix (tools/robustness.py): green stable, yellow limit cycle < 20 quanta p-p and < 50 mV, "
+                 "orange larger limit cycle / saturation, red diverged / runaway\n"
                  "columns: friction row sigma0 (N/m) / Fc-Fs (N) x scenario (1 = 1 mm step, 10 = 10 mm step, "
                  "r.01 / r1 = 0.01 / 1 mm/s ramp)", fontsize=6)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / fig.get_figheight()))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
@@ -415,11 +429,13 @@ def markdown(doc: dict) -> str:
     """Tables: per controller the count of stable / limit-cycling / diverging cells; the
     nominal case on every friction row; the cells where a controller is not stable."""
     cells = doc["cells"]
+    summary = summarise(cells, doc["controllers"])
     lines = []
-    lines.append("| controller | cells | stable | limit cycle | diverged / NaN |")
-    lines.append("|---|---:|---:|---:|---:|")
-    for c, s in doc["summary"].items():
-        lines.append(f"| {c} | {s['cells']} | {s['stable']} | {s['limit_cycle']} | {s['diverged_or_not_finite']} |")
+    lines.append("| controller | cells | stable | limit cycle | of which < 20 quanta p-p and < 50 mV | diverged / runaway / NaN |")
+    lines.append("|---|---:|---:|---:|---:|---:|")
+    for c, s in summary.items():
+        lines.append(f"| {c} | {s['cells']} | {s['stable']} | {s['limit_cycle']} | {s['limit_cycle_under_20_quanta']} | "
+                     f"{s['diverged_or_not_finite']} |")
     lines.append("")
     lines.append("Nominal case (matched model, ideal valve, no delay, 1 nm encoder) on every friction row: "
                  "1 mm step settling time (s) / overshoot (%), 10 mm step overshoot (%), ramp RMS error (um) "
