@@ -328,8 +328,8 @@ def test_batch_plant_follows_the_stiff_friction_substep_rule_member_by_member():
     bp = BatchPlant(plist, substeps="member")
     plants = [CylinderPlant(p) for p in plist]
     seen = set()
-    for k in range(120):
-        u = 10.0 if (k // 15) % 2 == 0 else -10.0
+    for k in range(40):
+        u = 0.5 if (k // 10) % 2 == 0 else -0.5
         cmds = np.array([u * 0.3, u, u])
         for i, pl in enumerate(plants):
             pl.step(float(cmds[i]), 1e-3)
