@@ -29,7 +29,7 @@ last 0.2 s), the quality summary; a run that turned NaN/inf, or ran away (|x - r
 5 times the scenario's excursion and at least 5 mm: cut short, no metrics), is
 `stable: false`, `diverged: true`, with `error`. Cells run in a process pool (--jobs, default 2 = both cores).
 
-    python3 tools/robustness.py --quick --json out/robustness-quick.json   # ~1-2 minutes
+    python3 tools/robustness.py --quick --json out/robustness-quick.json   # 20-70 s
     python3 tools/robustness.py --json out/robustness.json --png docs/robustness.png \
         --markdown docs/robustness-table.md                               # the full matrix
 """
