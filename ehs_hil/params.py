@@ -284,9 +284,10 @@ class ControllerParams:
     # Transport delay d (command_delay_s): the command gets gamma * d/(T-d) * (u - u_prev)
     # added, gamma this fraction of the exact average-opening correction (gamma = 1).
     delay_compensation: float = 0.5
-    # The outer gain search covers the modelled delay +- this error (0.25 ms: every
-    # +-0.25 ms case stable but 3 ms slower with a matched delay; 0.15 ms: at most 0.068 s).
-    delay_error_s: float = 1.5e-4
+    # The outer gain search covers the modelled delay +- this error: the robustness matrix's
+    # +-0.25 ms (tools/robustness.py delay cases: 59 -> 38 cells oscillating of 256 against
+    # 0.15 ms; 0.35 ms: 49). A matched delay settles a little slower.
+    delay_error_s: float = 2.5e-4
     # Feasible reference (robust laws and pid): the prefilter's peak acceleration stays below
     # this fraction of Ap (ps - pt) / m (0 = off; the paper law never limits).
     reference_accel_fraction: float = 0.4
