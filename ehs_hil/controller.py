@@ -130,7 +130,8 @@ class _Base:
         a_max = (cp.reference_accel_fraction * cyl.area_cap_m2 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa)
                  / cyl.mass_kg) if feasible_reference else 0.0
         p = cp.prefilter_rad_per_s if prefilter_rad_per_s is None else prefilter_rad_per_s
-        self.prefilter = Prefilter(p, period_s, cp.prefilter_order, a_max)
+        self.prefilter = Prefilter(p, period_s, cp.prefilter_order, a_max,
+                                   rate_feedforward=feasible_reference and cp.reference_rate_feedforward)
         wv = cp.velocity_observer_rad_per_s if velocity_rad_per_s is None else velocity_rad_per_s
         self.velocity = VelocityObserver(wv, period_s, cyl.mass_kg)
         self._wv = float(wv)

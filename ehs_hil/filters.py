@@ -51,18 +51,31 @@ class Prefilter:
     p_move = min(p, sqrt(a_max / (c A))), A = |setpoint - xd| the distance still to go and
     c the peak acceleration of the unit-pole step response (0.131 for order 4), so the
     step's peak acceleration c p^2 A stays below a_max. Small steps and ramps keep p.
+
+    With `rate_feedforward` the filter tracks a ramp without its steady lag n/p (n the
+    order): when the raw setpoint moved by the same amount (within rate_tolerance) over the
+    last two periods -- a ramp of slope s, as a setpoint stream sends it -- the filter's input
+    is the setpoint plus (n/p) s: xd then leads the sampled ramp by the half period the held
+    setpoint leads it (T s / 2, 5 nm at 0.01 mm/s). A linear type-2 prefilter would have to overshoot every
+    step (the area between a step response and its target is the velocity lag); this one
+    keeps the step response of the plain filter, since a step is never two equal moves.
     """
 
     __slots__ = ("_ad", "_bd", "_a_last", "_gain", "_order", "_state", "xd", "vd", "ad", "jd",
-                 "_p", "_dt", "_amax", "_c", "_cache", "_p_now", "_last_sp")
+                 "_p", "_dt", "_amax", "_c", "_cache", "_p_now", "_last_sp", "_rate_ff", "_sp1",
+                 "_sp2", "_fresh")
 
-    def __init__(self, pole_rad_per_s: float, dt_s: float, order: int = 4, accel_limit_m_per_s2: float = 0.0) -> None:
+    rate_tolerance = 0.25  # |step_k - step_k-1| <= this * |step_k|: a ramp
+
+    def __init__(self, pole_rad_per_s: float, dt_s: float, order: int = 4, accel_limit_m_per_s2: float = 0.0,
+                 rate_feedforward: bool = False) -> None:
         if order not in (3, 4):
             raise ValueError("prefilter order must be 3 or 4")
         self._order = order
         self._p = float(pole_rad_per_s)
         self._dt = float(dt_s)
         self._amax = float(accel_limit_m_per_s2)
+        self._rate_ff = bool(rate_feedforward)
         self._cache: dict = {}
         self._set_pole(self._p)
         self._c = self._unit_peak_accel() if self._amax > 0.0 else 0.0
@@ -106,6 +119,8 @@ class Prefilter:
         self._state = [float(position_m)] + [0.0] * (self._order - 1)
         self.xd, self.vd, self.ad, self.jd = float(position_m), 0.0, 0.0, 0.0
         self._last_sp = float(position_m)
+        self._sp1 = self._sp2 = float(position_m)
+        self._fresh = 2  # periods before the setpoint history is the caller's
         if self._p_now != self._p:
             self._set_pole(self._p)
 
@@ -118,20 +133,32 @@ class Prefilter:
             self._last_sp = setpoint_m
             dist = abs(setpoint_m - self._state[0])
             p = self._p
-            if dist > 0.0:
-                p_move = math.sqrt(self._amax / (self._c * dist))
+            den = self._c * dist
+            if den > 0.0:  # (a denormal distance underflows to 0 here)
+                p_move = math.sqrt(self._amax / den)
                 if p_move < p:
                     p = float(np.round(p_move, 0)) or 1.0  # whole rad/s: a small cache
             if p != self._p_now:
                 self._set_pole(p)
+        r = setpoint_m
+        if self._rate_ff:
+            if self._fresh > 0:
+                self._fresh -= 1
+            else:
+                d1, d0 = setpoint_m - self._sp1, self._sp1 - self._sp2
+                if d1 != 0.0 and abs(d1 - d0) <= self.rate_tolerance * abs(d1):
+                    # n/p: the continuous filter's lag. (n/p - T/2 would put xd on the ramp at
+                    # the samples; measured on the quick matrix it was one nm-level cell worse.)
+                    r = setpoint_m + self._order / self._p_now * d1 / self._dt
+            self._sp2, self._sp1 = self._sp1, setpoint_m
         st = self._state
-        new = [sum(a * x for a, x in zip(row, st)) + b * setpoint_m for row, b in zip(self._ad, self._bd)]
+        new = [sum(a * x for a, x in zip(row, st)) + b * r for row, b in zip(self._ad, self._bd)]
         self._state = new
         self.xd, self.vd, self.ad = new[0], new[1], new[2]
         if self._order == 4:
             self.jd = new[3]
         else:  # jerk from the state equation: p^3 (r - x) - 3 p^2 v - 3 p a
-            self.jd = sum(a * x for a, x in zip(self._a_last, new)) + self._gain * setpoint_m
+            self.jd = sum(a * x for a, x in zip(self._a_last, new)) + self._gain * r
         return self.xd, self.vd, self.ad
 
 

@@ -291,6 +291,9 @@ class ControllerParams:
     # Feasible reference (robust laws and pid): the prefilter's peak acceleration stays below
     # this fraction of Ap (ps - pt) / m (0 = off; the paper law never limits).
     reference_accel_fraction: float = 0.4
+    # Robust laws and pid: a ramp setpoint (equal moves two periods running) is tracked
+    # without the prefilter's steady lag n/p (filters.Prefilter, rate_feedforward).
+    reference_rate_feedforward: bool = True
     # The outer gain search also asks the sliding model's poles for this damping ratio.
     sliding_damping_min: float = 0.0
     # static_ff: sign(vd) smoothed as tanh(vd / eps).

@@ -415,3 +415,23 @@ def test_registry_lists_every_controller_with_a_description_and_builds_each():
         c.reset(0.0)
         out = c.update(Measurement(0.0, 1e7, 1e7), 1e-3)
         assert math.isfinite(out.command_v) and isinstance(c.diagnostics(), dict)
+
+
+def test_prefilter_rate_feedforward_removes_the_ramp_lag_and_keeps_the_step():
+    # A ramp (equal moves every period) is followed without the steady lag n/p; a step is
+    # never two equal moves, so its response is the plain filter's (no overshoot).
+    dt, p, rate = 1e-3, 350.0, 1e-5
+    plain, ff = Prefilter(p, dt), Prefilter(p, dt, rate_feedforward=True)
+    for k in range(1, 300):
+        plain.update(rate * k * dt)
+        ff.update(rate * k * dt)
+    target = rate * 299 * dt
+    assert target - plain.xd == pytest.approx((4.0 / p - dt / 2) * rate, rel=0.01)  # the order-4 lag, held input
+    # what is left is the held input's half-period lead T rate / 2
+    assert ff.xd - target == pytest.approx(0.5 * dt * rate, rel=1e-2)
+    assert ff.vd == pytest.approx(rate, rel=1e-3)
+    plain, ff = Prefilter(p, dt), Prefilter(p, dt, rate_feedforward=True)
+    a = [plain.update(1e-3)[0] for _ in range(100)]
+    b = [ff.update(1e-3)[0] for _ in range(100)]
+    assert max(abs(x - y) for x, y in zip(a, b)) == 0.0
+    assert max(b) <= 1e-3 * (1.0 + 1e-9)
