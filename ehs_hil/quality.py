@@ -190,7 +190,9 @@ def assess(
     e_ac = _detrended(tw, e)
     pp = float(np.ptp(e_ac))
     pp_limit = LIMIT_CYCLE_PP_QUANTA * q + NOISE_PP_SIGMAS * max(0.0, float(noise_std_m))
-    swings, _biggest = _swings(e_ac, pp_limit)
+    # Swings of the error itself, not of its detrended residual: a monotone creep minus its
+    # straight line is a U, which would read as two swings (a slow PID still converging).
+    swings, _biggest = _swings(e, pp_limit)
     u_ac = _detrended(tw, uw)
     u_rms = float(np.sqrt(np.mean(u_ac * u_ac)))
     sat_frac = float(np.mean(np.abs(uw) >= SATURATION_LEVEL * saturation_v))

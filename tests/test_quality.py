@@ -313,3 +313,20 @@ def test_abort_error_stops_a_runaway_early():
         simulate(sc, "uncompensated", P, abort_error_m=0.5e-3)  # the 1 mm step's own error at t = 0
     assert info.value.t_s == 0.0 and info.value.error_m == pytest.approx(1e-3)
     assert simulate(sc, "uncompensated", P, abort_error_m=5e-3).metrics  # a sound run is not cut
+
+
+def test_a_slow_monotone_creep_is_not_a_limit_cycle():
+    """An error still decaying exponentially in the window (a slow loop, not settled) is
+    no oscillation, even though its straight-line residual is U-shaped and far above 4
+    quanta; the same decay with a 30 Hz ripple on top that reverses the error's direction
+    (10 um p-p against at most 4.5 um of creep per half period) is one."""
+    from ehs_hil.quality import assess
+
+    t = np.arange(0.0, 0.5, 1e-3)
+    r = np.full_like(t, 1e-3)
+    creep = r - 300e-6 * np.exp(-t / 0.15)
+    u = np.full_like(t, 0.01)
+    slow = assess(t, creep, r, u, saturation_v=10.0, quantum_m=1e-9)
+    assert not slow.limit_cycle and slow.ok
+    ripple = creep + 5e-6 * np.sin(2 * np.pi * 30 * t)
+    assert assess(t, ripple, r, u, saturation_v=10.0, quantum_m=1e-9).limit_cycle
