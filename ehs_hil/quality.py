@@ -45,6 +45,7 @@ SATURATION_FRACTION = 0.25
 SATURATION_LEVEL = 0.999  # |u| >= 0.999 * saturation_v counts as saturated
 DIVERGENCE_FACTOR = 1.5
 DIVERGENCE_MIN_QUANTA = 100.0
+DECAY_RATIO = 0.7  # second half of the window below 0.7x the first half's p-p: ringing that dies out
 DEFAULT_QUANTUM_M = 1e-9  # the wire's position resolution (docs/protocol.md)
 
 PROBLEMS = ("not_finite", "diverged", "limit_cycle", "sustained_saturation")
@@ -88,7 +89,8 @@ class QualityReport:
         if self.ok and not self.judged:
             return f"not judged (record shorter than the {self.window_s:g} s window)"
         if self.ok:
-            return "ok" + (", hunting" if self.hunting else "")
+            return "ok" + (", hunting" if self.hunting else "") + (", ringing that dies out" if any(
+                n.startswith("ringing") for n in self.notes) else "")
         parts = []
         for p in self.problems:
             if p == "limit_cycle" and self.command_rms_v > self.command_rms_limit_v and not self.swings >= 2:
@@ -199,13 +201,21 @@ def assess(
     excursion = float(np.max(np.abs(r - x[0])))
     div_limit = max(DIVERGENCE_FACTOR * excursion, DIVERGENCE_MIN_QUANTA * q)
     max_err = float(np.max(np.abs(e)))
-    limit_cycle = (pp > pp_limit and swings >= 2) or u_rms > LIMIT_CYCLE_COMMAND_RMS_V
+    # Sustained, not ringing: an oscillation whose peak-to-peak falls by more than DECAY_RATIO
+    # from the first half of the window to the second dies out (a lightly damped loop still
+    # settling, reported by the metrics as not settled), which is no limit cycle.
+    half = e_ac.size // 2
+    pp_first, pp_second = float(np.ptp(e_ac[:half])), float(np.ptp(e_ac[half:]))
+    decaying = pp_second < DECAY_RATIO * pp_first
+    limit_cycle = (pp > pp_limit and swings >= 2 and not decaying) or u_rms > LIMIT_CYCLE_COMMAND_RMS_V
     saturated = sat_frac > SATURATION_FRACTION
     diverged = max_err > div_limit
     hunting = (not limit_cycle) and _reversals(xw) >= 2 and float(np.ptp(xw - rw)) <= pp_limit
     stop_go = None
     if ramp_rate_m_per_s:
         stop_go = stick_slip_events(t, x, ramp_rate_m_per_s, quantum_m=q)
+    notes = ((f"ringing that dies out: p-p {pp_first:.3g} m then {pp_second:.3g} m over the two halves of the "
+              f"window (not a limit cycle)",) if pp > pp_limit and swings >= 2 and decaying else ())
     problems = tuple(
         name for name, flag in (("diverged", diverged), ("limit_cycle", limit_cycle), ("sustained_saturation", saturated)) if flag
     )
@@ -229,6 +239,7 @@ def assess(
         max_error_m=max_err,
         divergence_limit_m=div_limit,
         stop_go_events=stop_go,
+        notes=notes,
     )
 
 

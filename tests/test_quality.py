@@ -279,18 +279,18 @@ def test_cli_nan_stops_with_exit_1_and_no_result(tmp_path, capsys):
 
 def test_run_over_the_bus_reports_quality_and_exits_3(tmp_path):
     # The bus path (ehs-hil run, lock step, against ehs-hil target): a drive whose valve has
-    # a 10 ms spool lag the PID does not know hunts around the setpoint (stick-slip, bounded
-    # well inside the soft limits).
+    # a 0.5 ms spool lag the paper's law does not model limit-cycles at about 130 Hz (issue 8),
+    # bounded well inside the soft limits.
     from test_bridge import start_run, start_target, stop_process, unique_group
 
     from ehs_hil.results import read_result
 
     heavy = tmp_path / "slow_valve.toml"
-    heavy.write_text("[valve]\nspool_time_constant_s = 0.01\n")
+    heavy.write_text("[valve]\nspool_time_constant_s = 0.0005\n")
     group = unique_group()
     target, log = start_target(["-c", group, "--mode", "lockstep", "--params", str(heavy)], tmp_path)
     try:
-        common = ["--mode", "lockstep", "--scenario", "step", "--duration-s", "0.4", "--controller", "pid"]
+        common = ["--mode", "lockstep", "--scenario", "step", "--duration-s", "0.4", "--controller", "paper"]
         run = start_run(["-c", group], tmp_path, *common, "--json", str(tmp_path / "run.json"))
         out, err = run.communicate(timeout=60)
         assert run.returncode == 3, (out, err, log.read_text())
@@ -330,3 +330,17 @@ def test_a_slow_monotone_creep_is_not_a_limit_cycle():
     assert not slow.limit_cycle and slow.ok
     ripple = creep + 5e-6 * np.sin(2 * np.pi * 30 * t)
     assert assess(t, ripple, r, u, saturation_v=10.0, quantum_m=1e-9).limit_cycle
+
+
+def test_ringing_that_dies_out_is_not_a_limit_cycle_but_a_steady_one_is():
+    """A lightly damped 9 Hz ring decaying with a 0.1 s time constant (a PID baseline after
+    its move) is said so and passes; the same ring at constant amplitude is a limit cycle."""
+    t = np.arange(0.0, 0.5, 1e-3)
+    r = np.full_like(t, 1e-3)
+    u = np.full_like(t, 0.01)
+    ring = 40e-6 * np.sin(2 * np.pi * 9 * t)
+    start = np.where(t < 1e-3, 0.0, 1.0)  # the move: from 0 to the setpoint, so the excursion is 1 mm
+    dying = assess(t, start * (r + ring * np.exp(-t / 0.1)), r, u, saturation_v=10.0, quantum_m=1e-9)
+    assert dying.ok and not dying.limit_cycle and "ringing" in dying.summary
+    steady = assess(t, start * (r + ring), r, u, saturation_v=10.0, quantum_m=1e-9)
+    assert steady.limit_cycle and not steady.ok
