@@ -6,6 +6,8 @@ once with numpy); `update` runs on plain floats so a call costs a few microsecon
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -43,46 +45,120 @@ class Prefilter:
     gain, no overshoot. Order 4 (the default) also makes the jerk continuous: the force
     demand then starts from zero rate instead of jumping, so the valve command does not
     swing from sample to sample after a step.
+
+    With `accel_limit_m_per_s2` > 0 the reference stays feasible for large moves: when the
+    raw setpoint changes, the pole for the move is latched at
+    p_move = min(p, sqrt(a_max / (c A))), A = |setpoint - xd| the distance still to go and
+    c the peak acceleration of the unit-pole step response (0.131 for order 4), so the
+    step's peak acceleration c p^2 A stays below a_max. Small steps and ramps keep p.
+
+    With `rate_feedforward` the filter tracks a ramp without its steady lag n/p (n the
+    order): when the raw setpoint moved by the same amount (within rate_tolerance) over the
+    last two periods -- a ramp of slope s, as a setpoint stream sends it -- the filter's input
+    is the setpoint plus (n/p) s: xd then leads the sampled ramp by the half period the held
+    setpoint leads it (T s / 2, 5 nm at 0.01 mm/s). A linear type-2 prefilter would have to overshoot every
+    step (the area between a step response and its target is the velocity lag); this one
+    keeps the step response of the plain filter, since a step is never two equal moves.
     """
 
-    __slots__ = ("_ad", "_bd", "_a_last", "_gain", "_order", "_state", "xd", "vd", "ad", "jd")
+    __slots__ = ("_ad", "_bd", "_a_last", "_gain", "_order", "_state", "xd", "vd", "ad", "jd",
+                 "_p", "_dt", "_amax", "_c", "_cache", "_p_now", "_last_sp", "_rate_ff", "_sp1",
+                 "_sp2", "_fresh")
 
-    def __init__(self, pole_rad_per_s: float, dt_s: float, order: int = 4) -> None:
+    rate_tolerance = 0.25  # |step_k - step_k-1| <= this * |step_k|: a ramp
+
+    def __init__(self, pole_rad_per_s: float, dt_s: float, order: int = 4, accel_limit_m_per_s2: float = 0.0,
+                 rate_feedforward: bool = False) -> None:
         if order not in (3, 4):
             raise ValueError("prefilter order must be 3 or 4")
-        p = float(pole_rad_per_s)
         self._order = order
-        self._gain = p**order
-        # Companion form of p^n / (s + p)^n.
-        coeffs = np.poly([-p] * order)[1:]  # s^n + c1 s^(n-1) + ... + cn
-        a = np.zeros((order, order))
-        a[:-1, 1:] = np.eye(order - 1)
-        a[-1, :] = -coeffs[::-1]
-        b = np.zeros((order, 1))
-        b[-1, 0] = p**order
-        ad, bd = zoh(a, b, dt_s)
-        self._ad = tuple(tuple(float(v) for v in row) for row in ad)
-        self._bd = tuple(float(v) for v in bd[:, 0])
-        self._a_last = tuple(float(v) for v in a[-1, :])
+        self._p = float(pole_rad_per_s)
+        self._dt = float(dt_s)
+        self._amax = float(accel_limit_m_per_s2)
+        self._rate_ff = bool(rate_feedforward)
+        self._cache: dict = {}
+        self._set_pole(self._p)
+        self._c = self._unit_peak_accel() if self._amax > 0.0 else 0.0
         self.reset(0.0)
+
+    def _set_pole(self, p: float) -> None:
+        m = self._cache.get(p)
+        if m is None:
+            order = self._order
+            coeffs = np.poly([-p] * order)[1:]  # s^n + c1 s^(n-1) + ... + cn (companion form of p^n/(s+p)^n)
+            a = np.zeros((order, order))
+            a[:-1, 1:] = np.eye(order - 1)
+            a[-1, :] = -coeffs[::-1]
+            b = np.zeros((order, 1))
+            b[-1, 0] = p**order
+            ad, bd = zoh(a, b, self._dt)
+            m = self._cache[p] = (
+                tuple(tuple(float(v) for v in row) for row in ad),
+                tuple(float(v) for v in bd[:, 0]),
+                tuple(float(v) for v in a[-1, :]),
+                p**order,
+            )
+        self._ad, self._bd, self._a_last, self._gain = m
+        self._p_now = p
+
+    def _unit_peak_accel(self) -> float:
+        """Peak |d2xd/dt2| of the unit step response over p^2 (order 4: 0.131; order 3: 0.212)."""
+        u = np.linspace(0.0, 12.0, 24001)
+        if self._order == 4:  # d/dt of the impulse response p^4 t^3 e^{-pt} / 6, in units of p^2
+            acc = np.exp(-u) * (3.0 * u**2 - u**3) / 6.0
+        else:  # p^3 t^2 e^{-pt} / 2
+            acc = np.exp(-u) * (2.0 * u - u**2) / 2.0
+        return float(np.max(np.abs(acc)))
+
+    @property
+    def pole_rad_per_s(self) -> float:
+        """The pole in use (the latched move pole with an acceleration limit)."""
+        return self._p_now
 
     def reset(self, position_m: float) -> None:
         self._state = [float(position_m)] + [0.0] * (self._order - 1)
         self.xd, self.vd, self.ad, self.jd = float(position_m), 0.0, 0.0, 0.0
+        self._last_sp = float(position_m)
+        self._sp1 = self._sp2 = float(position_m)
+        self._fresh = 2  # periods before the setpoint history is the caller's
+        if self._p_now != self._p:
+            self._set_pole(self._p)
 
     def update(self, setpoint_m: float) -> tuple[float, float, float]:
         """Advance one period with the raw setpoint held; returns (xd, dxd, d2xd) after it.
 
         The jerk d3xd/dt3 at that instant (setpoint still held) is left in `jd`.
         """
+        if self._amax > 0.0 and setpoint_m != self._last_sp:
+            self._last_sp = setpoint_m
+            dist = abs(setpoint_m - self._state[0])
+            p = self._p
+            den = self._c * dist
+            if den > 0.0:  # (a denormal distance underflows to 0 here)
+                p_move = math.sqrt(self._amax / den)
+                if p_move < p:
+                    p = float(np.round(p_move, 0)) or 1.0  # whole rad/s: a small cache
+            if p != self._p_now:
+                self._set_pole(p)
+        r = setpoint_m
+        if self._rate_ff:
+            if self._fresh > 0:
+                self._fresh -= 1
+            else:
+                d1, d0 = setpoint_m - self._sp1, self._sp1 - self._sp2
+                if d1 != 0.0 and abs(d1 - d0) <= self.rate_tolerance * abs(d1):
+                    # n/p: the continuous filter's lag. (n/p - T/2 would put xd on the ramp at
+                    # the samples; measured on the quick matrix it was one nm-level cell worse.)
+                    r = setpoint_m + self._order / self._p_now * d1 / self._dt
+            self._sp2, self._sp1 = self._sp1, setpoint_m
         st = self._state
-        new = [sum(a * x for a, x in zip(row, st)) + b * setpoint_m for row, b in zip(self._ad, self._bd)]
+        new = [sum(a * x for a, x in zip(row, st)) + b * r for row, b in zip(self._ad, self._bd)]
         self._state = new
         self.xd, self.vd, self.ad = new[0], new[1], new[2]
         if self._order == 4:
             self.jd = new[3]
         else:  # jerk from the state equation: p^3 (r - x) - 3 p^2 v - 3 p a
-            self.jd = sum(a * x for a, x in zip(self._a_last, new)) + self._gain * setpoint_m
+            self.jd = sum(a * x for a, x in zip(self._a_last, new)) + self._gain * r
         return self.xd, self.vd, self.ad
 
 
@@ -151,3 +227,47 @@ class VelocityObserver:
         self.v = p10 * x + p11 * v + p12 * d + g1 * acc
         # d is constant in the model.
         return v_now
+
+
+class SpoolLead:
+    """Partial compensation of a first-order spool lag: (tau s + 1) / (alpha tau s + 1).
+
+    The command is chosen so the modelled spool ends the period where a spool of time
+    constant alpha*tau would: sp(T) = o + (sp0 - o) e_a with e_a = exp(-T/(alpha tau)),
+    which gives u = (o (1 - e_a) + sp0 (e_a - e)) / (1 - e), e = exp(-T/tau). Its gain on
+    the new opening is (1 - e_a)/(1 - e) <= about 1/alpha, where the exact inversion
+    (alpha -> 0) multiplies it by 1/(1 - e) (3.5x at tau = 3 ms, T = 1 ms) and amplifies
+    every error of the modelled tau. alpha = 1 or tau = 0: identity.
+    """
+
+    __slots__ = ("ideal", "_e", "_ga", "_gs", "sp0", "_tau", "_t", "_alpha")
+
+    def __init__(self, tau_s: float, alpha: float, period_s: float) -> None:
+        self._tau, self._t, self._alpha = tau_s, period_s, alpha
+        self.ideal = tau_s <= 0.0 or alpha >= 1.0
+        if self.ideal:
+            self._e = self._ga = self._gs = 0.0
+        else:
+            e = math.exp(-period_s / tau_s)
+            ea = math.exp(-period_s / (alpha * tau_s))
+            self._e = e
+            self._ga = (1.0 - ea) / (1.0 - e)
+            self._gs = (ea - e) / (1.0 - e)
+        self.sp0 = 0.0
+
+    @property
+    def gain(self) -> float:
+        """High-frequency gain on the requested opening (1 = no lead)."""
+        return 1.0 if self.ideal else self._ga
+
+    def reset(self) -> None:
+        self.sp0 = 0.0
+
+    def command(self, opening_v: float) -> float:
+        if self.ideal:
+            return opening_v
+        return self._ga * opening_v + self._gs * self.sp0
+
+    def sent(self, u: float) -> None:
+        if not self.ideal:
+            self.sp0 = u + (self.sp0 - u) * self._e

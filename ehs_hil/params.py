@@ -173,6 +173,28 @@ class SensorParams:
 
 
 @dataclass(frozen=True)
+class DelayParams:
+    """Plant side of the loop timing: the delay between the controller taking a sample and
+    the valve receiving the command computed from it (the transport latency of a real-time
+    CAN loop, which the in-process and lock-step loops do not have). The controller's own
+    model of it is controller.command_delay_s; the two may differ (robustness studies).
+
+    Each command is applied transport_delay_s + w after its sample, w uniform in
+    [-jitter_s, +jitter_s] (seeded, as a loaded real-time host adds it), never before the
+    previous command (commands keep their order) and never before its sample.
+    """
+
+    transport_delay_s: float = 0.0
+    jitter_s: float = 0.0
+    jitter_seed: int = 0
+
+    def _check(self) -> None:
+        _non_negative(self, "transport_delay_s", "jitter_s")
+        if self.transport_delay_s > 0.1 or self.jitter_s > 0.1:
+            raise ParameterError("delay.transport_delay_s and delay.jitter_s must be <= 0.1 s")
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """Gains of the dual-observer adaptive compensator and its baselines (docs/controller.md)."""
 
@@ -201,6 +223,13 @@ class ControllerParams:
     # Reference prefilter: critically damped, all poles at -prefilter_rad_per_s, order 3 or 4.
     prefilter_rad_per_s: float = 350.0
     prefilter_order: int = 4
+    # Robust laws, slow valves (modelled spool lag >= prefilter_k_ratio_min_spool_s): the
+    # prefilter pole is at most prefilter_k_ratio times the designed k (0 = off). A reference
+    # faster than the loop winds the integral up during the move; measured: with 5 ms the
+    # 1 mm step settles in 0.04-0.08 s on sigma0 <= 1e7 instead of not at all, while with
+    # 1-2.5 ms the slower reference cost more than it gave (1e8: 0.039 -> 0.047 s).
+    prefilter_k_ratio: float = 2.0
+    prefilter_k_ratio_min_spool_s: float = 4e-3
     # PID baseline (parallel form, derivative on the velocity estimate). Gains from
     # tools/tune_pid.py: the best 2 % settling on the 1 mm step has Ki = Kd = 0 -- the
     # valve already integrates (it is a velocity source) and integral action only makes
@@ -209,6 +238,67 @@ class ControllerParams:
     pid_ki_v_per_m_s: float = 0.0
     pid_kd_v_s_per_m: float = 0.0
     pid_derivative_filter_s: float = 0.001
+    # true: PID gains from controller.design_pid (the plant's hydraulic resonance); false:
+    # the pid_* gains above as given.
+    pid_auto_tune: bool = True
+    # --- Robust cascade (compensated, uncompensated, static_ff; docs/controller.md) ---
+    # Every gain below is a design rule; ehs_hil.controller.design_cascade turns the rules
+    # and the parameter file (valve lag, transport delay, encoder quantum, mass) into gains.
+    # Inner force loop: the largest kf (capped by force_loop_rad_per_s) with this phase
+    # margin on kf/s * exp(-s (T/2 + delay)) / (alpha tau s + 1).
+    force_loop_phase_margin_deg: float = 55.0
+    # Spool lag: partial lead (tau s + 1)/(alpha tau s + 1), high-frequency gain 1/alpha
+    # at most, instead of the exact inversion (alpha -> 0).
+    spool_lead_ratio: float = 0.2
+    # Outer loop: k <= kf / outer_bandwidth_ratio (and <= k_per_s).
+    outer_bandwidth_ratio: float = 2.6
+    # ... and with a modelled spool lag (the lead leaves a lag the linear margin misses).
+    outer_bandwidth_ratio_spool: float = 3.5
+    # Integral action: zero at k / integral_zero_ratio, i.e. Ki = h k^2 / ratio (N/(m s));
+    # clamped to +-integral_limit_n and frozen while the command saturates.
+    integral_zero_ratio: float = 35.0
+    integral_zero_ratio_min: float = 15.0  # the stiff-seal end (controller.integral_ratio)
+    integral_limit_n: float = 2000.0
+    # Adaptation of the robust law: tighter projection, sigma-modification (leak towards
+    # nominal, 1/s), dead zone on e2 of adaptation_deadzone_quanta encoder quanta times k.
+    robust_lower_factor: float = 0.5
+    robust_upper_factor: float = 2.0
+    adaptation_leak_per_s: float = 0.5
+    # Robust law: gamma_i scaled by (nominal_i / paper nominal_i)^2 (seal-independent rates).
+    # Off: measured no better on the stiff cells (1e8 with 2.5 ms spool: 6.9 % instead of 0.1 %).
+    normalised_adaptation: bool = False
+    adaptation_deadzone_quanta: float = 2.0
+    # Velocity observer sized for the encoder: bandwidth w = min(velocity_observer_rad_per_s,
+    # velocity_observer_rad_per_s * (velocity_reference_quantum_m / q)^0.5), q the sensors'
+    # position quantum (0: no reduction).
+    velocity_reference_quantum_m: float = 1e-8
+    # z1 injection rate min(|v|/g, z1_injection_gain_ratio * h / sigma1_hat): the feedback
+    # gain it adds through -sigma1_hat |v|/g z1_hat is then at most this fraction of h.
+    z1_injection_gain_ratio: float = 1.0
+    # Outer gain search on the linearised sampled-data loop (ehs_hil.loop_design): stable
+    # with this gain margin on every model of the robustness set; 0 switches the search off.
+    # The search goes no lower than outer_gain_min_fraction * the cap.
+    outer_gain_margin: float = 1.5
+    # The bristle-force feedforward sigma0_hat z0_hat is bounded to this fraction of Fs.
+    static_feedforward_fraction: float = 0.99
+    # Transport delay d (command_delay_s): the command gets gamma * d/(T-d) * (u - u_prev)
+    # added, gamma this fraction of the exact average-opening correction (gamma = 1).
+    delay_compensation: float = 0.5
+    # The outer gain search covers the modelled delay +- this error: the robustness matrix's
+    # +-0.25 ms (tools/robustness.py delay cases: 59 -> 38 cells oscillating of 256 against
+    # 0.15 ms; 0.35 ms: 49). A matched delay settles a little slower.
+    delay_error_s: float = 2.5e-4
+    # Feasible reference (robust laws and pid): the prefilter's peak acceleration stays below
+    # this fraction of Ap (ps - pt) / m (0 = off; the paper law never limits).
+    reference_accel_fraction: float = 0.4
+    # Robust laws and pid: a ramp setpoint (equal moves two periods running) is tracked
+    # without the prefilter's steady lag n/p (filters.Prefilter, rate_feedforward).
+    reference_rate_feedforward: bool = True
+    # The outer gain search also asks the sliding model's poles for this damping ratio.
+    sliding_damping_min: float = 0.0
+    # static_ff: sign(vd) smoothed as tanh(vd / eps).
+    static_ff_velocity_eps_m_per_s: float = 1e-6
+    outer_gain_min_fraction: float = 0.25
 
     def _check(self) -> None:
         _positive(
@@ -225,7 +315,30 @@ class ControllerParams:
             "velocity_observer_rad_per_s",
             "prefilter_rad_per_s",
             "pid_derivative_filter_s",
+            "force_loop_phase_margin_deg",
+            "spool_lead_ratio",
+            "outer_bandwidth_ratio",
+            "outer_bandwidth_ratio_spool",
+            "integral_zero_ratio_min",
+            "integral_limit_n",
+            "robust_lower_factor",
+            "robust_upper_factor",
+            "velocity_reference_quantum_m",
+            "z1_injection_gain_ratio",
+            "outer_gain_min_fraction",
+            "static_feedforward_fraction",
+            "static_ff_velocity_eps_m_per_s",
         )
+        if not 0.0 <= self.delay_compensation <= 1.0:
+            raise ParameterError("controller.delay_compensation must be in [0, 1]")
+        _non_negative(self, "prefilter_k_ratio", "prefilter_k_ratio_min_spool_s", "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta",
+                      "outer_gain_margin", "reference_accel_fraction", "sliding_damping_min", "delay_error_s")
+        if not self.force_loop_phase_margin_deg < 90.0:
+            raise ParameterError("controller.force_loop_phase_margin_deg must be in (0, 90)")
+        if self.spool_lead_ratio > 1.0:
+            raise ParameterError("controller.spool_lead_ratio must be in (0, 1] (1 = no lead)")
+        if self.robust_lower_factor > 1.0 or self.robust_upper_factor < 1.0:
+            raise ParameterError("controller: robust_lower_factor <= 1 <= robust_upper_factor is required")
         _non_negative(self, "pid_kp_v_per_m", "pid_ki_v_per_m_s", "pid_kd_v_s_per_m", "command_delay_s")
         if self.prefilter_order not in (3, 4):
             raise ParameterError(f"controller.prefilter_order must be 3 or 4, got {self.prefilter_order!r}")
@@ -235,16 +348,17 @@ class ControllerParams:
 
 @dataclass(frozen=True)
 class SystemParams:
-    """Everything one run needs: plant, friction, valve, sensors, controller."""
+    """Everything one run needs: plant, friction, valve, sensors, controller, loop delay."""
 
     cylinder: CylinderParams = field(default_factory=CylinderParams)
     friction: FrictionParams = field(default_factory=FrictionParams)
     valve: ValveParams = field(default_factory=ValveParams)
     sensors: SensorParams = field(default_factory=SensorParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
+    delay: DelayParams = field(default_factory=DelayParams)
 
     def __post_init__(self) -> None:
-        for section in (self.cylinder, self.friction, self.valve, self.sensors, self.controller):
+        for section in (self.cylinder, self.friction, self.valve, self.sensors, self.controller, self.delay):
             section._check()
 
     # The linearised control-design model (15)-(16): m dv/dt = a u - b v - c dFg/dt - Ff.
@@ -285,6 +399,7 @@ _SECTIONS = {
     "valve": ValveParams,
     "sensors": SensorParams,
     "controller": ControllerParams,
+    "delay": DelayParams,
 }
 
 

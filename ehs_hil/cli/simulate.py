@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import textwrap
 from pathlib import Path
 
-from ..controller import CONTROLLER_KINDS
+from ..control_registry import controller_names, describe_controllers
 from ..params import SensorParams, SystemParams, load_params
 from ..results import METRIC_DISPLAY, Result, format_metric, from_simulation, save_result
 from ..simulation import DEFAULT_PERIOD_S
@@ -25,13 +26,32 @@ metrics (docs/metrics.md has the exact definitions):
     settling_time_s       last entry into the +-2 % band (null/"not settled" if never)
     steady_state_error_m  mean error over the last 10 % of the record
   ramp (0.01 mm/s):
-    stick_slip_events     stop-go cycles of a 100 ms windowed velocity
-                          (stopped < 25 %, moving > 75 % of the ramp speed)
+    stick_slip_events     stop-go cycles of a 100 ms windowed velocity (longer on a
+                          coarse encoder; stopped < 25 %, moving > 75 % of the ramp speed)
     rms/max_tracking_error_m  from t = min(1 s, 10 % of the record): break-away excluded
   all scenarios:
     rms_tracking_error_m, max_tracking_error_m  |x - raw setpoint|
     peak_command_v, rms_command_v               valve command
+quality (docs/metrics.md): over the last 0.2 s, a limit cycle (error swinging more than
+  4 encoder quanta peak-to-peak, or command rms above 50 mV), sustained saturation or
+  divergence makes the exit status 3 unless --allow-poor-quality; a NaN/inf stops the run
+  with exit status 1 and no metrics.
 """
+
+
+# Exit status: 0 done and sound, 1 stopped on a NaN/inf, 2 bad input, 3 poor control quality
+# (limit cycle, sustained saturation, divergence: ehs_hil.quality) unless --allow-poor-quality.
+EXIT_NOT_FINITE = 1
+EXIT_POOR_QUALITY = 3
+
+
+def add_quality_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--allow-poor-quality",
+        action="store_true",
+        help="exit 0 even when the quality check finds a limit cycle, sustained saturation or divergence "
+        "(still named in the summary and the result's 'quality' section; default: exit status 3)",
+    )
 
 
 def add_common_options(p: argparse.ArgumentParser) -> None:
@@ -63,6 +83,17 @@ def build_params(args: argparse.Namespace) -> SystemParams:
     if args.realistic_sensors:
         params = params.replace(sensors=SensorParams.realistic())
     return params
+
+
+def build_plant_params(args: argparse.Namespace, params: SystemParams) -> SystemParams | None:
+    """The plant's SystemParams: --plant-params over the controller's set (None: the same)."""
+    path = getattr(args, "plant_params", None)
+    if not path:
+        return None
+    plant = load_params(path, base=load_params(args.params))
+    if args.realistic_sensors:
+        plant = plant.replace(sensors=SensorParams.realistic())
+    return plant
 
 
 # simulate keeps every sample of the trace in memory (19 float columns, 152 bytes a sample)
@@ -110,19 +141,46 @@ def check_plot_path(opt: str, path: str | None) -> str | None:
 
 
 def check_controller(name: str) -> str:
-    if name not in CONTROLLER_KINDS:
-        raise CliError(f"unknown controller {name!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+    if name not in controller_names():
+        raise CliError(f"unknown controller {name!r}: choose one of {', '.join(controller_names())} "
+                       "(--controller list describes them)")
     return name
 
 
+def controller_list_text() -> str:
+    """`--controller list`: every registered controller with its one-line description."""
+    rows = describe_controllers()
+    width = max(len(n) for n, _ in rows)
+    return "\n".join(f"{n:<{width}}  {d}" for n, d in rows)
+
+
+def controller_help() -> str:
+    return "one of " + ", ".join(controller_names()) + "; 'list' prints each with a one-line description"
+
+
 def run_one(scenario, controller: str, params: SystemParams, period_s: float, extra: dict | None = None,
-            progress=None) -> Result:
+            plant_params: SystemParams | None = None, progress=None) -> Result:
     """Simulate in process and wrap the outcome as a Result (kind 'simulate');
-    `progress(samples_done)` as in ehs_hil.simulation.simulate."""
+    `progress(samples_done)` as in ehs_hil.simulation.simulate.
+
+    Raises ehs_hil.simulation.SimulationError when a value turns NaN or infinite."""
     from ..simulation import simulate
 
-    sim = simulate(scenario, controller, params=params, period_s=period_s, progress=progress)
-    return from_simulation(sim, params, extra=extra)
+    sim = simulate(scenario, controller, params=params, plant_params=plant_params, period_s=period_s,
+                   progress=progress)
+    res = from_simulation(sim, params, extra=extra)
+    if plant_params is not None:
+        res.extra["plant_params"] = plant_params.to_dict()
+    return res
+
+
+def quality_text(quality: dict) -> str:
+    """', quality ok' / ', POOR QUALITY: limit cycle (...)' for the summary's first line."""
+    if not quality:
+        return ""
+    if quality.get("ok"):
+        return f", quality {quality.get('summary', 'ok')}"
+    return f", POOR QUALITY: {quality.get('summary', ', '.join(quality.get('problems', [])))}"
 
 
 def summary_lines(result: Result) -> list[str]:
@@ -138,6 +196,7 @@ def summary_lines(result: Result) -> list[str]:
     head += f", {sc.get('duration_s', 0):g} s, {result.controller} controller, period {result.period_s * 1e3:g} ms"
     if result.extra.get("realistic_sensors"):
         head += ", realistic sensors"
+    head += quality_text(result.quality)
     lines = [head]
     width = max((len(n) for n in result.metrics), default=0)
     for name, value in result.metrics.items():
@@ -149,6 +208,11 @@ def summary_lines(result: Result) -> list[str]:
 def _cmd(args: argparse.Namespace) -> int:
     from ..scenarios import by_name, check_limits
 
+    if args.controller == "list":
+        print(controller_list_text())
+        return 0
+    if args.scenario is None:
+        raise CliError("--scenario is required (step, ramp or FILE.csv)")
     controller = check_controller(args.controller)
     period_s = check_period(args.period_s)
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
@@ -160,14 +224,21 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(f"--json {args.json}: the file name must end in .json (the trace goes next to it as .trace.csv)")
     check_plot_path("--plot", args.plot)
     params = build_params(args)
+    plant_params = build_plant_params(args, params)
     scenario = check_limits(by_name(args.scenario, args.duration_s), params)
     samples = check_work(scenario.duration_s, period_s)
-    extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params}
+    extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params,
+             "plant_params_file": args.plant_params}
     from ..progress import Progress
+    from ..simulation import SimulationError
 
     try:
         with Progress(samples, f"{scenario.name} {controller}", quiet=args.quiet, keep=False) as bar:
-            result = run_one(scenario, controller, params, period_s, extra, progress=bar if bar.enabled else None)
+            result = run_one(scenario, controller, params, period_s, extra, plant_params=plant_params,
+                             progress=bar if bar.enabled else None)
+    except SimulationError as exc:  # NaN/inf: stopped, no metrics
+        print(f"ehs-hil simulate: error: {exc}", file=sys.stderr)
+        return EXIT_NOT_FINITE
     except ValueError as exc:  # metrics on a record too short, a bad period for the controller
         raise CliError(str(exc)) from None
     if args.json:
@@ -186,6 +257,10 @@ def _cmd(args: argparse.Namespace) -> int:
             print(f"wrote {args.json} and {result.trace_file}")
         if args.plot:
             print(f"wrote {args.plot}")
+    if not result.quality.get("ok", True) and not args.allow_poor_quality:
+        if args.quiet:
+            print(f"ehs-hil simulate: poor control quality: {result.quality.get('summary')}", file=sys.stderr)
+        return EXIT_POOR_QUALITY
     return 0
 
 
@@ -205,7 +280,6 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--scenario",
-        required=True,
         metavar="step|ramp|FILE.csv",
         help="step: 1 mm step, 0.5 s; ramp: 0.01 mm/s for 10 s; FILE.csv: a trajectory with columns "
         "time_s,position_m (relative to the start position)",
@@ -213,11 +287,18 @@ def register(subparsers) -> None:
     p.add_argument(
         "--controller",
         default="compensated",
-        metavar="|".join(CONTROLLER_KINDS),
-        help="compensated: the paper's dual-observer adaptive LuGre compensator; uncompensated: the same "
-        "law without friction compensation; pid: a PID baseline (default compensated)",
+        metavar="NAME",
+        help=controller_help() + " (default compensated)",
     )
     add_common_options(p)
+    p.add_argument(
+        "--plant-params",
+        metavar="PLANT.toml",
+        help="parameters of the simulated plant where it differs from the controller's model (--params): "
+        "read over --params, e.g. [friction] sigma0_n_per_m, [valve] spool_time_constant_s, "
+        "[delay] transport_delay_s / jitter_s / jitter_seed, [cylinder] external_load_n",
+    )
+    add_quality_option(p)
     p.add_argument("--duration-s", type=float, metavar="S", help="override the scenario's duration (seconds)")
     p.add_argument("--json", metavar="OUT.json", help="write the result JSON here and the trace to OUT.trace.csv")
     p.add_argument("--plot", metavar="OUT.png", help="write a plot of every signal (needs matplotlib)")
@@ -226,4 +307,5 @@ def register(subparsers) -> None:
     p.set_defaults(func=_cmd)
 
 
-__all__ = ["register", "add_common_options", "build_params", "run_one", "summary_lines"]
+__all__ = ["register", "add_common_options", "add_quality_option", "build_params", "build_plant_params", "run_one",
+           "summary_lines", "quality_text", "EXIT_POOR_QUALITY", "EXIT_NOT_FINITE"]
