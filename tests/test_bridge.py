@@ -162,6 +162,9 @@ def wire_reference(scenario, kind: str, null_steps: int) -> dict[str, np.ndarray
 WIRE_SENSORS = SystemParams().replace(sensors__position_quantum_m=1e-9, sensors__pressure_quantum_pa=125.0)
 
 
+ONE_FLIP_COMMAND_V = 1e-3  # command one flipped 1 nm reading can cause (compare_with_simulate)
+
+
 def compare_with_simulate(session: ControllerSession, scenario, kind: str) -> None:
     """Over the bus == in-process simulation, within the wire's quantisation.
 
@@ -173,7 +176,8 @@ def compare_with_simulate(session: ControllerSession, scenario, kind: str) -> No
     command. So: position within 10 nm (10 quanta) everywhere, the step's time metrics to
     the sample (they are identical), overshoot within 0.01 %, errors within 10 nm, the
     stick-slip count equal, and the command metrics (a noise statistic at 1 nm resolution)
-    within 10 %.
+    within 10 % or one reading flip's worth of command (1e-3 V, above), whichever is larger:
+    on the 2 s ramp the whole peak command is below 1 mV, i.e. made of such flips.
     """
     trace = session.trace()
     ref = wire_reference(scenario, kind, session.t0_sample_index)
@@ -197,7 +201,7 @@ def compare_with_simulate(session: ControllerSession, scenario, kind: str) -> No
         elif name.endswith("_m"):
             assert mine == pytest.approx(value, abs=10e-9), name
         else:  # command metrics
-            assert mine == pytest.approx(value, rel=0.10), name
+            assert mine == pytest.approx(value, rel=0.10, abs=ONE_FLIP_COMMAND_V), name
 
 
 def Observer(**bus_kwargs) -> BusObserver:
