@@ -266,14 +266,43 @@ def test_cli_poor_quality_exits_3_unless_allowed(tmp_path, capsys):
     assert "poor control quality" in capsys.readouterr().err
 
 
-def test_cli_nan_stops_with_exit_1_and_no_result(tmp_path, capsys):
+def test_cli_nan_stops_with_exit_1_and_no_result(tmp_path, capsys, monkeypatch):
+    """A value that turns NaN inside the loop (here a controller whose velocity estimate
+    does after 100 samples, registered like any other) stops `simulate` with exit 1 and
+    writes no result; a NaN in the scenario file is refused before anything runs (exit 2,
+    with its line)."""
+    import dataclasses
+
+    from ehs_hil import control_registry
     from ehs_hil.cli.main import main
+    from ehs_hil.controller import make_controller
+
+    class TurnsNaN:
+        def __init__(self, params, period_s):
+            self.inner, self.k = make_controller("uncompensated", params, period_s), 0
+
+        def reset(self, position_m):
+            self.inner.reset(position_m)
+
+        def diagnostics(self):
+            return self.inner.diagnostics()
+
+        def update(self, meas, setpoint_m):
+            self.k += 1
+            out = self.inner.update(meas, setpoint_m)
+            return dataclasses.replace(out, velocity_estimate_m_per_s=math.nan) if self.k > 100 else out
+
+    monkeypatch.setitem(control_registry._REGISTRY, "turns_nan",
+                        control_registry.ControllerEntry("turns_nan", "test only", TurnsNaN))
+    out = tmp_path / "nan.json"
+    assert main(["simulate", "--scenario", "step", "--controller", "turns_nan", "--json", str(out)]) == 1
+    assert "non-finite velocity_estimate_m_per_s" in capsys.readouterr().err
+    assert not out.exists()
 
     traj = tmp_path / "nan.csv"
     traj.write_text("time_s,position_m\n0,0\n0.1,0.0001\n0.2,nan\n0.3,0\n")
-    out = tmp_path / "nan.json"
-    assert main(["simulate", "--scenario", str(traj), "--json", str(out)]) == 1
-    assert "non-finite" in capsys.readouterr().err
+    assert main(["simulate", "--scenario", str(traj), "--json", str(out)]) == 2
+    assert "line 4" in capsys.readouterr().err
     assert not out.exists()
 
 

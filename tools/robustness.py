@@ -31,7 +31,7 @@ last 0.2 s), the quality summary; a run that turned NaN/inf, or ran away (|x - r
 
     python3 tools/robustness.py --quick --json out/robustness-quick.json   # 20-70 s
     python3 tools/robustness.py --json out/robustness.json --png docs/robustness.png \
-        --markdown docs/robustness-table.md                               # the full matrix
+        --markdown out/robustness-tables.md                              # the full matrix
 """
 
 from __future__ import annotations
