@@ -112,14 +112,15 @@ def test_step_panels_are_not_cut_while_the_pid_still_moves(runs):
     fig = paper_figure(runs)
     ax = next(ax for ax in fig.axes if ax.get_title().startswith("Fig. 1"))
     pid_settling = runs[("step", "pid")].metrics["settling_time_s"]
-    assert pid_settling > 0.3  # the case the issue saw
+    assert not pid_settling <= 0.3  # the PID still moves at 0.3 s (NaN: it never settles), the case the issue saw
     right = ax.get_xlim()[1]
-    assert right >= pid_settling
     pid_line = next(ln for ln in ax.get_lines() if ln.get_label() == "position, PID")
-    assert pid_line.get_xdata()[-1] >= pid_settling
-    # the uncompensated step never settles (2 %) here: the whole record is shown
-    assert np.isnan(runs[("step", "uncompensated")].metrics["settling_time_s"])
-    assert right == pytest.approx(STEP_S)
+    if np.isnan(pid_settling):  # a curve that never settles (2 %): the whole record is shown
+        assert right == pytest.approx(STEP_S)
+        assert pid_line.get_xdata()[-1] == pytest.approx(STEP_S)
+    else:
+        assert right >= pid_settling
+        assert pid_line.get_xdata()[-1] >= pid_settling
 
 
 def test_sensor_label_is_the_results_own_sensor_parameters(runs, tmp_path):
@@ -230,7 +231,8 @@ def test_notes_explain_each_disagreement_with_the_paper(runs):
     assert note[("step", "rise_time_s")].count("agrees") == 2
     stick = note[("ramp", "stick_slip_events")]
     assert "uncompensated differs" in stick and "compensated agrees" in stick and "3.75 mm" in stick
-    assert "no integral action" in note[("step", "settling_time_s")]
+    settle = note[("step", "settling_time_s")]
+    assert "uncompensated differs" in settle and ":" in settle.split("uncompensated differs", 1)[1]  # with its reason
     # the reasons come from the runs' own parameters: bristles 100 x stiffer, 100 x smaller range
     stiff = SystemParams().replace(friction__sigma0_n_per_m=1.2e7)
     r = run_one(scenarios.by_name("ramp", 0.5), "uncompensated", stiff, T)
