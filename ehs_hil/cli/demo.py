@@ -151,7 +151,7 @@ def _cmd(args: argparse.Namespace) -> int:
     print(f"ehs-hil demo: {len(runs)} runs, {args.mode}, period {args.period_s * 1e3:g} ms, "
           f"bus {config['interface']}" + (" (one multicast group per run)" if unique else f" {config.get('channel')}"),
           flush=True)
-    results, failures = [], []
+    results, failures, poor = [], [], []
     pending = _Target(target_args(0), args.mode, args.period_s, out / f"target_{runs[0][0]}_{runs[0][1]}.log", extra)
     try:
         for i, (scen, ctl) in enumerate(runs):
@@ -190,7 +190,12 @@ def _cmd(args: argparse.Namespace) -> int:
             took = time.monotonic() - t0
             if session.completed:
                 results.append(res)
-                print(f"  {scen:<5} {ctl:<14} ok     {took:5.1f} s   {timing_line(res.extra['timing'])}", flush=True)
+                quality = res.quality or {}
+                verdict = "ok    " if quality.get("ok", True) else "POOR  "
+                if not quality.get("ok", True):
+                    poor.append(f"{scen}/{ctl}: {quality.get('summary', 'poor control quality')}")
+                print(f"  {scen:<5} {ctl:<14} {verdict} {took:5.1f} s   {timing_line(res.extra['timing'])}"
+                      + ("" if quality.get("ok", True) else f"; POOR QUALITY: {quality.get('summary')}"), flush=True)
             else:
                 failures.append(f"{scen}/{ctl}: {session.fault.message if session.fault else 'not completed'}")
                 print(f"  {scen:<5} {ctl:<14} FAILED {took:5.1f} s   {failures[-1]} (target log: {target.log_file})",
@@ -223,6 +228,11 @@ def _cmd(args: argparse.Namespace) -> int:
             written.append(report["files"]["paper_figures"])
         print(f"wrote {', '.join(written)} and {len(results)} result files in {out} "
               f"({time.monotonic() - t_start:.0f} s)")
+    for text in poor:
+        # The demo compares laws, baselines included: a run of poor control quality is a
+        # finding of the comparison, said here and in its JSON (`quality`), not a failure of
+        # the demo; `ehs-hil run` and `simulate` exit 3 on such a run.
+        print(f"ehs-hil demo: POOR QUALITY {text} (quality in its JSON)", file=sys.stderr)
     for text in failures:
         print(f"ehs-hil demo: {text}", file=sys.stderr)
     return 0 if not failures else 1
