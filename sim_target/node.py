@@ -96,7 +96,7 @@ from ehs_hil.protocol import (
 from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
 
 from .drive import DriveStateMachine
-from .plant import DEFAULT_INTERNAL_DT_S, CylinderPlant
+from .plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
 
 __all__ = ["MODES", "DEFAULT_COMMAND_TIMEOUT_S", "DEFAULT_COMMAND_TIMEOUT_CYCLES", "DriveNode", "run_target"]
 
@@ -158,6 +158,7 @@ class DriveNode:
         self._internal_dt_s = internal_dt_s or DEFAULT_INTERNAL_DT_S
         self.plant = CylinderPlant(self.params, self._internal_dt_s)
         self.machine = DriveStateMachine(self.command_timeout_s, max_invalid_frames)
+        self.plant_diverged: str | None = None  # why the simulated plant stopped (NaN/inf), if it did
         self.e2e = E2ESession.drive(codec or Codec(), max_delta_counter=max_delta_counter)
         self.status_every = int(status_every)
         self.status_min_gap = int(status_min_gap)
@@ -339,6 +340,7 @@ class DriveNode:
         self.sessions_opened += 1
         if not self.keep_plant_state:
             self.plant = CylinderPlant(self.params, self._internal_dt_s)
+            self.plant_diverged = None
             self.cycle = 0
             self._integrated_s = 0.0
             self._sample = self.plant.sample()
@@ -389,18 +391,34 @@ class DriveNode:
         target = min(max(now_s - self._period_start_s, 0.0), self.period_s)
         dt = target - self._integrated_s
         if dt > 0.0:
-            self.plant.step(self.machine.valve_setpoint_v, dt)
+            self._step_plant(dt)
             self._integrated_s = target
 
     def _advance(self) -> list[Frame]:
         rest = self.period_s - self._integrated_s
         if rest > 0.0:
-            self.plant.step(self.machine.valve_setpoint_v, rest)
+            self._step_plant(rest)
         self._integrated_s = 0.0
         self.cycle += 1
-        self._sample = self.plant.sample()
         cyclic = self.cycle % self.status_every == 0
+        if self.plant_diverged is not None:  # no sensor values exist any more: status only (FAULT INTERNAL)
+            return self._status(force=cyclic)
+        self._sample = self.plant.sample()
         return self._status(force=cyclic) + self._sensor_frames()
+
+    def _step_plant(self, dt: float) -> None:
+        """Advance the plant; a simulation that turned NaN/inf faults the drive (INTERNAL, valve
+        null) and stops the sensor frames, so the controller times out into its safe state
+        instead of this process dying or sending garbage."""
+        if self.plant_diverged is not None:
+            return
+        try:
+            self.plant.step(self.machine.valve_setpoint_v, dt)
+        except PlantDiverged as exc:
+            self.plant_diverged = str(exc)
+            log.error("simulated plant diverged (%s): FAULT INTERNAL, valve null, no more sensor frames", exc)
+            self.machine.fault(FaultCode.INTERNAL)
+            self._note_state()
 
     def _status(self, force: bool = False, spontaneous_only: bool = False) -> list[Frame]:
         """[DriveStatus] when forced (cyclic, re-send) or a change is pending outside the gap."""
