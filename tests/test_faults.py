@@ -469,7 +469,12 @@ def test_light_random_faults_cost_frames_not_the_run():
                    for k in ("crc", "length", "repeated", "stale"))
     assert injected > 3  # they did act
     m = run.session.metrics()
-    assert m["settling_time_s"] == pytest.approx(0.031, abs=0.003)
+    # against the same lab loop without faults (its 100 us hop is a modelled transport delay,
+    # for which the robust law designs its gains with margin: 0.034 s, not the 0.031 s of the
+    # delay-free paper case)
+    clean = run_lab([], seed=12, scenario=scenarios.step(duration_s=2.0)).session.metrics()
+    assert m["settling_time_s"] == pytest.approx(clean["settling_time_s"], abs=0.003)
+    assert m["overshoot_pct"] == pytest.approx(clean["overshoot_pct"], abs=0.5)
 
 
 # --- recovery: fault reset through the control word, and no accidental re-arm ---------
