@@ -284,10 +284,11 @@ class ControllerParams:
     # Transport delay d (command_delay_s): the command gets gamma * d/(T-d) * (u - u_prev)
     # added, gamma this fraction of the exact average-opening correction (gamma = 1).
     delay_compensation: float = 0.5
-    # The outer gain search covers the modelled delay +- this error: the robustness matrix's
-    # +-0.25 ms (tools/robustness.py delay cases: 59 -> 38 cells oscillating of 256 against
-    # 0.15 ms; 0.35 ms: 49). A matched delay settles a little slower.
-    delay_error_s: float = 2.5e-4
+    # The outer gain search covers the modelled delay +- this error. 0.15 ms left a 0.5 ms delay
+    # modelled as 0.25 ms outside the set (a 1-2 um ring at 14-23 mV after the steps on
+    # sigma0 = 1e6); 0.25 ms, the matrix's error, cost a matched 0.2 ms delay 3 ms of settling
+    # (tests/test_faults.py's lab: 0.034 s); 0.2 ms removes the ring and keeps 0.031-0.034 s.
+    delay_error_s: float = 2.0e-4
     # Feasible reference (robust laws and pid): the prefilter's peak acceleration stays below
     # this fraction of Ap (ps - pt) / m (0 = off; the paper law never limits).
     reference_accel_fraction: float = 0.4
