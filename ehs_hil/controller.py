@@ -246,12 +246,6 @@ class PaperAdaptiveLuGreController(_Base):
         self._z_max = cp.z_bound_factor * self.friction.z_bound()
         self.reset(0.0)
 
-    def _z1_ratio(self) -> float:
-        """z1_injection_gain_ratio, scaled with the velocity observer's bandwidth (the
-        injection is a velocity-error feedback: coarse encoders get less of it)."""
-        cp = self.params.controller
-        return cp.z1_injection_gain_ratio * self.design.velocity_rad_per_s / cp.velocity_observer_rad_per_s
-
     def reset(self, position_m: float) -> None:
         super().reset(position_m)
         self.z0_hat = 0.0
