@@ -518,13 +518,13 @@ def main(argv=None) -> int:
         Path(partial).unlink(missing_ok=True)
     text = json.dumps(doc, indent=1)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(text + "\n")
+        Path(args.json).write_text(text + "\n")  # its folder was made before the run
     else:
         print(text)
     if args.png:
         plot_heatmap(doc, args.png)
     if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(markdown(doc) + "\n")
     print(json.dumps({"wall_s": round(doc["wall_s"], 1), "summary": doc["summary"]}), file=sys.stderr)
     return 0

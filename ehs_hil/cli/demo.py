@@ -191,11 +191,12 @@ def _cmd(args: argparse.Namespace) -> int:
             if session.completed:
                 results.append(res)
                 quality = res.quality or {}
-                verdict = "ok    " if quality.get("ok", True) else "POOR  "
-                if not quality.get("ok", True):
+                good = quality.get("ok", True)
+                if not good:
                     poor.append(f"{scen}/{ctl}: {quality.get('summary', 'poor control quality')}")
-                print(f"  {scen:<5} {ctl:<14} {verdict} {took:5.1f} s   {timing_line(res.extra['timing'])}"
-                      + ("" if quality.get("ok", True) else f"; POOR QUALITY: {quality.get('summary')}"), flush=True)
+                print(f"  {scen:<5} {ctl:<14} {'ok    ' if good else 'POOR  '} {took:5.1f} s   "
+                      f"{timing_line(res.extra['timing'])}" + ("" if good else f"; POOR QUALITY: {quality.get('summary')}"),
+                      flush=True)
             else:
                 failures.append(f"{scen}/{ctl}: {session.fault.message if session.fault else 'not completed'}")
                 print(f"  {scen:<5} {ctl:<14} FAILED {took:5.1f} s   {failures[-1]} (target log: {target.log_file})",
