@@ -634,39 +634,25 @@ def test_realtime_1khz_step_over_udp_multicast(tmp_path):
     assert m["overshoot_pct"] <= 8.0
 
 
-def test_a_plant_that_turns_nan_faults_the_drive_and_the_run_stops_safe():
+def test_a_plant_that_turns_nan_faults_the_drive_and_the_run_stops_safe(monkeypatch):
     """The simulated plant raising PlantDiverged mid-run (NaN/inf inside) must not kill the
     drive nor send garbage: the drive goes to FAULT INTERNAL with the valve at null and stops
     its sensor frames; the controller stops with a fault, never 'completed'."""
-    from sim_target.plant import PlantDiverged
+    from sim_target.plant import CylinderPlant, PlantDiverged
 
-    sc = scenarios.step(duration_s=0.2)
+    steps = {"n": 0}
+    real_step = CylinderPlant.step
+
+    def step(plant, u, dt):  # every plant the drive builds (a new session builds one)
+        steps["n"] += 1
+        if u != 0.0 and steps["n"] > 80:  # once the valve is commanded
+            raise PlantDiverged("non-finite state (test)")
+        return real_step(plant, u, dt)
+
+    monkeypatch.setattr(CylinderPlant, "step", step)
     node = DriveNode(SystemParams(), T, "lockstep", CODEC)
-    session = ControllerSession(SystemParams(), "compensated", sc, T, "lockstep", CODEC)
-    calls = {"n": 0}
-
-    def arm_the_fault(node_plant_step):
-        def step(u, dt):
-            calls["n"] += 1
-            if node.state is DriveState.ACTIVE and calls["n"] > 80:
-                raise PlantDiverged("non-finite state (test)")
-            return node_plant_step(u, dt)
-        return step
-
-    node.plant.step = arm_the_fault(node.plant.step)
-    # a new session builds a new plant: wrap that one too
-    plant_type = type(node.plant)
-    real_init = plant_type.__init__
-
-    def init(self, *a, **k):
-        real_init(self, *a, **k)
-        self.step = arm_the_fault(self.step)
-
-    plant_type.__init__ = init
-    try:
-        pump(node, session)
-    finally:
-        plant_type.__init__ = real_init
+    session = ControllerSession(SystemParams(), "compensated", scenarios.step(duration_s=0.2), T, "lockstep", CODEC)
+    pump(node, session)
     assert node.plant_diverged is not None
     assert node.state is DriveState.FAULT and node.valve_setpoint_v == 0.0
     assert not session.completed and session.exit_status != 0 and session.fault is not None
