@@ -1,0 +1,121 @@
+"""Drive links: the seam between a bus protocol and the protocol-free bridge (base.py),
+and a registry of links by name, one entry per side:
+
+    register_link("ehs", factory, help="...")          # controller side: factory(LinkConfig) -> ControllerLink
+    register_target_link("ehs", factory, help="...")   # target side: factory(params, TargetConfig) -> TargetNode
+    make_link("ehs", LinkConfig(period_s=1e-3, mode="lockstep"))
+    link_names()  # ["ehs", ...]
+
+The controller side of link `ehs` (our DBC) is registered here; target sides live with
+the virtual drives (`sim_target` registers them when imported: `ehs_hil` never imports
+`sim_target`; the CLI, the composition point, imports both). docs/bridge.md, "Adding a
+drive link".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from .base import (
+    AxisState,
+    ControlDiag,
+    ControllerLink,
+    DriveSample,
+    Frame,
+    LinkConfig,
+    LinkEvent,
+    LinkFault,
+    Notice,
+    Rejected,
+    Request,
+    StatusEvent,
+    TargetConfig,
+    TargetNode,
+    Transmit,
+)
+
+__all__ = [
+    "AxisState", "ControlDiag", "ControllerLink", "DriveSample", "Frame", "LinkConfig", "LinkEvent", "LinkFault",
+    "Notice", "Rejected", "Request", "StatusEvent", "TargetConfig", "TargetNode", "Transmit",
+    "DEFAULT_LINK", "LinkError", "register_link", "make_link", "link_names", "link_help",
+    "register_target_link", "make_target_link", "target_link_names",
+]
+
+DEFAULT_LINK = "ehs"
+
+
+class LinkError(ValueError):
+    """Unknown link name, or a link that cannot be built from its configuration (bad
+    input: the CLI prints it as one line and exits 2)."""
+
+
+@dataclass(frozen=True)
+class _Entry:
+    factory: Callable[..., Any]
+    help: str
+
+
+_CONTROLLER: dict[str, _Entry] = {}
+_TARGET: dict[str, _Entry] = {}
+
+
+def _register(table: dict, name: str, factory: Callable[..., Any], help: str, replace: bool) -> None:
+    if not name or not name.replace("_", "").replace("-", "").isalnum() or name == "list":
+        raise ValueError(f"bad link name {name!r}")
+    if name in table and not replace and table[name].factory is not factory:
+        raise ValueError(f"link {name!r} is already registered")
+    table[name] = _Entry(factory, help)
+
+
+def register_link(name: str, factory: Callable[[LinkConfig], ControllerLink], help: str = "",
+                  replace: bool = False) -> None:
+    """Controller side: `factory(LinkConfig) -> ControllerLink` under `name`."""
+    _register(_CONTROLLER, name, factory, help, replace)
+
+
+def register_target_link(name: str, factory: Callable[[Any, TargetConfig], TargetNode], help: str = "",
+                         replace: bool = False) -> None:
+    """Target side: `factory(params, TargetConfig) -> TargetNode` under `name`."""
+    _register(_TARGET, name, factory, help, replace)
+
+
+def link_names() -> list[str]:
+    _load_builtin()
+    return sorted(_CONTROLLER)
+
+
+def target_link_names() -> list[str]:
+    return sorted(_TARGET)
+
+
+def link_help() -> dict[str, str]:
+    _load_builtin()
+    return {name: _CONTROLLER[name].help for name in sorted(_CONTROLLER)}
+
+
+def _lookup(table: dict, name: str, side: str) -> _Entry:
+    _load_builtin()
+    try:
+        return table[name]
+    except KeyError:
+        known = ", ".join(sorted(table)) or "none"
+        raise LinkError(f"unknown link {name!r} ({side}): choose one of {known} (--link list)") from None
+
+
+def make_link(name: str, config: LinkConfig | None = None) -> ControllerLink:
+    return _lookup(_CONTROLLER, name, "controller side").factory(config or LinkConfig())
+
+
+def make_target_link(name: str, params: Any, config: TargetConfig | None = None) -> TargetNode:
+    return _lookup(_TARGET, name, "target side").factory(params, config or TargetConfig())
+
+
+_loaded = False
+
+
+def _load_builtin() -> None:
+    global _loaded
+    if not _loaded:
+        _loaded = True
+        from . import ehs  # noqa: F401  (registers "ehs")
