@@ -299,19 +299,19 @@ class _Pair:
         n.e2e.decode = checked_drv_decode
         on_sample, on_status = s._on_sample, s._on_status
 
-        def checked_on_sample(pos, press, arrival_s, now_s):
+        def checked_on_sample(sample, now_s):  # a DriveSample of link ehs: raw = (position, pressure) records
             pair.st_ctl.acted_on += 1
-            for record in (pos, press):
+            for record in sample.raw:
                 if id(record) not in pair.ctl_approved:
                     pair.st_ctl.invalid_acted_on += 1
                     pair.st_ctl.problem(f"controller acted on an unapproved {record!r}")
-            return on_sample(pos, press, arrival_s, now_s)
+            return on_sample(sample, now_s)
 
-        def checked_on_status(st, now_s):
+        def checked_on_status(st, now_s):  # a StatusEvent: raw = the DriveStatus record
             pair.st_ctl.acted_on += 1
-            if id(st) not in pair.ctl_approved:
+            if id(st.raw) not in pair.ctl_approved:
                 pair.st_ctl.invalid_acted_on += 1
-                pair.st_ctl.problem(f"controller acted on an unapproved {st!r}")
+                pair.st_ctl.problem(f"controller acted on an unapproved {st.raw!r}")
             return on_status(st, now_s)
 
         s._on_sample, s._on_status = checked_on_sample, checked_on_status

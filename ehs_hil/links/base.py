@@ -77,6 +77,7 @@ class DriveSample:
     complete_s: float  # arrival of the frame that completed it (the session reacts now)
     valve_actual: float | None = None  # spool actual (fraction of full scale) where reported
     command_delay_s: float | None = None  # the drive's report of the last command's delay, where the protocol has one
+    raw: Any = None  # the decoded frames it was made of (link ehs: (PositionFeedback, PressureFeedback)), for tests
 
 
 @dataclass(frozen=True, slots=True)

@@ -157,7 +157,7 @@ class EhsLink:
             # feedback before the drive confirmed our session: the previous session's
             self._counters["frames_before_session"] += 1
             if arbitration_id == self._press_id and self._drive_seen_s is not None and self._request_s is None:
-                return [self._request(arrival_s)]  # after the drive's batch (status, sensors), as commands are
+                return [self.session_request(arrival_s)]  # after the drive's batch (status, sensors), as commands are
             return []
         if arbitration_id == self._pos_id:
             if decoded.record is None:
@@ -177,7 +177,7 @@ class EhsLink:
                 return []
             pos, press = pending[0], decoded.record
             return [DriveSample(pos.sample_index, pos.position_m, press.p1_pa, press.p2_pa, press.ps_pa,
-                                pending[1], arrival_s, None, pos.command_delay_s)]
+                                pending[1], arrival_s, None, pos.command_delay_s, (pos, press))]
         if arbitration_id == self._status_id:
             if decoded.record is None:
                 return [self._rejected(decoded, arbitration_id, arrival_s)]
@@ -197,9 +197,9 @@ class EhsLink:
         if self._bound:
             return []
         if self._request_s is not None and now_s - self._request_s >= SESSION_REQUEST_INTERVAL_S:
-            return [self._request(now_s)]  # unanswered (lost, or the drive was busy): again
+            return [self.session_request(now_s)]  # unanswered (lost, or the drive was busy): again
         if self._request_s is None and self._drive_seen_s is not None and now_s - self._drive_seen_s >= self.sample_cycle_s:
-            return [self._request(now_s)]  # no sensor frame after the drive's status: ask anyway
+            return [self.session_request(now_s)]  # no sensor frame after the drive's status: ask anyway
         return []
 
     def arm(self, samples_seen: int, answers: int, fault_reset: bool) -> list[Frame] | LinkFault:
@@ -264,7 +264,8 @@ class EhsLink:
                 "drive_identity": None if a is None else describe_wire_identity(a.identity_kind, a.fingerprint),
                 "accepted": a is not None, "plant": plant}
 
-    def _request(self, now_s: float) -> Transmit:
+    def session_request(self, now_s: float) -> Transmit:
+        """A SessionRequest for `session_id` (sent now: the re-send clock restarts)."""
         self._request_s = now_s
         self._counters["session_requests"] += 1
         kind, fingerprint = self.identity.wire
