@@ -47,6 +47,7 @@ __all__ = [
     "DEFAULT_UDP_GROUP",
     "DEFAULT_UDP_PORT",
     "TransportError",
+    "id_filters",
     "LoopbackUdpMulticastBus",
     "resolve_bus_config",
     "open_bus",
@@ -355,7 +356,12 @@ def recv_pending(bus: can.BusABC):
 
 def receive_filters(names: Iterable[str], codec) -> list[dict]:
     """Exact-ID receive filters for the named messages (11-bit, kernel filters on SocketCAN)."""
-    return [{"can_id": codec.frame_id(n), "can_mask": 0x7FF, "extended": False} for n in names]
+    return id_filters(codec.frame_id(n) for n in names)
+
+
+def id_filters(ids: Iterable[int]) -> list[dict]:
+    """Exact-ID receive filters for 11-bit ids (a drive link's `receive_ids()`)."""
+    return [{"can_id": int(i), "can_mask": 0x7FF, "extended": False} for i in ids]
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

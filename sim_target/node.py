@@ -96,7 +96,8 @@ from ehs_hil.protocol import (
 from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
 
 from .drive import DriveStateMachine
-from .plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
+from .axis import VirtualAxis
+from .plant import CylinderPlant
 
 __all__ = ["MODES", "DEFAULT_COMMAND_TIMEOUT_S", "DEFAULT_COMMAND_TIMEOUT_CYCLES", "DriveNode", "run_target"]
 
@@ -155,15 +156,13 @@ class DriveNode:
             command_timeout_s = (DEFAULT_COMMAND_TIMEOUT_S["lockstep"] if self.lockstep
                                  else DEFAULT_COMMAND_TIMEOUT_CYCLES * self.period_s)
         self.command_timeout_s = float(command_timeout_s)
-        self._internal_dt_s = internal_dt_s or DEFAULT_INTERNAL_DT_S
-        self.plant = CylinderPlant(self.params, self._internal_dt_s)
         self.machine = DriveStateMachine(self.command_timeout_s, max_invalid_frames)
-        self.plant_diverged: str | None = None  # why the simulated plant stopped (NaN/inf), if it did
+        # the plant on the drive's period (protocol-free, shared by every virtual device set)
+        self.axis = VirtualAxis(self.params, self.period_s, internal_dt_s, on_diverged=self._on_plant_diverged)
         self.e2e = E2ESession.drive(codec or Codec(), max_delta_counter=max_delta_counter)
         self.status_every = int(status_every)
         self.status_min_gap = int(status_min_gap)
         self.resend_interval_s = float(resend_interval_s)
-        self.cycle = 0  # plant steps so far
         self.commands_applied = 0
         self.commands_rejected = 0
         self.commands_stale = 0  # ignored: they answer a sample too old (SampleEcho)
@@ -175,15 +174,13 @@ class DriveNode:
         self.max_late_commands = int(max_late_commands)
         self.resends = 0
         self.stopped = False
-        self._sample = self.plant.sample()
         self._last_state = self.machine.state
         self._status_pending = True  # announce ourselves
         self._last_spontaneous = -(10**9)
         self._last_tick_s: float | None = None
         self._last_send_s: float | None = None
-        # real time: wall time of the last sample instant and plant time integrated since
+        # real time: wall time of the last sample instant (the axis counts the plant time since)
         self._period_start_s: float | None = None
-        self._integrated_s = 0.0
         # real time: arrival of the first valid command after the last sample (reported in
         # PositionFeedback.CommandDelay so the controller can correct for it)
         self._first_command_offset_s: float | None = None
@@ -339,11 +336,7 @@ class DriveNode:
         self.session_id = session_id
         self.sessions_opened += 1
         if not self.keep_plant_state:
-            self.plant = CylinderPlant(self.params, self._internal_dt_s)
-            self.plant_diverged = None
-            self.cycle = 0
-            self._integrated_s = 0.0
-            self._sample = self.plant.sample()
+            self.axis.reset()
         if self.machine.state is not DriveState.FAULT:
             self.machine.reset()
         self.e2e.checkers[self._command_id].reset()
@@ -370,6 +363,21 @@ class DriveNode:
     def sample_index(self) -> int:
         return self.cycle % SAMPLE_INDEX_MODULO
 
+    # the axis's parts, by their old names
+    @property
+    def plant(self) -> CylinderPlant:
+        return self.axis.plant
+
+    @property
+    def cycle(self) -> int:
+        """Plant periods so far."""
+        return self.axis.cycle
+
+    @property
+    def plant_diverged(self) -> str | None:
+        """Why the simulated plant stopped (NaN/inf), if it did."""
+        return self.axis.diverged
+
     def status_record(self) -> DriveStatus:
         m = self.machine
         return DriveStatus(m.status_word, int(m.fault_code), m.state, m.valve_setpoint_v, min(15, m.rejected_frames),
@@ -388,37 +396,22 @@ class DriveNode:
         setpoint held so far, so that what arrives now acts from now on."""
         if self._period_start_s is None:
             return
-        target = min(max(now_s - self._period_start_s, 0.0), self.period_s)
-        dt = target - self._integrated_s
-        if dt > 0.0:
-            self._step_plant(dt)
-            self._integrated_s = target
+        self.axis.integrate_to(now_s - self._period_start_s, self.machine.valve_setpoint_v)
 
     def _advance(self) -> list[Frame]:
-        rest = self.period_s - self._integrated_s
-        if rest > 0.0:
-            self._step_plant(rest)
-        self._integrated_s = 0.0
-        self.cycle += 1
-        cyclic = self.cycle % self.status_every == 0
-        if self.plant_diverged is not None:  # no sensor values exist any more: status only (FAULT INTERNAL)
+        sampled = self.axis.finish_period(self.machine.valve_setpoint_v)
+        cyclic = self.axis.cycle % self.status_every == 0
+        if not sampled:  # no sensor values exist any more: status only (FAULT INTERNAL)
             return self._status(force=cyclic)
-        self._sample = self.plant.sample()
         return self._status(force=cyclic) + self._sensor_frames()
 
-    def _step_plant(self, dt: float) -> None:
-        """Advance the plant; a simulation that turned NaN/inf faults the drive (INTERNAL, valve
-        null) and stops the sensor frames, so the controller times out into its safe state
-        instead of this process dying or sending garbage."""
-        if self.plant_diverged is not None:
-            return
-        try:
-            self.plant.step(self.machine.valve_setpoint_v, dt)
-        except PlantDiverged as exc:
-            self.plant_diverged = str(exc)
-            log.error("simulated plant diverged (%s): FAULT INTERNAL, valve null, no more sensor frames", exc)
-            self.machine.fault(FaultCode.INTERNAL)
-            self._note_state()
+    def _on_plant_diverged(self, text: str) -> None:
+        """A simulation that turned NaN/inf faults the drive (INTERNAL, valve null) and stops
+        the sensor frames, so the controller times out into its safe state instead of this
+        process dying or sending garbage."""
+        log.error("simulated plant diverged (%s): FAULT INTERNAL, valve null, no more sensor frames", text)
+        self.machine.fault(FaultCode.INTERNAL)
+        self._note_state()
 
     def _status(self, force: bool = False, spontaneous_only: bool = False) -> list[Frame]:
         """[DriveStatus] when forced (cyclic, re-send) or a change is pending outside the gap."""
@@ -430,7 +423,7 @@ class DriveNode:
         return [self.e2e.encode(self.status_record())]
 
     def _sensor_frames(self) -> list[Frame]:
-        s = self._sample
+        s = self.axis.sample
         return [
             self.e2e.encode(PositionFeedback(s.position_m, self.cycle % SAMPLE_INDEX_MODULO, self._reported_delay_s)),
             self.e2e.encode(PressureFeedback(s.p1_pa, s.p2_pa, s.ps_pa)),

@@ -38,7 +38,7 @@ from .base import (
 __all__ = [
     "AxisState", "ControlDiag", "ControllerLink", "DriveSample", "Frame", "LinkConfig", "LinkEvent", "LinkFault",
     "Notice", "Rejected", "Request", "StatusEvent", "TargetConfig", "TargetNode", "Transmit",
-    "DEFAULT_LINK", "LinkError", "register_link", "make_link", "link_names", "link_help",
+    "DEFAULT_LINK", "LinkError", "LinkOption", "register_link", "make_link", "link_names", "link_help", "link_options",
     "register_target_link", "make_target_link", "target_link_names",
 ]
 
@@ -51,33 +51,57 @@ class LinkError(ValueError):
 
 
 @dataclass(frozen=True)
+class LinkOption:
+    """A command-line option of one link (`ehs-hil run/target --link NAME --FLAG VALUE`):
+    the CLI adds it to the parsers of `run` and `target` (and demo) and puts the value in
+    `LinkConfig.options[dest]` / `TargetConfig.options[dest]` when that link is chosen;
+    given with another link it is refused (one line, exit 2)."""
+
+    flag: str  # "--axis"
+    dest: str  # "axis"
+    help: str = ""
+    metavar: str | None = None
+    type: Callable[[str], Any] = str
+
+
+@dataclass(frozen=True)
 class _Entry:
     factory: Callable[..., Any]
     help: str
+    options: tuple[LinkOption, ...] = ()
 
 
 _CONTROLLER: dict[str, _Entry] = {}
 _TARGET: dict[str, _Entry] = {}
 
 
-def _register(table: dict, name: str, factory: Callable[..., Any], help: str, replace: bool) -> None:
+def _register(table: dict, name: str, factory: Callable[..., Any], help: str, replace: bool,
+              options: tuple[LinkOption, ...]) -> None:
     if not name or not name.replace("_", "").replace("-", "").isalnum() or name == "list":
         raise ValueError(f"bad link name {name!r}")
     if name in table and not replace and table[name].factory is not factory:
         raise ValueError(f"link {name!r} is already registered")
-    table[name] = _Entry(factory, help)
+    table[name] = _Entry(factory, help, tuple(options))
 
 
 def register_link(name: str, factory: Callable[[LinkConfig], ControllerLink], help: str = "",
-                  replace: bool = False) -> None:
-    """Controller side: `factory(LinkConfig) -> ControllerLink` under `name`."""
-    _register(_CONTROLLER, name, factory, help, replace)
+                  replace: bool = False, options: tuple[LinkOption, ...] = ()) -> None:
+    """Controller side: `factory(LinkConfig) -> ControllerLink` under `name`; `options`:
+    its command-line options (LinkOption)."""
+    _register(_CONTROLLER, name, factory, help, replace, options)
 
 
 def register_target_link(name: str, factory: Callable[[Any, TargetConfig], TargetNode], help: str = "",
-                         replace: bool = False) -> None:
+                         replace: bool = False, options: tuple[LinkOption, ...] = ()) -> None:
     """Target side: `factory(params, TargetConfig) -> TargetNode` under `name`."""
-    _register(_TARGET, name, factory, help, replace)
+    _register(_TARGET, name, factory, help, replace, options)
+
+
+def link_options(target: bool = False) -> dict[str, tuple[LinkOption, ...]]:
+    """The command-line options of every registered link of one side, by link name."""
+    _load_builtin()
+    table = _TARGET if target else _CONTROLLER
+    return {name: table[name].options for name in sorted(table)}
 
 
 def link_names() -> list[str]:
@@ -89,9 +113,10 @@ def target_link_names() -> list[str]:
     return sorted(_TARGET)
 
 
-def link_help() -> dict[str, str]:
+def link_help(target: bool = False) -> dict[str, str]:
     _load_builtin()
-    return {name: _CONTROLLER[name].help for name in sorted(_CONTROLLER)}
+    table = _TARGET if target else _CONTROLLER
+    return {name: table[name].help for name in sorted(table)}
 
 
 def _lookup(table: dict, name: str, side: str) -> _Entry:

@@ -1,0 +1,48 @@
+"""Real-time transport-delay estimation (shared by the controller shell and replay)."""
+
+from __future__ import annotations
+
+__all__ = ["TransportDelayEstimator"]
+
+
+class TransportDelayEstimator:
+    """Real time: running estimate of the delay from a sample to its command's arrival.
+
+    The drive applies a command when it arrives, so that delay sits inside every period
+    and the controller corrects for it (`controller.command_delay_s`). The drive measures
+    it and reports it in each PositionFeedback (`command_delay_s`, 64 us steps; the top
+    value means late or none: `late_s`). Every `every` samples the estimate becomes the
+    median of the last `window` reports that are not "late", capped at `max_fraction` of
+    the period (beyond that the 1 kHz design fails anyway: docs/controller.md). The median
+    ignores the rare late command; a short model is the safer error (tools/robustness.py).
+    """
+
+    def __init__(self, period_s: float, window: int = 200, every: int = 100, max_fraction: float = 0.6,
+                 late_s: float | None = None) -> None:
+        if late_s is None:
+            from ..protocol.messages import COMMAND_DELAY_MAX_S as late_s
+
+        self.period_s, self.window, self.every, self.max_fraction = period_s, window, every, max_fraction
+        self._late_s = late_s
+        self._reports: list[float] = []
+        self._count = 0
+        self.estimate_s: float | None = None
+        self.updates = 0
+        self.late_reports = 0
+
+    def observe(self, reported_delay_s: float) -> float | None:
+        """Add one report; returns a new estimate when one is due, else None."""
+        self._count += 1
+        if reported_delay_s >= self._late_s - 1e-9:
+            self.late_reports += 1
+        else:
+            reports = self._reports
+            reports.append(reported_delay_s)
+            if len(reports) > self.window:
+                del reports[0]
+        if self._count % self.every or not self._reports:
+            return None
+        median = sorted(self._reports)[len(self._reports) // 2]
+        self.estimate_s = min(self.max_fraction * self.period_s, max(0.0, median))
+        self.updates += 1
+        return self.estimate_s
