@@ -57,26 +57,23 @@ machine to INIT unless in FAULT, SampleIndex 0, the command E2E reference) and i
 answered before the DriveStatus of the session. A DriveCommand of another session is
 ignored and counted (`commands_wrong_session`, `e2e.violations["WRONG_SESSION"]`).
 
-Shell, `run_target(args)` (`ehs-hil target`): opens the bus with a kernel receive filter
-for DriveCommand, runs the core on a fixed-rate clock (absolute deadlines on
-`time.perf_counter`, sleep in `recv` until ~200 us before the deadline, then spin; no spin
-on a single CPU), and
-on SIGINT/SIGTERM or `--duration-s` nulls the valve, sends a DISABLED status and exits 0.
+Shell: `DriveNode` is the target side of link `ehs` (an `ehs_hil.links.TargetNode`,
+registered by `sim_target.links`); `ehs_hil.bridge.target.run_target_node` runs it on a
+bus (fixed-rate real-time clock or lock step, recording, signals) and on SIGINT/SIGTERM or
+`--duration-s` nulls the valve, sends a DISABLED status and exits 0. `run_target(args)`
+does both from `ehs-hil target`'s parsed arguments.
 """
 
 from __future__ import annotations
 
-import gc
 import logging
 import math
-import os
-import signal
-import sys
-import time
 from typing import Any
 
+from ehs_hil.bridge.target import SPIN_S  # noqa: F401  (its old home)
 from ehs_hil.params import SystemParams
 from ehs_hil.protocol import (
+    DRIVE_RECEIVES,
     SESSION_NONE,
     Codec,
     DriveState,
@@ -110,9 +107,6 @@ DEFAULT_COMMAND_TIMEOUT_CYCLES = 5
 DEFAULT_COMMAND_TIMEOUT_S = {"realtime": DEFAULT_COMMAND_TIMEOUT_CYCLES * 1e-3, "lockstep": 0.5}  # at 1 kHz
 DEFAULT_RESEND_INTERVAL_S = 0.05  # lock step: 20 Hz while waiting for a command
 SAMPLE_INDEX_MODULO = 65536
-# real-time shell: spin for the last 200 us before a deadline (not on one CPU, where the
-# spinning drive would only delay the controller)
-SPIN_S = 200e-6 if (os.cpu_count() or 1) >= 2 else 0.0
 
 _E2E_FAULT = {
     E2EStatus.WRONG_CRC: FaultCode.E2E_CRC,
@@ -383,6 +377,56 @@ class DriveNode:
         return DriveStatus(m.status_word, int(m.fault_code), m.state, m.valve_setpoint_v, min(15, m.rejected_frames),
                            self.session_id)
 
+    # -- the TargetNode seam (ehs_hil.links.TargetNode) ----------------------------
+
+    def receive_ids(self) -> list[int]:
+        return [self.e2e.codec.frame_id(name) for name in DRIVE_RECEIVES]
+
+    def describe(self) -> dict[str, Any]:
+        """For the log sidecar (JSON edge)."""
+        return {"link": "ehs", "mode": self.mode, "period_s": self.period_s, "params": self.params.to_dict(),
+                "command_timeout_s": self.command_timeout_s, "protocol": self.identity.text,
+                "keep_plant_state": self.keep_plant_state}
+
+    def start_text(self) -> str:
+        return (f"mode {self.mode}, period {self.period_s * 1e3:g} ms, command timeout "
+                f"{self.command_timeout_s * 1e3:g} ms, protocol {self.identity.text}, plant "
+                f"{'kept across sessions' if self.keep_plant_state else 'fresh per session'}")
+
+    def exit_summary(self) -> dict[str, Any]:
+        m = self.machine
+        return {"cycles": self.cycle, "state": m.state.name, "fault_code": m.fault_code.name,
+                "commands_applied": self.commands_applied, "commands_rejected": self.commands_rejected,
+                "resends": self.resends, "e2e_violations": dict(self.e2e.violations),
+                "session_id": self.session_id, "sessions_opened": self.sessions_opened,
+                "sessions_refused": dict(self.sessions_refused), "plant": "kept" if self.keep_plant_state else "fresh",
+                "commands_wrong_session": self.commands_wrong_session}
+
+    def summary_text(self, shell_text: str = "") -> str:
+        """The end-of-run line after "stopped (...) "; `shell_text`: the shell's tick timing."""
+        m = self.machine
+        text = (f"after {self.cycle} cycles; state {m.state.name}"
+                + (f" fault {m.fault_code.name}" if m.fault_code else "")
+                + f"; commands {self.commands_applied} applied, {self.commands_rejected} rejected"
+                + (f", {self.commands_late} a period late" if self.commands_late else "")
+                + (f", {self.commands_stale} stale (ignored)" if self.commands_stale else "")
+                + (f", {self.commands_wrong_session} of another session (ignored)"
+                   if self.commands_wrong_session else "")
+                + f"; sessions {self.sessions_opened} opened"
+                + "".join(f", {n} refused {k}" for k, n in self.sessions_refused.items() if n))
+        text += shell_text
+        bad = {k: v for k, v in self.e2e.violations.items() if v}
+        lost = getattr(self.e2e, "lost_frames", 0)
+        if lost:  # the link's health in the console, not only in --stats-json (issue 13)
+            text += f"; {lost} command frames lost"
+        if bad:
+            text += "; E2E " + ", ".join(f"{k} {v}" for k, v in sorted(bad.items()))
+        return text
+
+    def stats(self, shell=None, stop: str | None = None) -> dict[str, Any]:
+        """What the drive did (JSON-ready), with the shell's tick timing when given."""
+        return drive_stats(self, shell, stop)
+
     # -- internals ----------------------------------------------------------------
 
     def _note_state(self) -> None:
@@ -431,144 +475,39 @@ class DriveNode:
 
 
 # ---------------------------------------------------------------------------------------
-# Shell
+# Shell: `ehs-hil target` builds the node by link name (sim_target.links) and runs it with
+# ehs_hil.bridge.target.run_target_node; run_target(args) does both for callers that have
+# parsed arguments.
 # ---------------------------------------------------------------------------------------
 
 
-class _Stop:
-    def __init__(self) -> None:
-        self.signum: int | None = None
+def target_run_from_args(args: Any):
+    """The bridge's TargetRun from `ehs-hil target`'s parsed arguments."""
+    from ehs_hil.bridge.target import TargetRun
 
-    def __call__(self, signum, _frame) -> None:
-        self.signum = signum
+    return TargetRun(log_path=args.log, log_max_bytes=getattr(args, "log_max_bytes", 0) or 0,
+                     params_file=args.params, duration_s=args.duration_s,
+                     spin_s=getattr(args, "spin_us", SPIN_S * 1e6) * 1e-6,
+                     rt_priority=getattr(args, "rt_priority", 0), cpu=getattr(args, "cpu", None),
+                     stats_json=getattr(args, "stats_json", None))
+
+
+def node_from_args(args: Any) -> DriveNode:
+    """The ehs DriveNode of `ehs-hil target`'s parsed arguments."""
+    from ehs_hil.params import load_params
+
+    return DriveNode(load_params(args.params), args.period_s, args.mode, Codec(getattr(args, "dbc", None)),
+                     args.command_timeout_s, max_late_commands=getattr(args, "max_late_commands", None) or 25,
+                     keep_plant_state=bool(getattr(args, "keep_plant_state", False)))
 
 
 def run_target(args: Any) -> int:
-    """`ehs-hil target`: the virtual drive until SIGINT/SIGTERM or --duration-s."""
-    import can
+    """`ehs-hil target` with link ehs: the virtual drive until SIGINT/SIGTERM or --duration-s."""
+    from ehs_hil.bridge.target import run_target_node
+    from ehs_hil.transport import bus_kwargs_from_args
 
-    from ehs_hil.params import load_params
-    from ehs_hil.protocol import DRIVE_RECEIVES
-    from ehs_hil.recording import FrameRecorder, sidecar_base
-    from ehs_hil.transport import bus_kwargs_from_args, log_channel, open_bus, receive_filters
-
-    params = load_params(args.params)
-    codec = Codec(getattr(args, "dbc", None))
-    mode = args.mode
-    node = DriveNode(params, args.period_s, mode, codec, args.command_timeout_s,
-                     max_late_commands=getattr(args, "max_late_commands", None) or 25,
-                     keep_plant_state=bool(getattr(args, "keep_plant_state", False)))
-    gc.collect()
-    gc.freeze()  # keep collector pauses short in the loop
-    bus = open_bus(**bus_kwargs_from_args(args), can_filters=receive_filters(list(DRIVE_RECEIVES), codec))
-    recorder = FrameRecorder(  # writes after a command arrives, while both loops wait (recording.py)
-        args.log, max_bytes=getattr(args, "log_max_bytes", 0), wake_on="rx",
-        channel=log_channel(bus_kwargs_from_args(args)), sidecar=sidecar_base(
-            "target", mode=mode, period_s=args.period_s, params=params.to_dict(), params_file=args.params,
-            command_timeout_s=node.command_timeout_s, bus=bus.channel_info, protocol=node.identity.text,
-            keep_plant_state=node.keep_plant_state,
-            bus_config={k: v for k, v in bus_kwargs_from_args(args).items() if v is not None})) if args.log else None
-    if recorder is not None:
-        sys.setswitchinterval(2e-4)  # the writer thread must not hold the GIL for 5 ms
-    from ehs_hil.cli.run import set_realtime_priority
-
-    warning = set_realtime_priority(getattr(args, "rt_priority", 0), getattr(args, "cpu", None))
-    if warning:
-        print(f"ehs-hil target: warning: {warning}", file=sys.stderr)
-    spin_s = getattr(args, "spin_us", SPIN_S * 1e6) * 1e-6
-    stop = _Stop()
-    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    print(f"ehs-hil target: virtual drive on {bus.channel_info}, mode {mode}, period "
-          f"{args.period_s * 1e3:g} ms, command timeout {node.command_timeout_s * 1e3:g} ms, protocol "
-          f"{node.identity.text}, plant {'kept across sessions' if node.keep_plant_state else 'fresh per session'}"
-          + (f", log {args.log}" if args.log else ""), file=sys.stderr, flush=True)
-    from ehs_hil.session import StreamStats
-
-    # tick lateness in us: running statistics and a 1-us histogram (memory stays flat)
-    stats = {"send_errors": 0, "overruns": 0, "skipped_ticks": 0, "lateness_us": StreamStats()}
-
-    def send(frames: list[Frame]) -> None:
-        for arbitration_id, data in frames:
-            msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False,
-                              timestamp=time.time(), is_rx=False)
-            try:
-                bus.send(msg)
-            except can.CanError as exc:
-                stats["send_errors"] += 1
-                if stats["send_errors"] == 1:
-                    log.warning("send failed: %s", exc)
-                continue
-            if recorder is not None:
-                recorder.record(msg)
-
-    def handle(msg) -> None:
-        if recorder is not None:
-            recorder.record(msg)
-        if msg.is_error_frame or msg.is_remote_frame:
-            return
-        send(node.on_frame(msg.arbitration_id, msg.data, time.time()))
-        if node.notices:
-            for text in node.notices:
-                print(f"ehs-hil target: {text}", file=sys.stderr, flush=True)
-            node.notices.clear()
-
-    end = time.perf_counter() + args.duration_s if args.duration_s else math.inf
-    try:
-        if mode == "realtime":
-            _realtime_loop(node, bus, send, handle, stop, end, stats, spin_s)
-        else:
-            _lockstep_loop(node, bus, send, handle, stop, end)
-    except can.CanError as exc:
-        print(f"ehs-hil target: bus error: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        try:
-            send(node.stop())
-        except Exception:  # the bus may be gone
-            pass
-        if recorder is not None:
-            m = node.machine
-            recorder.close(final={"exit": {
-                "stopped_by": signal.Signals(stop.signum).name if stop.signum else (
-                    "duration" if time.perf_counter() >= end else "bus error"),
-                "cycles": node.cycle, "state": m.state.name, "fault_code": m.fault_code.name,
-                "commands_applied": node.commands_applied, "commands_rejected": node.commands_rejected,
-                "resends": node.resends, "e2e_violations": dict(node.e2e.violations),
-                "session_id": node.session_id, "sessions_opened": node.sessions_opened,
-                "sessions_refused": dict(node.sessions_refused), "plant": "kept" if node.keep_plant_state else "fresh",
-                "commands_wrong_session": node.commands_wrong_session},
-                "shell": {k: v for k, v in stats.items() if k != "lateness_s"}})
-        bus.shutdown()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        late = stats["lateness_us"]
-        stop_name = signal.Signals(stop.signum).name if stop.signum else "duration"
-        summary = (f"ehs-hil target: stopped ({stop_name}) "
-                   f"after {node.cycle} cycles; state {node.machine.state.name}"
-                   + (f" fault {node.machine.fault_code.name}" if node.machine.fault_code else "")
-                   + f"; commands {node.commands_applied} applied, {node.commands_rejected} rejected"
-                   + (f", {node.commands_late} a period late" if node.commands_late else "")
-                   + (f", {node.commands_stale} stale (ignored)" if node.commands_stale else "")
-                   + (f", {node.commands_wrong_session} of another session (ignored)"
-                      if node.commands_wrong_session else "")
-                   + f"; sessions {node.sessions_opened} opened"
-                   + "".join(f", {n} refused {k}" for k, n in node.sessions_refused.items() if n))
-        if late.n:
-            summary += (f"; tick lateness p50 {late.percentile(50):.0f} us, p99 "
-                        f"{late.percentile(99):.0f} us, max {late.max:.0f} us, "
-                        f"overruns {stats['overruns']} ({stats['skipped_ticks']} ticks skipped)")
-        bad = {k: v for k, v in node.e2e.violations.items() if v}
-        lost = getattr(node.e2e, "lost_frames", 0)
-        if lost:  # the link's health in the console, not only in --stats-json (issue 13)
-            summary += f"; {lost} command frames lost"
-        if bad:
-            summary += "; E2E " + ", ".join(f"{k} {v}" for k, v in sorted(bad.items()))
-        if getattr(args, "stats_json", None):
-            _write_stats(args.stats_json, node, stats, stop_name)
-        if recorder is not None:
-            summary += f"; log {recorder.written} frames"
-        print(summary, file=sys.stderr, flush=True)
-    return 0
+    return run_target_node(node_from_args(args), bus_kwargs_from_args(args), target_run_from_args(args),
+                           write_stats=write_stats)
 
 
 def drive_stats(node: DriveNode, stats: dict | None = None, stop: str | None = None) -> dict[str, Any]:
@@ -592,6 +531,8 @@ def drive_stats(node: DriveNode, stats: dict | None = None, stop: str | None = N
                     "history": list(node.session_history)},
     }
     if stats is not None:
+        if not isinstance(stats, dict):  # the bridge's TargetShellStats
+            stats = stats.to_dict()
         late = stats.get("lateness_us")
         out["send_errors"] = stats.get("send_errors", 0)
         out["overruns"] = stats.get("overruns", 0)
@@ -603,9 +544,11 @@ def drive_stats(node: DriveNode, stats: dict | None = None, stop: str | None = N
     return out
 
 
-def _write_stats(path, node: DriveNode, stats: dict, stop: str | None) -> None:
+def write_stats(path, node: DriveNode, stats, stop: str | None) -> None:
     """--stats-json: written at exit, atomically (a temporary file renamed), never half."""
     import json
+    import os
+    import sys
     from pathlib import Path
 
     path = Path(path)
@@ -616,53 +559,3 @@ def _write_stats(path, node: DriveNode, stats: dict, stop: str | None) -> None:
         os.replace(tmp, path)
     except OSError as exc:
         print(f"ehs-hil target: cannot write {path}: {exc}", file=sys.stderr)
-
-
-def _realtime_loop(node, bus, send, handle, stop, end, stats, spin_s=SPIN_S) -> None:
-    """Fixed-rate ticks on absolute deadlines (no drift). Received frames are always
-    handled before a tick. A tick later than one period skips the ticks it missed (counted
-    as overruns): the plant's time then stands still during the stall, as a real drive's
-    would never stall, instead of a burst of ticks that would starve the command
-    supervision of the controller's answers."""
-    from ehs_hil.transport import recv_pending
-
-    period = node.period_s
-    clock = time.perf_counter
-    deadline = clock() + period
-    late = stats["lateness_us"]
-    while stop.signum is None:
-        remaining = deadline - clock()
-        if remaining > spin_s:
-            msg = bus.recv(timeout=remaining - spin_s)
-            if msg is not None:
-                handle(msg)
-            continue
-        while clock() < deadline:  # short spin, still serving frames
-            msg = bus.recv(timeout=0.0)
-            if msg is not None:
-                handle(msg)
-        for msg in recv_pending(bus):  # every command that is waiting, before the tick
-            handle(msg)
-        now = clock()
-        if now >= end:
-            return
-        lateness_us = (now - deadline) * 1e6
-        late.add(lateness_us, lateness_us)
-        send(node.on_tick(time.time()))
-        deadline += period
-        behind = clock() - deadline
-        if behind > 0.0:
-            skipped = int(behind // period) + 1
-            stats["overruns"] += 1
-            stats["skipped_ticks"] += skipped
-            deadline += skipped * period
-
-
-def _lockstep_loop(node, bus, send, handle, stop, end) -> None:
-    clock = time.perf_counter
-    poll = min(0.01, node.resend_interval_s / 5)
-    while stop.signum is None and clock() < end:
-        msg = bus.recv(timeout=poll)
-        if msg is not None:
-            handle(msg)
-        send(node.on_tick(time.time()))

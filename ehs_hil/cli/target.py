@@ -3,8 +3,9 @@
     ehs-hil target                                  # real time, udp_multicast on loopback
     ehs-hil target -i socketcan -c vcan0 --mode lockstep --log out/drive.blf
 
-The drive itself is sim_target.node (pure DriveNode + the run_target shell); this module
-only declares the command line. docs/bridge.md describes modes, timing and safe states.
+The drive is the target side of the drive link chosen by `--link` (default `ehs`:
+sim_target.node.DriveNode; `--link list`), run by ehs_hil.bridge.target; this module only
+declares the command line and wires sim_target in. docs/bridge.md describes modes, timing and safe states.
 """
 
 from __future__ import annotations
@@ -14,17 +15,20 @@ import math
 import os
 
 from ..transport import add_bus_arguments
+from .args import add_session_arguments, link_choice
 from .main import CliError
 from .run import add_log_arguments, add_realtime_arguments
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from sim_target.node import run_target  # composition point: the CLI wires sim_target in
+    import sim_target.links  # noqa: F401  composition point: the CLI wires sim_target in
+    from sim_target.node import target_run_from_args, write_stats
 
+    from ..bridge.target import run_target_node
+    from ..links import LinkError, TargetConfig, make_target_link
+    from ..params import check_period_s, load_params
     from ..recording import RecorderError
-    from ..transport import TransportError
-
-    from ..params import check_period_s
+    from ..transport import TransportError, bus_kwargs_from_args
 
     check_period_s(args.period_s)
     if args.command_timeout_s is not None and not (math.isfinite(args.command_timeout_s) and args.command_timeout_s > 0):
@@ -37,10 +41,18 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(f"--stats-json {args.stats_json} is a directory; give a file name")
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise CliError(f"--duration-s must be > 0, got {args.duration_s!r}")
+    link_name, options = link_choice(args, target=True)
     try:
         if args.mode == "realtime" and args.host_check_s:
             _host_check(args)
-        return run_target(args)
+        try:
+            node = make_target_link(link_name, load_params(args.params), TargetConfig(
+                args.period_s, args.mode, args.command_timeout_s, bool(args.keep_plant_state),
+                args.max_late_commands or 25, options={"dbc": args.dbc, **options}))
+        except LinkError as exc:
+            raise CliError(str(exc)) from None
+        return run_target_node(node, bus_kwargs_from_args(args), target_run_from_args(args),
+                               write_stats=write_stats if link_name == "ehs" else None)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
 
@@ -53,8 +65,8 @@ def _host_check(args: argparse.Namespace) -> None:
     from ..params import load_params
     from ..protocol import Codec
     from ..transport import bus_kwargs_from_args, open_bus
+    from ..bridge.shell import set_realtime_priority
     from .check_host import startup_check
-    from .run import set_realtime_priority
 
     load_params(args.params)
     Codec(args.dbc)
@@ -79,11 +91,10 @@ def register(subparsers) -> None:
         ),
     )
     add_bus_arguments(p)
-    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
-                   help="timing mode (default realtime); the controller must use the same")
-    p.add_argument("--period-s", type=float, default=1e-3, metavar="S",
-                   help="control period in seconds (default 0.001 = 1 kHz); the controller must use the same")
-    p.add_argument("--params", metavar="FILE.toml", help="plant parameter file (TOML), as for simulate")
+    add_session_arguments(p, mode_help="timing mode (default realtime); the controller must use the same",
+                          period_help="control period in seconds (default 0.001 = 1 kHz); the controller must use "
+                                      "the same",
+                          params_help="plant parameter file (TOML), as for simulate", link="target")
     add_log_arguments(p)
     p.add_argument("--command-timeout-s", type=float, default=None, metavar="S",
                    help="FAULT COMMAND_TIMEOUT after this long without a valid command (default 0.005 in "
