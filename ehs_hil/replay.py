@@ -201,15 +201,23 @@ def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
     """Feed the log's inputs to a fresh ControllerSession; compare outputs (module docstring).
 
     `on_command(session, sent_s, last_pressure_arrival_s)`: called after each replayed
-    DriveCommand (the CLI uses it to redo the shell's transport-delay estimate).
+    DriveCommand. A real-time run that adapted its transport-delay correction (sidecar
+    `auto_delay`) gets it redone here from the drive's reports in the log, by the shell's
+    own `bridge.delay.DelayTracker`, so it replays exactly.
     Returns the report (plain data, JSON-ready).
     """
+    from .bridge.delay import DelayTracker
     from .protocol import Codec
     from .session import ControllerSession
 
     codec = codec or Codec()
     session = ControllerSession(setup.params, setup.controller, setup.scenario, setup.period_s, setup.mode,
                                 codec, setup.limits)
+    # the shell's transport-delay correction, redone from the drive's reports in the log at
+    # the frames where the shell saw them (the same DelayTracker): exact, not approximate
+    tracker = DelayTracker(session) if setup.auto_delay and setup.mode == "realtime" else None
+    if tracker is not None and not tracker.active:
+        tracker = None
     ids = {name: codec.frame_id(name) for name in INPUT_MESSAGES + OUTPUT_MESSAGES}
     name_of = {v: k for k, v in ids.items()}
     input_ids = {ids[n] for n in INPUT_MESSAGES}
@@ -282,6 +290,8 @@ def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
             state["sample_index"] = sample_index_of(f.data)
         elif aid == press_id:
             state["last_pressure_s"] = f.timestamp
+        if tracker is not None:
+            tracker.frame(aid, f.data)
         emit(session.on_frame(aid, f.data, f.timestamp), f.timestamp, i)
 
     t0 = frames[0].timestamp if frames else 0.0
@@ -359,10 +369,11 @@ def replay_completeness(n_frames: int, result: dict, finished: bool, sidecar: di
 _NOTES = {
     "lockstep": "lock step: the drive moves only on commands, so the inputs are a function of the commands; "
                 "with the same code and parameters the replay must be bit-exact",
-    "realtime": "real time: the commands are a function of the sensor frames and replay exactly in a plain run, "
-                "but supervision (sensor timeout, disarm timeout), the transport-delay estimate and "
-                "ControllerDiagTiming depend on when the shell ran, known here only from the log's timestamps: "
-                "a divergence at a fault, a stop or after a delay update can be timing, not code",
+    "realtime": "real time: the commands are a function of the sensor frames (and of the drive's delay reports "
+                "in them, which the replay feeds to the shell's own delay tracker), so they replay exactly; "
+                "supervision (sensor timeout, disarm timeout) and ControllerDiagTiming depend on when the shell "
+                "ran, known here only from the log's timestamps: a divergence at a fault or a stop can be timing, "
+                "not code",
 }
 
 

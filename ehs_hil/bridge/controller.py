@@ -23,7 +23,7 @@ from typing import Any
 from ..hostcheck import StallTracker, describe_stall, stall_near
 from ..results import WIRE_QUANTISATION  # one definition, shared with results.sensor_label
 from . import BridgeError
-from .delay import TransportDelayEstimator
+from .delay import DelayTracker, TransportDelayEstimator
 from .shell import SWITCH_INTERVAL_RECORDING_S, FrameSender, Stop, install_signals, prepare_process, restore_signals
 
 __all__ = ["run_session", "execute_run", "name_host_stall", "log_sidecar", "log_sidecar_final", "save_result_files",
@@ -56,10 +56,11 @@ def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: f
     stop = stop or Stop()
     stats: dict[str, Any] = {"send_errors": 0, "frames_sent": 0, "frames_received": 0, "rx_frames_before_start": 0}
     command_id = session.command_id
-    link = session.link
     period = session.period_s
-    set_delay = getattr(session.controller, "set_command_delay", None)
-    delay = TransportDelayEstimator(period) if auto_delay and not session.lockstep and set_delay else None
+    tracker = DelayTracker(session) if auto_delay else None
+    if tracker is not None and not tracker.active:
+        tracker = None
+    delay = tracker.estimator if tracker is not None else None
     idle_timeout = period if not session.lockstep else 0.02
     clock = time.time
     # real time: how much longer than asked this loop's waits took, so a fault can be named a host stall
@@ -125,14 +126,8 @@ def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: f
                 if not (msg.is_error_frame or msg.is_remote_frame):
                     now = clock()
                     arrival = msg.timestamp if abs(msg.timestamp - now) < TIMESTAMP_SANITY_S else now
-                    if delay is not None:
-                        # the drive's report of the delay (decoded without the link's state: a
-                        # corrupt frame is caught by the session; here it is one report)
-                        reported = link.reported_delay_s(msg.arbitration_id, msg.data)
-                        if reported is not None:
-                            estimate = delay.observe(reported)
-                            if estimate is not None:
-                                set_delay(estimate)
+                    if tracker is not None:
+                        tracker.frame(msg.arbitration_id, msg.data)
                     send(session.on_frame(msg.arbitration_id, msg.data, arrival))
                 if session.finished:
                     break

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["TransportDelayEstimator"]
+__all__ = ["TransportDelayEstimator", "DelayTracker"]
 
 
 class TransportDelayEstimator:
@@ -46,3 +46,26 @@ class TransportDelayEstimator:
         self.estimate_s = min(self.max_fraction * self.period_s, max(0.0, median))
         self.updates += 1
         return self.estimate_s
+
+
+class DelayTracker:
+    """Keeps a real-time session's transport-delay correction at the drive's reports: every
+    received frame goes to `frame(id, data)` before the session sees it; a frame that
+    carries a report (`link.reported_delay_s`) feeds the estimator, and a new estimate goes
+    to `controller.set_command_delay`. The controller shell and replay use this one object,
+    so a real-time log replays the same corrections at the same frames."""
+
+    def __init__(self, session) -> None:
+        self._link = session.link
+        self._set_delay = getattr(session.controller, "set_command_delay", None)
+        self.estimator = TransportDelayEstimator(session.period_s)
+        self.active = not session.lockstep and self._set_delay is not None
+
+    def frame(self, arbitration_id: int, data: bytes) -> None:
+        # the drive's report of the delay, decoded without the link's state: a corrupt
+        # frame is caught by the session; here it is one report
+        reported = self._link.reported_delay_s(arbitration_id, data)
+        if reported is not None:
+            estimate = self.estimator.observe(reported)
+            if estimate is not None:
+                self._set_delay(estimate)

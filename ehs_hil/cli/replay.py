@@ -82,27 +82,12 @@ def read_log_frames_checked(path: str | Path) -> tuple[list, str | None]:
     return frames, file_end_problem(path, reader, len(frames))
 
 
-def _delay_hook(setup):
-    """Real time with the shell's transport-delay estimate (sidecar `auto_delay`): redo it
-    on the log's timestamps (the send time there is taken just before `bus.send`, the
-    shell's just after, so this part of a real-time replay is approximate)."""
+def _delay_note(setup) -> str | None:
+    """A real-time run that adapted its transport-delay correction: replay redoes it from
+    the drive's reports in the log with the shell's own tracker (ehs_hil.replay)."""
     if not setup.auto_delay or setup.mode != "realtime":
-        return None, None
-    try:
-        from .run import TransportDelayEstimator
-    except ImportError:
-        return None, "the run adapted its transport-delay correction, which this version cannot redo"
-    est = TransportDelayEstimator(setup.period_s)
-
-    def hook(session, sent_s, last_pressure_s):
-        set_delay = getattr(session.controller, "set_command_delay", None)
-        if last_pressure_s is None or set_delay is None:
-            return
-        estimate = est.observe(sent_s - last_pressure_s)
-        if estimate is not None:
-            set_delay(estimate)
-
-    return hook, "transport-delay estimate redone from the log's timestamps (approximate)"
+        return None
+    return "transport-delay estimate redone from the drive's reports in the log (the run's own tracker)"
 
 
 def run_replay(log_path: str | Path, *, params_file=None, controller=None, scenario=None, mode=None,
@@ -121,8 +106,8 @@ def run_replay(log_path: str | Path, *, params_file=None, controller=None, scena
                                    params=params, base_dir=log_path.parent)
     except (LogError, ReplayError, ParameterError) as exc:
         raise CliError(str(exc)) from None
-    hook, hook_note = _delay_hook(setup)
-    report = replay(frames, setup, on_command=hook, sidecar=side, file_problem=file_problem)
+    hook_note = _delay_note(setup)
+    report = replay(frames, setup, sidecar=side, file_problem=file_problem)
     report["log"] = str(log_path)
     report["sidecar"] = None if side is None else str(log_path.with_name(log_path.name + ".json"))
     report["params_file"] = params_file
@@ -235,7 +220,7 @@ def render(report: dict) -> list[str]:
     for w in report.get("warnings", []):
         lines.append(f"warning: {w}")
     if report["mode"] == "realtime":
-        lines.append("note: real time: supervision, delay estimate and timing diagnostics depend on when the shell "
+        lines.append("note: real time: supervision and timing diagnostics depend on when the shell "
                      "ran; a divergence at a fault or a stop can be timing (docs/logs.md)")
     comp = report.get("completeness") or {"complete": True, "reasons": []}
     if not comp["complete"]:
