@@ -1,7 +1,7 @@
 """What a real-time loop will meet on this host: wake-up lateness and scheduling gaps.
 
 The same idea as `cyclictest` for C, measured with the strategy of the real-time loops in
-this repo (`sim_target.node._realtime_loop`, `ehs_hil.cli.run.run_session`): absolute
+this repo (`ehs_hil.bridge.target.realtime_loop`, `ehs_hil.bridge.controller.run_session`): absolute
 deadlines on a monotonic clock, sleep until `spin_s` before the deadline, then spin.
 
     ticks = measure_ticks(period_s=1e-3, duration_s=2.0, spin_s=200e-6)   # the only part that waits

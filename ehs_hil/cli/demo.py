@@ -101,7 +101,10 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..scenarios import by_name
     from ..session import ControllerSession, SessionLimits
     from .report import build_report, render_text
-    from .run import controller_params_for_mode, execute_run, set_realtime_priority, timing_line
+    from ..bridge.console import timing_line
+    from ..bridge.controller import execute_run
+    from ..bridge.shell import set_realtime_priority
+    from .run import controller_params_for_mode
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
