@@ -195,6 +195,18 @@ class DelayParams:
 
 
 @dataclass(frozen=True)
+class LoopParams:
+    """The control loop: one period for the controller, the drive and the simulation (the
+    bridge announces it in the session handshake, so two sides at different periods are
+    refused at startup). `--period-s` on a command overrides it."""
+
+    period_s: float = 1e-3  # 1 kHz: a rate a CAN loop can keep (docs/controller.md)
+
+    def _check(self) -> None:
+        check_period_s(self.period_s, "loop.period_s")
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """Gains of the dual-observer adaptive compensator and its baselines (docs/controller.md)."""
 
@@ -349,7 +361,7 @@ class ControllerParams:
 
 @dataclass(frozen=True)
 class SystemParams:
-    """Everything one run needs: plant, friction, valve, sensors, controller, loop delay."""
+    """Everything one run needs: plant, friction, valve, sensors, controller, loop delay, loop period."""
 
     cylinder: CylinderParams = field(default_factory=CylinderParams)
     friction: FrictionParams = field(default_factory=FrictionParams)
@@ -357,9 +369,11 @@ class SystemParams:
     sensors: SensorParams = field(default_factory=SensorParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
     delay: DelayParams = field(default_factory=DelayParams)
+    loop: LoopParams = field(default_factory=LoopParams)
 
     def __post_init__(self) -> None:
-        for section in (self.cylinder, self.friction, self.valve, self.sensors, self.controller, self.delay):
+        for section in (self.cylinder, self.friction, self.valve, self.sensors, self.controller, self.delay,
+                        self.loop):
             section._check()
 
     # The linearised control-design model (15)-(16): m dv/dt = a u - b v - c dFg/dt - Ff.
@@ -401,6 +415,7 @@ _SECTIONS = {
     "sensors": SensorParams,
     "controller": ControllerParams,
     "delay": DelayParams,
+    "loop": LoopParams,
 }
 
 
@@ -490,6 +505,7 @@ def _section_name(obj: Any) -> str:
 # (bandwidths of 100-1500 rad/s) are no longer discretised faithfully.
 MIN_PERIOD_S = 1e-4
 MAX_PERIOD_S = 0.1
+DEFAULT_PERIOD_S = LoopParams.period_s  # the one default (LoopParams)
 
 
 def check_period_s(period_s: float, option: str = "--period-s") -> float:

@@ -131,6 +131,9 @@ def setup_from_sidecar(side: dict | None, *, scenario=None, controller: str | No
     if side is not None and side.get("role") not in (None, "controller"):
         raise ReplayError(f"the sidecar says this is the {side.get('role')}'s log: replay a controller's log "
                           f"(ehs-hil run --log)")
+    link = _side(side, "link")
+    if link not in (None, "ehs"):
+        raise ReplayError(f"the log is of drive link {link!r}: replay compares frames of link ehs only (yet)")
     sources: dict[str, str] = {}
 
     def pick(name, given, convert=lambda v: v):
@@ -156,13 +159,13 @@ def setup_from_sidecar(side: dict | None, *, scenario=None, controller: str | No
     if missing:
         why = "the log has no sidecar saying" if side is None else "the sidecar does not say"
         raise ReplayError(f"{why} what the run was: give {', '.join(missing)}")
-    if period is None:
-        period, sources["period_s"] = 1e-3, "default"
     side_params = _params_from(_side(side, "params"))
     sources["params"] = "sidecar" if _side(side, "params") else "default"
     if params is not None:
         side_params = params(side_params) if callable(params) else params
         sources["params"] = "option"
+    if period is None:  # the parameter set's loop period (params.LoopParams)
+        period, sources["period_s"] = side_params.loop.period_s, "params"
     start = _side(side, "rx_frames_before_start")
     stop_doc = _side(side, "stop")
     stop = None

@@ -1,6 +1,6 @@
 """Controller side of the bridge: a pure, protocol-free session core, stepped by frames and time.
 
-    session = ControllerSession(params, "compensated", scenarios.step(), period_s=1e-3, mode="lockstep")
+    session = ControllerSession(params, "compensated", scenarios.step(), mode="lockstep")  # period: params.loop
     session = ControllerSession(params, "compensated", scenario, 1e-3, "lockstep", link=make_link("ehs", cfg))
     out = session.on_frame(arbitration_id, data, arrival_s)   # -> [(arbitration_id, data), ...]
     out = session.on_tick(now_s)                                # supervision
@@ -196,7 +196,7 @@ class ControllerSession:
         params: SystemParams | None,
         controller_kind: str,
         scenario: Scenario,
-        period_s: float = 1e-3,
+        period_s: float | None = None,
         mode: str = "realtime",
         codec: Codec | None = None,
         limits: SessionLimits | None = None,
@@ -207,6 +207,8 @@ class ControllerSession:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, not {mode!r}")
         self.params = params or SystemParams()
+        if period_s is None:  # the parameter file's loop period
+            period_s = self.params.loop.period_s
         self.controller_kind = controller_kind
         self.controller = make_controller(controller_kind, self.params, period_s)
         self.scenario = scenario

@@ -16,11 +16,9 @@ import numpy as np
 
 from .controller import Measurement, make_controller
 from .metrics import scenario_metrics
-from .params import SystemParams
+from .params import DEFAULT_PERIOD_S, SystemParams  # noqa: F401  (DEFAULT_PERIOD_S: its old home)
 from .quality import assess
 from .scenarios import Scenario
-
-DEFAULT_PERIOD_S = 1e-3  # 1 kHz: a rate a CAN loop can keep (docs/controller.md)
 
 # Columns of a recorded trajectory (docs/metrics.md).
 TRACE_FIELDS = (

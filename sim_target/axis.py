@@ -1,6 +1,6 @@
 """The protocol-free half of a virtual drive: the plant on the drive's period.
 
-    axis = VirtualAxis(params, period_s=1e-3)
+    axis = VirtualAxis(params, params.loop.period_s)
     axis.integrate_to(offset_s, valve_v)   # real time: a command arrives `offset_s` into the period
     axis.finish_period(valve_v)            # the rest of the period; cycle += 1; a new sample
     axis.sample                            # sensors at the last sample instant (PlantSample)

@@ -2,7 +2,7 @@
 
 Core, `DriveNode` (no I/O, no clock: time comes in as `now_s`):
 
-    node = DriveNode(params, period_s=1e-3, mode="realtime")
+    node = DriveNode(params, mode="realtime")   # period: params.loop.period_s
     out = node.on_frame(arbitration_id, data, now_s)   # -> [(arbitration_id, data), ...]
     out = node.on_tick(now_s)                            # -> frames to send
 
@@ -71,7 +71,7 @@ import math
 from typing import Any
 
 from ehs_hil.bridge.target import SPIN_S  # noqa: F401  (its old home)
-from ehs_hil.params import SystemParams
+from ehs_hil.params import DEFAULT_PERIOD_S, SystemParams
 from ehs_hil.protocol import (
     DRIVE_RECEIVES,
     SESSION_NONE,
@@ -90,6 +90,7 @@ from ehs_hil.protocol import (
     echo_lag,
     status_word,
 )
+from ehs_hil.links.ehs import period_of, wire_identity
 from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
 
 from .drive import DriveStateMachine
@@ -104,7 +105,7 @@ MODES = ("realtime", "lockstep")
 # Real time: 5 cycles of DriveCommand (its GenMsgCycleTime is the loop period), 5 ms at
 # 1 kHz; lock step: wall time, since virtual time stands still without commands.
 DEFAULT_COMMAND_TIMEOUT_CYCLES = 5
-DEFAULT_COMMAND_TIMEOUT_S = {"realtime": DEFAULT_COMMAND_TIMEOUT_CYCLES * 1e-3, "lockstep": 0.5}  # at 1 kHz
+DEFAULT_COMMAND_TIMEOUT_S = {"realtime": DEFAULT_COMMAND_TIMEOUT_CYCLES * DEFAULT_PERIOD_S, "lockstep": 0.5}  # at 1 kHz
 DEFAULT_RESEND_INTERVAL_S = 0.05  # lock step: 20 Hz while waiting for a command
 SAMPLE_INDEX_MODULO = 65536
 
@@ -123,7 +124,7 @@ class DriveNode:
     def __init__(
         self,
         params: SystemParams | None = None,
-        period_s: float = 1e-3,
+        period_s: float | None = None,
         mode: str = "realtime",
         codec: Codec | None = None,
         command_timeout_s: float | None = None,
@@ -140,9 +141,11 @@ class DriveNode:
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, not {mode!r}")
+        self.params = params or SystemParams()
+        if period_s is None:  # the parameter file's loop period
+            period_s = self.params.loop.period_s
         if not (period_s > 0 and math.isfinite(period_s)):
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
-        self.params = params or SystemParams()
         self.period_s = float(period_s)
         self.mode = mode
         self.lockstep = mode == "lockstep"
@@ -182,7 +185,11 @@ class DriveNode:
         self._command_id = self.e2e.codec.frame_id("DriveCommand")
         # sessions (SessionRequest / SessionAnswer, module docstring)
         self._request_id = self.e2e.codec.frame_id("SessionRequest")
-        self.identity = self.e2e.codec.identity
+        # the DBC's identity with the loop period inside (ehs_hil.links.ehs): a controller at
+        # another period is refused at the handshake
+        self.dbc_identity = self.e2e.codec.identity
+        self.design_period_s = self.e2e.codec.cycle_time_s("DriveCommand") or DEFAULT_PERIOD_S
+        self.identity = wire_identity(self.dbc_identity, self.period_s, self.design_period_s)
         self.keep_plant_state = bool(keep_plant_state)
         self.session_id = SESSION_NONE
         self.sessions_opened = 0
@@ -287,6 +294,13 @@ class DriveNode:
         if req.session_id == SESSION_NONE:
             self.e2e.violations["MALFORMED"] += 1
             return []
+        if not ident.matches(req.identity_kind, req.fingerprint) and req.identity_kind == ident.code:
+            period = period_of(req.fingerprint, self.dbc_identity.fingerprint, self.design_period_s)
+            if period is not None:
+                return self._refuse(req, SessionResult.PROTOCOL_MISMATCH, (
+                    f"refused session {req.session_id}: the controller runs a {period * 1e3:g} ms control period, "
+                    f"this drive {self.period_s * 1e3:g} ms (same DBC); both sides need the same period. "
+                    f"Valve stays null."))
         if not ident.matches(req.identity_kind, req.fingerprint):
             return self._refuse(req, SessionResult.PROTOCOL_MISMATCH, (
                 f"refused session {req.session_id}: the controller's protocol is "

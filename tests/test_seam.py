@@ -247,3 +247,79 @@ def test_a_realtime_log_with_the_adaptive_delay_replays_identically(tmp_path, ca
     assert rc == 0 and "verdict: IDENTICAL (bit-exact)" in out, out
     rep = json.loads((tmp_path / "rep.json").read_text())
     assert rep["messages"]["DriveCommand"]["differing_frames"] == 0 and rep["session"]["samples_run"] == 401
+
+
+# --- the control period: in the parameter file, checked at the handshake ------------------
+
+
+def _pump_pair(session, node, steps=2000):
+    """ControllerSession and DriveNode (link ehs) in lock step, in process."""
+    t = 0.0
+    for _ in range(steps):
+        if session.finished:
+            return
+        t += 1e-3
+        to_session = node.on_tick(t)
+        while to_session:
+            to_node = []
+            for aid, data in to_session:
+                to_node += session.on_frame(aid, data, t)
+            to_node += session.on_tick(t)
+            to_session = []
+            for aid, data in to_node:
+                if aid == session.command_id:
+                    session.command_sent(t)
+                to_session += node.on_frame(aid, data, t)
+
+
+def test_a_period_mismatch_is_refused_at_the_handshake():
+    from sim_target.node import DriveNode
+
+    params = SystemParams()
+    node = DriveNode(params, 2e-3, "lockstep")
+    session = ControllerSession(params, "pid", scenarios.step(duration_s=0.1), 1e-3, "lockstep")
+    _pump_pair(session, node)
+    assert session.phase is Phase.FAULT and session.fault.kind == "PERIOD_MISMATCH", session.fault
+    assert session.exit_status == 2 and session.samples_done == 0 and node.sessions_opened == 0
+    assert "2 ms control period, this controller 1 ms" in session.fault.message
+    assert any("controller runs a 1 ms control period, this drive 2 ms" in n for n in node.notices), node.notices
+    assert node.valve_setpoint_v == 0.0
+
+
+def test_the_same_period_from_the_parameter_file_connects(tmp_path):
+    """[loop] period_s is the one default: both cores take it when no period is given, and
+    the fingerprint at the DBC's 1 ms is the DBC's own (logs of earlier versions replay)."""
+    from ehs_hil.params import ParameterError, load_params
+    from sim_target.node import DriveNode
+
+    f = tmp_path / "p.toml"
+    f.write_text("[loop]\nperiod_s = 0.002\n")
+    params = load_params(f)
+    node = DriveNode(params, mode="lockstep")
+    session = ControllerSession(params, "pid", scenarios.step(duration_s=0.1), mode="lockstep")
+    assert session.period_s == node.period_s == 0.002
+    assert session.identity.fingerprint != session.link.dbc_identity.fingerprint  # the period is in it
+    assert ControllerSession(SystemParams(), "pid", scenarios.step(), mode="lockstep").identity == \
+        session.link.dbc_identity  # 1 ms: the DBC's own identity, bit for bit
+    _pump_pair(session, node, steps=4000)
+    assert session.completed and session.exit_status == 0 and session.samples_done == 51, session.fault
+    f.write_text("[loop]\nperiod_s = 5.0\n")
+    with pytest.raises(ParameterError, match="loop.period_s must be in"):
+        load_params(f)
+
+
+def test_period_mismatch_between_the_processes_is_one_line_and_exit_2(tmp_path):
+    from test_bridge import start_run, start_target, stop_process, unique_group
+
+    group = unique_group()
+    target, tlog = start_target(["-c", group, "--mode", "lockstep", "--period-s", "0.002"], tmp_path)
+    try:
+        run = start_run(["-c", group], tmp_path, "--mode", "lockstep", "--scenario", "step", "--controller", "pid")
+        rc = run.wait(60)
+        err = run.stderr.read().strip().splitlines()
+    finally:
+        stop_process(target)
+    assert rc == 2, err
+    assert len(err) == 1 and "FAULT PERIOD_MISMATCH: the drive runs a 2 ms control period, this controller 1 ms" \
+        in err[0], err
+    assert "controller runs a 1 ms control period, this drive 2 ms" in tlog.read_text()

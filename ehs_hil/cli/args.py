@@ -11,7 +11,7 @@ import argparse
 
 from .main import CliError
 
-__all__ = ["add_session_arguments", "link_choice", "MODES"]
+__all__ = ["add_session_arguments", "link_choice", "loop_params", "MODES"]
 
 MODES = ("realtime", "lockstep")
 
@@ -49,8 +49,9 @@ def _link_options(target: bool):
 
 def add_session_arguments(p: argparse.ArgumentParser, *, mode_default: str | None = "realtime",
                           mode_help: str = "timing mode (default realtime); the other side must use the same",
-                          period_default: float | None = 1e-3,
-                          period_help: str = "control period (default 0.001 = 1 kHz); the other side must use the same",
+                          period_default: float | None = None,
+                          period_help: str = "control period (default: the parameter file's [loop] period_s, "
+                                             "0.001 = 1 kHz); the other side must use the same",
                           params_help: str = "parameter file (TOML), as for simulate",
                           params_metavar: str = "FILE.toml",
                           link: str | None = None) -> argparse._ArgumentGroup:
@@ -75,6 +76,17 @@ def add_session_arguments(p: argparse.ArgumentParser, *, mode_default: str | Non
                 g.add_argument(opt.flag, dest=f"link_opt_{opt.dest}", type=opt.type, default=None,
                                metavar=opt.metavar, help=f"link {name}: {opt.help}")
     return g
+
+
+def loop_params(args: argparse.Namespace, params):
+    """The parameter set with `--period-s` applied (given, it overrides the file's [loop]
+    period_s); `args.period_s` becomes the period in force. One rule for every command."""
+    from ..params import check_period_s
+
+    if getattr(args, "period_s", None) is not None:
+        params = params.replace(loop__period_s=check_period_s(args.period_s))
+    args.period_s = params.loop.period_s
+    return params
 
 
 def link_choice(args: argparse.Namespace, target: bool = False) -> tuple[str, dict]:

@@ -110,7 +110,9 @@ def _cmd(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} exists and is not a directory")
     from ..params import check_period_s
+    from .args import loop_params
 
+    loop_base = loop_params(args, load_params(args.params))  # the period: --period-s, else the file's [loop]
     check_period_s(args.period_s)
     if args.sensor_timeout_cycles < 1:
         raise CliError(f"--sensor-timeout-cycles must be >= 1, got {args.sensor_timeout_cycles}")
@@ -135,7 +137,7 @@ def _cmd(args: argparse.Namespace) -> int:
     def target_args(i: int) -> list[str]:
         return fixed + (["-c", groups[i]] if groups[i] else [])
 
-    params, auto_delay = controller_params_for_mode(load_params(args.params), args.mode, args.period_s,
+    params, auto_delay = controller_params_for_mode(loop_base, args.mode, args.period_s,
                                                     args.command_delay_s)
     codec = Codec(args.dbc)
     out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
@@ -258,10 +260,12 @@ def register(subparsers) -> None:
         ),
     )
     add_bus_arguments(p)
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
-                   help="lockstep (default: deterministic, reproduces `ehs-hil simulate`) or realtime (1 kHz)")
-    p.add_argument("--period-s", type=float, default=1e-3, metavar="S", help="control period (default 0.001)")
-    p.add_argument("--params", metavar="FILE.toml", help="parameter file for drive and controller")
+    from .args import add_session_arguments
+
+    add_session_arguments(p, mode_default="lockstep",
+                          mode_help="lockstep (default: deterministic, reproduces `ehs-hil simulate`) or realtime (1 kHz)",
+                          period_help="control period (default: the parameter file's [loop] period_s, 0.001)",
+                          params_help="parameter file for drive and controller")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
     p.add_argument("--log", action="store_true", help="also record every frame of each run (DIR/<run>.blf)")
     p.add_argument("--dbc", metavar="FILE", help="DBC file for both sides (default dbc/ehs_hil.dbc)")

@@ -27,6 +27,7 @@ from typing import Any
 
 from ..control_registry import controller_names
 from ..transport import add_bus_arguments
+from .args import add_session_arguments
 from .main import CliError
 
 
@@ -292,12 +293,12 @@ def register(subparsers) -> None:
         epilog="Onto a bus with the original timing: --to-bus, or python -m can.player on other buses (docs/logs.md).",
     )
     p.add_argument("log", metavar="LOG", help="a controller's log (ehs-hil run --log, or can.logger output)")
-    p.add_argument("--params", metavar="FILE.toml", help="parameter file applied over the sidecar's parameters")
+    add_session_arguments(p, mode_default=None, mode_help="timing mode (needed without a sidecar)",
+                          period_help="control period (default: sidecar, else the parameters' [loop] period_s)",
+                          params_help="parameter file applied over the sidecar's parameters")
     p.add_argument("--controller", metavar="NAME", help="another controller than the recorded one: "
                    + ", ".join(controller_names()))
     p.add_argument("--scenario", metavar="step|ramp|FILE.csv", help="scenario (needed when the log has no sidecar)")
-    p.add_argument("--mode", choices=("realtime", "lockstep"), help="timing mode (needed without a sidecar)")
-    p.add_argument("--period-s", type=float, metavar="S", help="control period (default: sidecar, else 0.001)")
     p.add_argument("--json", metavar="OUT.json", help="write the full report as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing; the exit status says it")
     p.add_argument("--allow-incomplete", action="store_true",

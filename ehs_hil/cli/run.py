@@ -38,7 +38,7 @@ from ..bridge.shell import Stop as _Stop
 from ..bridge.shell import set_realtime_priority
 from ..control_registry import controller_names
 from ..transport import add_bus_arguments
-from .args import add_session_arguments, link_choice
+from .args import add_session_arguments, link_choice, loop_params
 from .main import CliError
 from .simulate import EXIT_POOR_QUALITY, add_quality_option
 
@@ -64,7 +64,7 @@ def _check_args(args: argparse.Namespace) -> None:
                        "(ehs-hil simulate --controller list describes them)")
     from ..params import check_period_s
 
-    check_period_s(args.period_s)
+    check_period_s(args.period_s)  # resolved (loop_params) before
     for opt in ("connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles",
                 "status_timeout_cycles", "trace_limit"):
         value = getattr(args, opt)
@@ -88,9 +88,9 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..session import ControllerSession, SessionLimits
     from ..transport import TransportError, bus_kwargs_from_args
 
+    params = loop_params(args, load_params(args.params))  # the period: --period-s, else the file's [loop]
     _check_args(args)
-    params, auto_delay = controller_params_for_mode(load_params(args.params), args.mode, args.period_s,
-                                                    args.command_delay_s)
+    params, auto_delay = controller_params_for_mode(params, args.mode, args.period_s, args.command_delay_s)
     scenario = check_limits(by_name(args.scenario, args.duration_s), params)
     limits = SessionLimits(
         connect_timeout_s=args.connect_timeout_s,
@@ -199,7 +199,8 @@ def register(subparsers) -> None:
                    + " (ehs-hil simulate --controller list describes them)")
     add_bus_arguments(p)
     add_session_arguments(p, mode_help="timing mode (default realtime); the drive must use the same",
-                          period_help="control period (default 0.001 = 1 kHz); the drive must use the same",
+                          period_help="control period (default: the parameter file's [loop] period_s, 0.001 = "
+                                      "1 kHz); the drive must use the same (a mismatch is refused at the handshake)",
                           params_help="controller parameter file (TOML), as for simulate", link="controller")
     p.add_argument("--duration-s", type=float, default=None, metavar="S", help="override the scenario's duration")
     p.add_argument("--json", metavar="OUT.json", help="write the result JSON (+ OUT.trace.csv), also on a fault")

@@ -15,7 +15,7 @@ import math
 import os
 
 from ..transport import add_bus_arguments
-from .args import add_session_arguments, link_choice
+from .args import add_session_arguments, link_choice, loop_params
 from .main import CliError
 from .run import add_log_arguments, add_realtime_arguments
 
@@ -30,6 +30,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..recording import RecorderError
     from ..transport import TransportError, bus_kwargs_from_args
 
+    params = loop_params(args, load_params(args.params))  # the period: --period-s, else the file's [loop]
     check_period_s(args.period_s)
     if args.command_timeout_s is not None and not (math.isfinite(args.command_timeout_s) and args.command_timeout_s > 0):
         raise CliError(f"--command-timeout-s must be > 0, got {args.command_timeout_s!r}")
@@ -46,7 +47,7 @@ def _cmd(args: argparse.Namespace) -> int:
         if args.mode == "realtime" and args.host_check_s:
             _host_check(args)
         try:
-            node = make_target_link(link_name, load_params(args.params), TargetConfig(
+            node = make_target_link(link_name, params, TargetConfig(
                 args.period_s, args.mode, args.command_timeout_s, bool(args.keep_plant_state),
                 args.max_late_commands or 25, options={"dbc": args.dbc, **options}))
         except LinkError as exc:
@@ -92,8 +93,9 @@ def register(subparsers) -> None:
     )
     add_bus_arguments(p)
     add_session_arguments(p, mode_help="timing mode (default realtime); the controller must use the same",
-                          period_help="control period in seconds (default 0.001 = 1 kHz); the controller must use "
-                                      "the same",
+                          period_help="control period in seconds (default: the parameter file's [loop] period_s, "
+                                      "0.001 = 1 kHz); the controller must use the same (a mismatch is refused at "
+                                      "the handshake)",
                           params_help="plant parameter file (TOML), as for simulate", link="target")
     add_log_arguments(p)
     p.add_argument("--command-timeout-s", type=float, default=None, metavar="S",

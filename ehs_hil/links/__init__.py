@@ -3,7 +3,7 @@ and a registry of links by name, one entry per side:
 
     register_link("ehs", factory, help="...")          # controller side: factory(LinkConfig) -> ControllerLink
     register_target_link("ehs", factory, help="...")   # target side: factory(params, TargetConfig) -> TargetNode
-    make_link("ehs", LinkConfig(period_s=1e-3, mode="lockstep"))
+    make_link("ehs", LinkConfig(period_s=0.002, mode="lockstep"))
     link_names()  # ["ehs", ...]
 
 The controller side of link `ehs` (our DBC) is registered here; target sides live with

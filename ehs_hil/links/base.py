@@ -32,6 +32,8 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol, Union, runtime_checkable
 
+from ..params import DEFAULT_PERIOD_S
+
 __all__ = [
     "Frame", "AxisState", "Request", "DriveSample", "StatusEvent", "Rejected", "LinkFault", "Transmit",
     "Notice", "LinkEvent", "ControlDiag", "LinkConfig", "ControllerLink", "TargetNode", "TargetConfig",
@@ -161,7 +163,7 @@ class LinkConfig:
     """What every link is built from (`make_link(name, config)`). `options`: the link's own
     settings (a DBC path, an axis file, a mapping file), as given on the command line."""
 
-    period_s: float = 1e-3
+    period_s: float = DEFAULT_PERIOD_S
     mode: str = "realtime"  # realtime | lockstep
     max_invalid_frames: int = 3
     max_delta_counter: int = 3
@@ -237,7 +239,7 @@ class ControllerLink(Protocol):
 class TargetConfig:
     """What a virtual drive behind a link is built from (`make_target_link(name, config)`)."""
 
-    period_s: float = 1e-3
+    period_s: float = DEFAULT_PERIOD_S
     mode: str = "realtime"
     command_timeout_s: float | None = None
     keep_plant_state: bool = False

@@ -60,7 +60,8 @@ from .base import (
     Transmit,
 )
 
-__all__ = ["EhsLink", "ARM_RETRY_SAMPLES", "MAX_FAULT_RESETS", "SAMPLE_MODULO", "SESSION_REQUEST_INTERVAL_S"]
+__all__ = ["EhsLink", "ARM_RETRY_SAMPLES", "MAX_FAULT_RESETS", "SAMPLE_MODULO", "SESSION_REQUEST_INTERVAL_S",
+           "period_fingerprint", "period_of", "wire_identity"]
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +80,66 @@ _AXIS_STATE = {DriveState.INIT: AxisState.INIT, DriveState.DISABLED: AxisState.D
                DriveState.HOLD: AxisState.HOLD, DriveState.ACTIVE: AxisState.ACTIVE, DriveState.FAULT: AxisState.FAULT}
 _E2E_FAULT_KIND = {"WRONG_CRC": "E2E_CRC", "REPEATED": "E2E_COUNTER", "WRONG_SEQUENCE": "E2E_COUNTER",
                    "WRONG_LENGTH": "INVALID_FRAMES", "MALFORMED": "INVALID_FRAMES"}
+
+
+# -- the loop period in the protocol identity ------------------------------------------
+# Both sides must run the same control period. The handshake carries it inside the
+# identity fingerprint: at the DBC's design period (DriveCommand's GenMsgCycleTime, 1 ms)
+# the fingerprint is the DBC's own, bit for bit; at any other period it is the DBC's XOR a
+# bijective mix of the period in microseconds. So a drive at another period refuses the
+# session (PROTOCOL_MISMATCH) and the controller, which knows the DBC's fingerprint, reads
+# the drive's period back out of its answer and says so (PERIOD_MISMATCH, exit 2) at
+# startup, instead of the real-time mode check finding it after 32 samples.
+
+_M1, _M2 = 0x85EBCA6B, 0xC2B2AE35  # murmur3's finaliser: a bijection on 32 bits
+_M1_INV, _M2_INV = pow(_M1, -1, 1 << 32), pow(_M2, -1, 1 << 32)
+_U32 = 0xFFFFFFFF
+
+
+def _mix(x: int) -> int:
+    x &= _U32
+    x ^= x >> 16
+    x = (x * _M1) & _U32
+    x ^= x >> 13
+    x = (x * _M2) & _U32
+    return x ^ (x >> 16)
+
+
+def _unmix(x: int) -> int:
+    x &= _U32
+    x ^= x >> 16
+    x = (x * _M2_INV) & _U32
+    x ^= (x >> 13) ^ (x >> 26)
+    x = (x * _M1_INV) & _U32
+    return x ^ (x >> 16)
+
+
+def period_us(period_s: float) -> int:
+    return int(round(period_s * 1e6))
+
+
+def period_fingerprint(fingerprint: int, period_s: float, design_period_s: float) -> int:
+    """The identity fingerprint on the wire for a loop at `period_s` (module comment)."""
+    p, d = period_us(period_s), period_us(design_period_s)
+    return fingerprint if p == d else (fingerprint ^ _mix(p) ^ _mix(d)) & _U32
+
+
+def period_of(wire_fingerprint: int, dbc_fingerprint: int, design_period_s: float) -> float | None:
+    """The loop period a peer with this DBC announced (s), or None when `wire_fingerprint`
+    is not this DBC's at any period the project accepts (another DBC)."""
+    from ..params import MAX_PERIOD_S, MIN_PERIOD_S
+
+    x = (wire_fingerprint ^ dbc_fingerprint) & _U32
+    us = period_us(design_period_s) if x == 0 else _unmix(x ^ _mix(period_us(design_period_s)))
+    return us * 1e-6 if period_us(MIN_PERIOD_S) <= us <= period_us(MAX_PERIOD_S) else None
+
+
+def wire_identity(identity, period_s: float, design_period_s: float):
+    """`identity` (a ProtocolIdentity) with the loop period in its fingerprint."""
+    import dataclasses
+
+    return dataclasses.replace(identity, fingerprint=period_fingerprint(identity.fingerprint, period_s,
+                                                                          design_period_s))
 
 
 def fault_name(code: int) -> str:
@@ -125,7 +186,9 @@ class EhsLink:
             raise ValueError(f"session_id must be in 1..255, got {session_id!r}")
         self.session_id: int = 0 if session_id is None else int(session_id)
         self._session_fixed = session_id is not None
-        self.identity = codec.identity
+        self.dbc_identity = codec.identity
+        self.design_period_s = base
+        self.identity = wire_identity(codec.identity, self.period_s, base)  # the loop period inside (above)
         self.session_answer = None  # the drive's accepted SessionAnswer
         self.drive_status: DriveStatus | None = None  # the last DriveStatus of our session
         self._request_s: float | None = None
@@ -260,7 +323,7 @@ class EhsLink:
     def session_summary(self) -> dict[str, Any]:
         a = self.session_answer
         plant = None if a is None else ("kept" if a.plant_state == PlantState.KEPT else "fresh")
-        return {"id": self.session_id, "identity": self.identity.to_dict(),
+        return {"id": self.session_id, "identity": self.identity.to_dict(), "period_s": self.period_s,
                 "drive_identity": None if a is None else describe_wire_identity(a.identity_kind, a.fingerprint),
                 "accepted": a is not None, "plant": plant}
 
@@ -292,6 +355,13 @@ class EhsLink:
             return []
         mine = self.identity
         theirs = describe_wire_identity(answer.identity_kind, answer.fingerprint)
+        if not mine.matches(answer.identity_kind, answer.fingerprint) and answer.identity_kind == mine.code:
+            period = period_of(answer.fingerprint, self.dbc_identity.fingerprint, self.design_period_s)
+            if period is not None and period_us(period) != period_us(self.period_s):
+                return [LinkFault("PERIOD_MISMATCH", f"the drive runs a {period * 1e3:g} ms control period, this "
+                                  f"controller {self.period_s * 1e3:g} ms (same DBC): give both the same period "
+                                  f"(--period-s, or [loop] period_s in the parameter file); nothing was armed",
+                                  usage=True)]
         if answer.result == SessionResult.PROTOCOL_MISMATCH or not mine.matches(answer.identity_kind,
                                                                                answer.fingerprint):
             return [LinkFault("PROTOCOL_MISMATCH", f"the drive speaks protocol {theirs}, this controller "
