@@ -67,6 +67,7 @@ measured position (the truth is not on the wire; it equals `measured_position_m`
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import math
@@ -97,8 +98,8 @@ from .protocol import Codec
 from .scenarios import Scenario
 from .simulation import TRACE_FIELDS
 
-__all__ = ["Phase", "SessionLimits", "SessionFault", "ControllerSession", "EXTRA_TRACE_FIELDS", "timing_summary",
-           "StreamStats"]
+__all__ = ["Phase", "SessionLimits", "SessionFault", "SessionOutcome", "Supervision", "ControllerSession",
+           "EXTRA_TRACE_FIELDS", "timing_summary", "StreamStats"]
 
 log = logging.getLogger(__name__)
 
@@ -148,6 +149,68 @@ class SessionFault:
     def message(self) -> str:
         where = f"at t={self.t_s:.3f} s" if self.t_s is not None else f"during {self.phase.value}"
         return f"FAULT {self.kind}: {self.detail} {where}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "detail": self.detail, "phase": self.phase.value, "t_s": self.t_s,
+                "message": self.message}
+
+
+@dataclass(frozen=True)
+class Supervision:
+    """The supervision limits a run had (seconds of the shell's clock)."""
+
+    sensor_timeout_s: float
+    status_timeout_s: float
+    max_invalid_frames: int
+    max_delta_counter: int
+    trace_limit: int | None
+
+
+@dataclass(frozen=True)
+class SessionOutcome:
+    """Everything a run reports (`ControllerSession.outcome()`): outcome, metrics, timing,
+    the link's counters and sections; no trace. `to_dict()` is the JSON edge (the
+    `extra` of the run's Result, the log's sidecar)."""
+
+    status: str  # completed | stopped | fault
+    exit_status: int
+    fault: SessionFault | None
+    stop_signal: str | None
+    warnings: tuple[str, ...]
+    mode: str
+    period_s: float
+    controller: str
+    scenario: dict[str, Any]
+    samples_run: int
+    samples_planned: int
+    t0_sample_index: int | None
+    start_position_m: float
+    drive_fault_at_connect: str | None
+    metrics: dict[str, Any]
+    timing: dict[str, Any]
+    counters: dict[str, int]
+    supervision: Supervision
+    link: str
+    link_sections: dict[str, Any]  # the link's own parts (link ehs: e2e, drive_rejected_frames, session)
+
+    def to_dict(self) -> dict[str, Any]:
+        sections = dict(self.link_sections)
+        out: dict[str, Any] = {
+            "status": self.status, "exit_status": self.exit_status,
+            "fault": None if self.fault is None else self.fault.to_dict(),
+            "stop_signal": self.stop_signal, "warnings": list(self.warnings), "mode": self.mode,
+            "period_s": self.period_s, "controller": self.controller, "scenario": self.scenario,
+            "samples_run": self.samples_run, "samples_planned": self.samples_planned,
+            "t0_sample_index": self.t0_sample_index, "start_position_m": self.start_position_m,
+            "drive_fault_at_connect": self.drive_fault_at_connect, "metrics": self.metrics, "timing": self.timing,
+        }
+        if "e2e" in sections:
+            out["e2e"] = sections.pop("e2e")
+        out["counters"] = dict(self.counters)
+        out["supervision"] = dataclasses.asdict(self.supervision)
+        out.update(sections)
+        out["link"] = self.link
+        return out
 
 
 def _pct(values, q: float) -> float:
@@ -690,43 +753,27 @@ class ControllerSession:
         except ValueError:
             return {}
 
-    def result(self) -> dict[str, Any]:
-        """Everything a run reports (metrics, timing, E2E, counters, outcome); no trace."""
+    def outcome(self) -> SessionOutcome:
+        """Everything a run reports (metrics, timing, the link's counters, outcome); no trace."""
         status = "completed" if self.completed else ("stopped" if self.stop_signal else "fault")
-        sections = self.link.result_sections()
-        out: dict[str, Any] = {
-            "status": status,
-            "exit_status": self.exit_status,
-            "fault": None if self.fault is None else {
-                "kind": self.fault.kind, "detail": self.fault.detail, "phase": self.fault.phase.value,
-                "t_s": self.fault.t_s, "message": self.fault.message},
-            "stop_signal": self.stop_signal,
-            "warnings": list(self.warnings),
-            "mode": self.mode,
-            "period_s": self.period_s,
-            "controller": self.controller_kind,
-            "scenario": self.scenario.describe(),
-            "samples_run": self._k,
-            "samples_planned": self.n_samples,
-            "t0_sample_index": self.t0_sample_index,
-            "start_position_m": self._start_m,
-            "drive_fault_at_connect": self.drive_fault_at_connect,
-            "metrics": self.metrics(),
-            "timing": self.timing(),
-        }
-        if "e2e" in sections:
-            out["e2e"] = sections.pop("e2e")
-        out["counters"] = self.counters
-        out["supervision"] = {
-            "sensor_timeout_s": self.lockstep and self.limits.lockstep_timeout_s or self.sensor_timeout_s,
-            "status_timeout_s": self.lockstep and self.limits.lockstep_timeout_s or self.status_timeout_s,
-            "max_invalid_frames": self.limits.max_invalid_frames,
-            "max_delta_counter": self.limits.max_delta_counter,
-            "trace_limit": self.limits.trace_limit,
-        }
-        out.update(sections)
-        out["link"] = self.link.name
-        return out
+        lim = self.limits
+        return SessionOutcome(
+            status=status, exit_status=self.exit_status, fault=self.fault, stop_signal=self.stop_signal,
+            warnings=tuple(self.warnings), mode=self.mode, period_s=self.period_s, controller=self.controller_kind,
+            scenario=self.scenario.describe(), samples_run=self._k, samples_planned=self.n_samples,
+            t0_sample_index=self.t0_sample_index, start_position_m=self._start_m,
+            drive_fault_at_connect=self.drive_fault_at_connect, metrics=self.metrics(), timing=self.timing(),
+            counters=self.counters,
+            supervision=Supervision(
+                sensor_timeout_s=self.lockstep and lim.lockstep_timeout_s or self.sensor_timeout_s,
+                status_timeout_s=self.lockstep and lim.lockstep_timeout_s or self.status_timeout_s,
+                max_invalid_frames=lim.max_invalid_frames, max_delta_counter=lim.max_delta_counter,
+                trace_limit=lim.trace_limit),
+            link=self.link.name, link_sections=self.link.result_sections())
+
+    def result(self) -> dict[str, Any]:
+        """`outcome()` as a dict (the JSON edge)."""
+        return self.outcome().to_dict()
 
 
 _COUNTER_ORDER = {k: i for i, k in enumerate((

@@ -13,11 +13,13 @@ session (ehs_hil.replay).
 
 from __future__ import annotations
 
-import gc
+import dataclasses
 import itertools
 import logging
 import sys
 import time
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 from typing import Any
 
 from ..hostcheck import StallTracker, describe_stall, stall_near
@@ -26,7 +28,7 @@ from . import BridgeError
 from .delay import DelayTracker, TransportDelayEstimator
 from .shell import SWITCH_INTERVAL_RECORDING_S, FrameSender, Stop, install_signals, prepare_process, restore_signals
 
-__all__ = ["run_session", "execute_run", "name_host_stall", "log_sidecar", "log_sidecar_final", "save_result_files",
+__all__ = ["ShellStats", "StopRecord", "run_session", "execute_run", "name_host_stall", "log_sidecar", "log_sidecar_final", "save_result_files",
            "controller_params_for_mode", "DEFAULT_REALTIME_COMMAND_DELAY_S", "HOST_STALL_FAULTS", "TIMING_FAULTS",
            "TIMESTAMP_SANITY_S", "TransportDelayEstimator"]
 
@@ -37,8 +39,54 @@ log = logging.getLogger(__name__)
 TIMESTAMP_SANITY_S = 1.0
 
 
+@dataclass(frozen=True)
+class StopRecord:
+    """Where in the run (and its log) a SIGINT/SIGTERM came: replay applies it there."""
+
+    signal: str
+    time_s: float
+    at_frame: int | None
+
+
+@dataclass
+class ShellStats(Mapping):
+    """What the controller's loop counted and measured (`run_session`). A typed record;
+    it reads as a mapping of its JSON form (`to_dict`: the keys of the fields that apply,
+    real-time and delay-tracking ones only when measured) for the sidecar and the result."""
+
+    send_errors: int = 0
+    frames_sent: int = 0
+    frames_received: int = 0
+    rx_frames_before_start: int = 0
+    stop: StopRecord | None = None
+    loop_max_gap_s: float | None = None  # real time: the loop's largest own stall
+    loop_gaps: list[list[float]] | None = None
+    fault_wall_s: float | None = None  # real time: wall time the loop ended on a fault
+    command_delay_estimate_s: float | None = None  # --command-delay-s not given, real time
+    command_delay_updates: int | None = None
+    command_delay_late_reports: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None and f.default is None:
+                continue  # did not apply to this run
+            out[f.name] = dataclasses.asdict(value) if isinstance(value, StopRecord) else value
+        return out
+
+    def __getitem__(self, key: str) -> Any:
+        return self.to_dict()[key]
+
+    def __iter__(self):
+        return iter(self.to_dict())
+
+    def __len__(self) -> int:
+        return len(self.to_dict())
+
+
 def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: float = 0.0,
-                auto_delay: bool = False, progress=None) -> dict[str, Any]:
+                auto_delay: bool = False, progress=None) -> ShellStats:
     """Drive `session` over `bus` until it finishes; returns shell statistics.
 
     `auto_delay` (real time): keep the controller's transport-delay correction at the
@@ -54,7 +102,7 @@ def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: f
     from ..transport import recv_pending
 
     stop = stop or Stop()
-    stats: dict[str, Any] = {"send_errors": 0, "frames_sent": 0, "frames_received": 0, "rx_frames_before_start": 0}
+    stats = ShellStats()
     command_id = session.command_id
     period = session.period_s
     tracker = DelayTracker(session) if auto_delay else None
@@ -74,14 +122,14 @@ def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: f
 
     def send(frames) -> None:
         sender(frames)
-        stats["send_errors"], stats["frames_sent"] = sender.errors, sender.sent
+        stats.send_errors, stats.frames_sent = sender.errors, sender.sent
 
     # Frames queued while this process was starting are old news (their arrival times
     # would read as a stalled drive): start from an empty queue. They did reach us, so
     # the log has them, first, and its sidecar counts them (replay skips them).
     for msg in recv_pending(bus):
-        stats["frames_received"] += 1
-        stats["rx_frames_before_start"] += 1
+        stats.frames_received += 1
+        stats.rx_frames_before_start += 1
         if recorder is not None:
             recorder.record(msg)
     send(session.start(clock()))  # the link's startup frames (link ehs: none, it waits for the drive)
@@ -93,9 +141,8 @@ def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: f
             handled = stop.count
             name = stop.name
             now = clock()
-            if "stop" not in stats:  # where in the log the stop came: replay applies it there
-                stats["stop"] = {"signal": name, "time_s": now,
-                                 "at_frame": recorder.frames if recorder is not None else None}
+            if stats.stop is None:  # where in the log the stop came: replay applies it there
+                stats.stop = StopRecord(name, now, recorder.frames if recorder is not None else None)
             send(session.stop(name, now))
             if handled >= 2:  # second signal: do not wait for the drive's confirmation
                 break
@@ -120,7 +167,7 @@ def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: f
         # would blame it for our own delay (which counts as missed deadlines instead).
         if msg is not None:
             for msg in itertools.chain((msg,), recv_pending(bus)):
-                stats["frames_received"] += 1
+                stats.frames_received += 1
                 if recorder is not None:
                     recorder.record(msg)
                 if not (msg.is_error_frame or msg.is_remote_frame):
@@ -134,14 +181,14 @@ def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: f
         send(session.on_tick(clock()))
     if stalls is not None:
         stalls.note(clock())
-        stats["loop_max_gap_s"] = stalls.max_gap_s
-        stats["loop_gaps"] = [list(g) for g in stalls.gaps]
+        stats.loop_max_gap_s = stalls.max_gap_s
+        stats.loop_gaps = [list(g) for g in stalls.gaps]
         if session.fault is not None:  # the loop ends right after the fault
-            stats["fault_wall_s"] = clock()
+            stats.fault_wall_s = clock()
     if delay is not None:
-        stats["command_delay_estimate_s"] = delay.estimate_s
-        stats["command_delay_updates"] = delay.updates
-        stats["command_delay_late_reports"] = delay.late_reports
+        stats.command_delay_estimate_s = delay.estimate_s
+        stats.command_delay_updates = delay.updates
+        stats.command_delay_late_reports = delay.late_reports
     return stats
 
 
@@ -150,7 +197,7 @@ HOST_STALL_FAULTS = ("SENSOR_TIMEOUT", "STATUS_TIMEOUT")
 TIMING_FAULTS = (*HOST_STALL_FAULTS, "MODE_MISMATCH", "DRIVE_FAULT")
 
 
-def name_host_stall(session, shell: dict) -> dict | None:
+def name_host_stall(session, shell: Mapping) -> dict | None:
     """A timeout fault in real time: the loop's largest own stall around it (`host_stall` in
     the result: how much longer than asked a wait of this loop took). When that stall is at
     least half the timeout that tripped, the host, not the bus or the drive, stalled: `text`
@@ -185,7 +232,7 @@ def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, **mo
         bus_config={k: v for k, v in bus_kwargs.items() if v is not None}, t0_sample_index=None, **more)
 
 
-def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
+def log_sidecar_final(session, shell: Mapping) -> dict[str, Any]:
     """What `FrameRecorder.close` adds to the sidecar when the run ends (every exit path)."""
     res = session.result()
     return {
@@ -239,7 +286,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     previous = install_signals(stop) if handle_signals else {}
     log.info("controller on %s, mode %s, %s / %s", bus_text, session.mode, session.scenario.name,
              session.controller_kind)
-    shell: dict[str, Any] = {}
+    shell: Mapping = {}
     host_stall = None
     from ..progress import Progress
 
@@ -279,7 +326,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
         result["host_stall"] = host_stall
         if host_stall["named_host_stall"] and result.get("fault"):
             result["fault"]["cause"] = host_stall["text"]
-    result["shell"] = shell
+    result["shell"] = dict(shell)  # the JSON edge
     if faults:
         result["faults"] = bus.injector.summary()
     if recorder is not None:
