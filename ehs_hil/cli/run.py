@@ -137,7 +137,7 @@ def _cmd(args: argparse.Namespace) -> int:
                             log_max_bytes=args.log_max_bytes,
                             auto_delay=auto_delay, faults=faults, fault_seed=args.fault_seed,
                             host_check=host_check, quiet=args.quiet)
-    except (TransportError, RecorderError) as exc:
+    except (TransportError, RecorderError, BridgeError) as exc:
         raise CliError(str(exc)) from None
     bus_text = saved.extra.get("bus", "")
     if session.fault is not None and session.stop_signal is None:
