@@ -97,7 +97,6 @@ class _Target:
 
 def _cmd(args: argparse.Namespace) -> int:
     from ..params import load_params
-    from ..protocol import Codec
     from ..scenarios import by_name
     from ..session import ControllerSession, SessionLimits
     from .report import build_report, render_text
@@ -110,7 +109,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} exists and is not a directory")
     from ..params import check_period_s
-    from .args import loop_params
+    from .args import link_choice, loop_params
 
     loop_base = loop_params(args, load_params(args.params))  # the period: --period-s, else the file's [loop]
     check_period_s(args.period_s)
@@ -139,7 +138,13 @@ def _cmd(args: argparse.Namespace) -> int:
 
     params, auto_delay = controller_params_for_mode(loop_base, args.mode, args.period_s,
                                                     args.command_delay_s)
-    codec = Codec(args.dbc)
+    from ..links import LinkError, controller_link, link_options
+
+    link_name, link_opts = link_choice(args)
+    try:  # built once here so a bad link configuration is one line before any process starts
+        controller_link(link_name, args.period_s, args.mode, None, {"dbc": args.dbc, **link_opts})
+    except LinkError as exc:
+        raise CliError(str(exc)) from None
     out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
     warning = set_realtime_priority(args.rt_priority, args.cpu)
@@ -148,6 +153,10 @@ def _cmd(args: argparse.Namespace) -> int:
     extra = rt + (["--params", args.params] if args.params else []) + (["--dbc", args.dbc] if args.dbc else [])
     if args.command_timeout_s is not None:
         extra += ["--command-timeout-s", repr(args.command_timeout_s)]
+    extra += ["--link", link_name]  # the drive speaks the same link, with the same link options
+    for opt in link_options().get(link_name, ()):
+        if opt.dest in link_opts:
+            extra += [opt.flag, str(link_opts[opt.dest])]
     # Start the next target while the current run goes, but only in lock step: a shared bus
     # (vcan0) cannot host two drives, and in real time a process starting up (0.6 s of CPU)
     # would steal the CPU the drive and the controller need.
@@ -178,8 +187,10 @@ def _cmd(args: argparse.Namespace) -> int:
                     target = _Target(target_args(i), args.mode, args.period_s,
                                      out / f"target_{scen}_{ctl}_retry{attempt}.log", extra)
                     target.wait_ready()
-                session = ControllerSession(params, ctl, scenario, args.period_s, args.mode, codec,
-                                            SessionLimits(sensor_timeout_cycles=args.sensor_timeout_cycles))
+                limits = SessionLimits(sensor_timeout_cycles=args.sensor_timeout_cycles)
+                session = ControllerSession(params, ctl, scenario, args.period_s, args.mode, limits=limits,
+                                            link=controller_link(link_name, args.period_s, args.mode, limits,
+                                                                 {"dbc": args.dbc, **link_opts}))
                 try:
                     res = execute_run(session, params, run_bus, json_path=out / f"{scen}_{ctl}.json",
                                       log_path=(out / f"{scen}_{ctl}.blf") if args.log else None,
@@ -265,7 +276,7 @@ def register(subparsers) -> None:
     add_session_arguments(p, mode_default="lockstep",
                           mode_help="lockstep (default: deterministic, reproduces `ehs-hil simulate`) or realtime (1 kHz)",
                           period_help="control period (default: the parameter file's [loop] period_s, 0.001)",
-                          params_help="parameter file for drive and controller")
+                          params_help="parameter file for drive and controller", link="controller")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
     p.add_argument("--log", action="store_true", help="also record every frame of each run (DIR/<run>.blf)")
     p.add_argument("--dbc", metavar="FILE", help="DBC file for both sides (default dbc/ehs_hil.dbc)")

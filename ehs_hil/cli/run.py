@@ -81,7 +81,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from ..links import LinkConfig, LinkError, make_link
+    from ..links import LinkError, controller_link
     from ..params import load_params
     from ..recording import RecorderError
     from ..scenarios import by_name, check_limits
@@ -102,8 +102,7 @@ def _cmd(args: argparse.Namespace) -> int:
     )
     link_name, options = link_choice(args)
     try:
-        link = make_link(link_name, LinkConfig(args.period_s, args.mode, limits.max_invalid_frames,
-                                               limits.max_delta_counter, options={"dbc": args.dbc, **options}))
+        link = controller_link(link_name, args.period_s, args.mode, limits, {"dbc": args.dbc, **options})
     except LinkError as exc:
         raise CliError(str(exc)) from None
     session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, limits=limits, link=link)

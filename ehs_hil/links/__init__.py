@@ -38,7 +38,7 @@ from .base import (
 __all__ = [
     "AxisState", "ControlDiag", "ControllerLink", "DriveSample", "Frame", "LinkConfig", "LinkEvent", "LinkFault",
     "Notice", "Rejected", "Request", "StatusEvent", "TargetConfig", "TargetNode", "Transmit",
-    "DEFAULT_LINK", "LinkError", "LinkOption", "register_link", "make_link", "link_names", "link_help", "link_options",
+    "DEFAULT_LINK", "LinkError", "LinkOption", "register_link", "make_link", "controller_link", "link_names", "link_help", "link_options",
     "register_target_link", "make_target_link", "target_link_names",
 ]
 
@@ -130,6 +130,17 @@ def _lookup(table: dict, name: str, side: str) -> _Entry:
 
 def make_link(name: str, config: LinkConfig | None = None) -> ControllerLink:
     return _lookup(_CONTROLLER, name, "controller side").factory(config or LinkConfig())
+
+
+def controller_link(name: str, period_s: float, mode: str, limits: Any = None,
+                    options: dict[str, Any] | None = None) -> ControllerLink:
+    """The controller side of link `name` for a session with `limits` (SessionLimits: its
+    E2E limits go to the link); `options`: the link's own (LinkConfig.options)."""
+    config = LinkConfig(period_s, mode, options=dict(options or {}))
+    if limits is not None:
+        config = LinkConfig(period_s, mode, limits.max_invalid_frames, limits.max_delta_counter,
+                            options=dict(options or {}))
+    return make_link(name, config)
 
 
 def make_target_link(name: str, params: Any, config: TargetConfig | None = None) -> TargetNode:
