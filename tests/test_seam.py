@@ -5,6 +5,7 @@ real-time log replay exactly."""
 from __future__ import annotations
 
 import json
+import re
 import struct
 
 import pytest
@@ -229,16 +230,23 @@ def test_a_realtime_log_with_the_adaptive_delay_replays_identically(tmp_path, ca
     (Generous timeouts: a host stall under load must not end the run.)"""
     from test_bridge import start_run, start_target, stop_process, unique_group
 
-    group = unique_group()
-    target, tlog = start_target(["-c", group, "--command-timeout-s", "0.1", "--max-late-commands", "1000"], tmp_path)
-    try:
-        run = start_run(["-c", group], tmp_path, "--scenario", "step", "--duration-s", "0.4", "--controller",
-                        "compensated", "--log", str(tmp_path / "rt.log"), "--json", str(tmp_path / "rt.json"), "-q",
-                        "--sensor-timeout-cycles", "100", "--status-timeout-cycles", "20", "--host-check-s", "0",
-                        "--allow-poor-quality")
-        assert run.wait(60) == 0, run.stderr.read()
-    finally:
-        stop_process(target)
+    for attempt in range(3):  # a host stall (MODE_MISMATCH, a timeout) on a loaded machine: try again
+        group = unique_group()
+        target, tlog = start_target(["-c", group, "--command-timeout-s", "0.1", "--max-late-commands", "1000"],
+                                    tmp_path, name=f"target{attempt}")
+        try:
+            run = start_run(["-c", group], tmp_path, "--scenario", "step", "--duration-s", "0.4", "--controller",
+                            "compensated", "--log", str(tmp_path / "rt.log"), "--json", str(tmp_path / "rt.json"),
+                            "-q", "--sensor-timeout-cycles", "100", "--status-timeout-cycles", "20",
+                            "--host-check-s", "0", "--allow-poor-quality")
+            rc = run.wait(60)
+            err = run.stderr.read()
+        finally:
+            stop_process(target)
+        if rc == 0 or not re.search(r"FAULT (MODE_MISMATCH|SENSOR_TIMEOUT|STATUS_TIMEOUT|DRIVE_FAULT)", err):
+            break
+        print(f"attempt {attempt}: a timing fault ended the run: {err.strip()}")
+    assert rc == 0, err
     side = json.loads((tmp_path / "rt.log.json").read_text())
     assert side["auto_delay"] is True and side["link"] == "ehs"
     assert side["shell"]["command_delay_updates"] >= 3  # the correction changed during the run
@@ -323,3 +331,61 @@ def test_period_mismatch_between_the_processes_is_one_line_and_exit_2(tmp_path):
     assert len(err) == 1 and "FAULT PERIOD_MISMATCH: the drive runs a 2 ms control period, this controller 1 ms" \
         in err[0], err
     assert "controller runs a 1 ms control period, this drive 2 ms" in tlog.read_text()
+
+
+def test_replay_redoes_the_adaptive_delay_of_a_realtime_run_exactly_in_process():
+    """Deterministic (virtual time, no processes): a real-time pair whose commands arrive
+    150-350 us after their sample; the shell's DelayTracker follows the drive's reports.
+    Replay of what the shell saw, in its order, is identical with the tracker and differs
+    without it (so the tracker is what makes it exact)."""
+    import heapq
+    import random
+
+    from ehs_hil.bridge.controller import DEFAULT_REALTIME_COMMAND_DELAY_S
+    from ehs_hil.bridge.delay import DelayTracker
+    from ehs_hil.replay import LogFrame, ReplaySetup, replay
+    from sim_target.node import DriveNode
+
+    rng = random.Random(1)
+    plant = SystemParams()
+    params = plant.replace(controller__command_delay_s=DEFAULT_REALTIME_COMMAND_DELAY_S)
+    scenario = scenarios.step(duration_s=0.3)
+    session = ControllerSession(params, "compensated", scenario, T, "realtime")
+    node = DriveNode(plant, T, "realtime")
+    tracker = DelayTracker(session)
+    log: list[LogFrame] = []
+    events: list = []  # (time, order, to, aid, data)
+    order = 0
+
+    def push(t, to, frames):
+        nonlocal order
+        for aid, data in frames:
+            order += 1
+            heapq.heappush(events, (t, order, to, aid, bytes(data)))
+
+    k = 0
+    while not session.finished and k < 3000:
+        k += 1
+        tick = k * T
+        while events and events[0][0] < tick:
+            t, _, to, aid, data = heapq.heappop(events)
+            if to == "drive":
+                push(t + 100e-6, "ctl", node.on_frame(aid, data, t))
+                continue
+            log.append(LogFrame(t, aid, data))  # received: recorded, then handled (as the shell)
+            tracker.frame(aid, data)
+            out = session.on_frame(aid, data, t) + session.on_tick(t)
+            for f in out:
+                log.append(LogFrame(t, f[0], bytes(f[1])))
+                if f[0] == session.command_id:
+                    session.command_sent(t)
+            push(t + rng.uniform(150e-6, 350e-6) - 100e-6, "drive", out)
+        push(tick + 100e-6, "ctl", node.on_tick(tick))
+    assert session.completed, session.fault
+    assert tracker.estimator.updates >= 3 and tracker.estimator.estimate_s != DEFAULT_REALTIME_COMMAND_DELAY_S
+    setup = dict(scenario=scenario, controller="compensated", period_s=T, mode="realtime", params=params,
+                 start_frame=0)
+    same = replay(log, ReplaySetup(**setup, auto_delay=True))
+    assert same["identical"] and same["messages"]["DriveCommand"]["differing_frames"] == 0, same["first_divergence"]
+    fixed = replay(log, ReplaySetup(**setup, auto_delay=False))
+    assert not fixed["compared_identical"] and fixed["messages"]["DriveCommand"]["differing_frames"] > 0
