@@ -33,6 +33,7 @@ def _comm(device_type: int, name: str, product: int, rpdo_map: list[int], tpdo_m
         ("VAR", 0x1000, "Device type", [_var(0x1000, 0, "Device type", U32, "ro", f"0x{device_type:08X}")]),
         ("VAR", 0x1001, "Error register", [_var(0x1001, 0, "Error register", U8, "ro", "0")]),
         ("VAR", 0x1005, "COB-ID SYNC", [_var(0x1005, 0, "COB-ID SYNC", U32, "rw", "0x00000080")]),
+        ("VAR", 0x1006, "Communication cycle period", [_var(0x1006, 0, "Communication cycle period", U32, "rw", "0")]),
         ("VAR", 0x1008, "Manufacturer device name", [_var(0x1008, 0, "Manufacturer device name", STR, "const", name)]),
         ("VAR", 0x1014, "COB-ID EMCY", [_var(0x1014, 0, "COB-ID EMCY", U32, "ro", "$NODEID+0x80")]),
         ("ARRAY", 0x1016, "Consumer heartbeat time", [
