@@ -119,3 +119,4 @@ def _load_builtin() -> None:
     if not _loaded:
         _loaded = True
         from . import ehs  # noqa: F401  (registers "ehs")
+        from .canopen import link as _canopen  # noqa: F401  (registers "canopen")
