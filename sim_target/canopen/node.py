@@ -249,8 +249,18 @@ class CanopenTargetNode:
         self.diverged = False
         for d in self.devices:
             d.boot()
-        self._pressure_scale: dict[tuple[int, int], float] = {}
+        self._settings()
         self._refresh_values()
+
+    def _settings(self) -> None:
+        """The devices' own settings from the axis file (as stored in their non-volatile
+        memory: kept over every NMT reset): measuring step, pressure units and decimals."""
+        a = self.axis
+        self.encoder.node.data_store.setdefault(0x6005, {})[1] = struct.pack("<I", a.encoder.step_nm)
+        for ch in a.pressures:
+            store = self.pressure[ch.node_id].node.data_store
+            store.setdefault(0x6131, {})[ch.channel] = struct.pack("<I", UNITS[ch.unit][0])
+            store.setdefault(0x6132, {})[ch.channel] = bytes((ch.decimals,))
 
     # --- identity -------------------------------------------------------------------
     def receive_ids(self) -> list[int]:
@@ -306,6 +316,7 @@ class CanopenTargetNode:
                         self.machine = Cia408Device()
                         self.machine.power_up()
                 d.boot()
+                self._settings()
             after = d.nmt_state
             if after == OPERATIONAL and before != OPERATIONAL:
                 try:
