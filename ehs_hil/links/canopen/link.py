@@ -55,11 +55,16 @@ from .quantiser import NoiseShaper
 from .sdo import SdoClient, SdoStep
 from .sync import SamplePairer, SyncCounter
 
-__all__ = ["CanopenLink", "startup_steps", "MAX_FAULT_RESETS", "ARM_RETRY_SAMPLES", "DEVICE_TYPES"]
+__all__ = ["CanopenLink", "startup_steps", "CONTROLLER_DELAY_FRACTION", "MAX_FAULT_RESETS", "ARM_RETRY_SAMPLES", "DEVICE_TYPES"]
 
 log = logging.getLogger(__name__)
 
 MAX_FAULT_RESETS = 3
+# The controller's valve-timing model takes a transport delay d in [0, T): the whole-period
+# delay of a synchronous RPDO is modelled as d = 0.95 T (the previous command holds for the
+# next period; tests/test_canopen_closed_loop.py: 0.8 T .. 0.99 T all meet the step bounds,
+# d = 0 overshoots 55 %).
+CONTROLLER_DELAY_FRACTION = 0.95
 ARM_RETRY_SAMPLES = 10
 SAMPLE_MODULO = 65536
 DEVICE_TYPES = {"valve": 408, "encoder": 406, "pressure": 404}
@@ -336,6 +341,11 @@ class CanopenLink:
     def describe(self) -> dict[str, Any]:
         return {"link": self.name, "axis": str(self.axis.path),
                 "protocol": f"CANopen CiA 408/406/404, SYNC {self.period_s * 1e3:g} ms, nodes {list(self.axis.node_ids)}"}
+
+    @property
+    def controller_command_delay_s(self) -> float:
+        """What the controller should model as its command delay (`controller.command_delay_s`)."""
+        return CONTROLLER_DELAY_FRACTION * self.fixed_delay_periods * self.period_s
 
     def dbc_text(self) -> str:
         """The DBC of this axis with the scales read at startup (the axis file's before)."""
