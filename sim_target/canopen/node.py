@@ -132,6 +132,7 @@ class _Device:
         self.rpdo: _Pdo | None = None
         self.on_write = None  # (index, subindex, value) hook of the owner
         self.syncs = 0
+        self._cache: dict = {}
 
     @property
     def id(self) -> int:
@@ -143,12 +144,22 @@ class _Device:
 
     def boot(self) -> None:
         """Power-on / reset: boot-up message, PRE-OPERATIONAL, heartbeat per 0x1017."""
+        self._cache.clear()
         self.node.nmt._state = 0
         self.node.nmt.send_command(0)  # state 0: the library sends the boot-up frame
         self.node.nmt.send_command(0x80)  # -> PRE-OPERATIONAL, heartbeat starts
         self.tpdo = self.rpdo = None
 
     def raw(self, index: int, subindex: int = 0):
+        """A configuration value (cached: the library's SDO-variable read costs ~10 us; the
+        cache is dropped on every SDO write and reset)."""
+        key = (index, subindex)
+        value = self._cache.get(key)
+        if value is None:
+            value = self._cache[key] = self._raw(index, subindex)
+        return value
+
+    def _raw(self, index: int, subindex: int = 0):
         return self.node.sdo[index].raw if subindex == 0 and isinstance(self.node.object_dictionary[index], ODVariable) \
             else self.node.sdo[index][subindex].raw
 
@@ -161,6 +172,7 @@ class _Device:
         return int(value)
 
     def _write(self, index, subindex, od, data):
+        self._cache.clear()
         if self.on_write is not None:
             self.on_write(index, subindex, od.decode_raw(data))
 
@@ -261,6 +273,8 @@ class CanopenTargetNode:
             store = self.pressure[ch.node_id].node.data_store
             store.setdefault(0x6131, {})[ch.channel] = struct.pack("<I", UNITS[ch.unit][0])
             store.setdefault(0x6132, {})[ch.channel] = bytes((ch.decimals,))
+        for d in self.devices:
+            d._cache.clear()
 
     # --- identity -------------------------------------------------------------------
     def receive_ids(self) -> list[int]:
