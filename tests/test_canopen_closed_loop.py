@@ -5,37 +5,20 @@ shaping stays within 1/5 of the uncompensated RMS error (issue 10). The same ove
 processes and a bus: tests/test_canopen_bus.py."""
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import pytest
 
 from ehs_hil import scenarios
-from ehs_hil.links import LinkConfig, make_link
 from ehs_hil.links.canopen.axis import default_axis_path, eds_folder
-from ehs_hil.params import SystemParams
-from ehs_hil.session import ControllerSession, Phase
-from sim_target.canopen.node import CanopenTargetNode
+from ehs_hil.session import Phase
+from sim_target.canopen.inprocess import run_inprocess as _run
 
 
-def run_inprocess(kind: str, scenario, options: dict | None = None, controller_delay_s: float | None = None,
-                  plant: SystemParams | None = None):
-    link = make_link("canopen", LinkConfig(period_s=1e-3, mode="lockstep", options=options or {}))
-    p = SystemParams()
-    d = link.controller_command_delay_s if controller_delay_s is None else controller_delay_s
-    p = dataclasses.replace(p, controller=dataclasses.replace(p.controller, command_delay_s=d))
-    session = ControllerSession(p, kind, scenario, 1e-3, "lockstep", link=link)
-    target = CanopenTargetNode(plant or SystemParams(), link.axis, mode="lockstep")
-    t, queue = 0.0, list(session.start(0.0))
-    while not session.finished and t < 60.0:
-        t += 1e-5
-        for cid, data in target.on_tick(t):
-            queue.extend(session.on_frame(cid, data, t))
-        queue.extend(session.on_tick(t))
-        while queue:
-            cid, data = queue.pop(0)
-            for rid, rdata in target.on_frame(cid, data, t):
-                queue.extend(session.on_frame(rid, rdata, t))
+def run_inprocess(kind: str, scenario, options: dict | None = None, controller_delay_s: float | None = None):
+    options = options or {}
+    session, target = _run(kind, scenario, axis=options.get("axis"), noise_shaping=options.get("noise_shaping"),
+                           controller_delay_s=controller_delay_s)
     assert session.phase is Phase.DONE, session.fault
     return session, target
 
