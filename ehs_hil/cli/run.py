@@ -106,6 +106,9 @@ def _cmd(args: argparse.Namespace) -> int:
                                                limits.max_delta_counter, options={"dbc": args.dbc, **options}))
     except LinkError as exc:
         raise CliError(str(exc)) from None
+    fixed_delay = getattr(link, "controller_command_delay_s", None)  # link canopen: RPDO acts at the next SYNC
+    if fixed_delay is not None and args.command_delay_s is None:
+        params, auto_delay = params.replace(controller__command_delay_s=fixed_delay), False
     session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, limits=limits, link=link)
     codec = getattr(link, "codec", None)
     if args.fault and codec is None:

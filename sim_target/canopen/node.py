@@ -499,7 +499,13 @@ class CanopenTargetNode:
         return {"valve_state": self.machine.state.value, "fault_code": self.machine.fault_code,
                 "emcy": [f"0x{c:04X}" for c, _ in self.emcy_log], **self.counters}
 
-    def summary_text(self) -> str:
+    def start_text(self) -> str:
+        a = self.axis
+        return (f"link canopen ({self.mode}, SYNC period {self.period_s * 1e3:g} ms expected): valve node "
+                f"{a.valve.node_id}, encoder node {a.encoder.node_id}, pressure node(s) "
+                f"{sorted(a.pressure_nodes())}, axis {a.path}")
+
+    def summary_text(self, shell_text: str = "") -> str:
         c = self.counters
         return (f"canopen target: {c['syncs']} SYNC, {c['rpdos']} RPDO ({c['rpdos_ignored']} ignored), "
-                f"{c['sdo_requests']} SDO requests, valve {self.machine.state.value}, {c['emcy']} EMCY")
+                f"{c['sdo_requests']} SDO requests, valve {self.machine.state.value}, {c['emcy']} EMCY{shell_text}")

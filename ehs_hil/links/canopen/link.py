@@ -44,7 +44,7 @@ from typing import Any, ClassVar
 
 from canopen.emcy import EmcyError
 
-from .. import register_link
+from .. import LinkOption, register_link
 from ..base import (AxisState, ControlDiag, DriveSample, Frame, LinkConfig, LinkEvent, LinkFault, Notice, Request,
                     StatusEvent, Transmit)
 from .axis import UNITS, AxisConfig, Pdo, load_axis
@@ -493,6 +493,25 @@ class CanopenLink:
         return [event, sample]
 
 
-register_link("canopen", lambda config: CanopenLink(config),
+def _on_off(text: str) -> bool:
+    if text not in ("on", "off"):
+        raise ValueError(f"expected on or off, got {text!r}")
+    return text == "on"
+
+
+def make_canopen_link(config: LinkConfig) -> CanopenLink:
+    from .. import LinkError
+    from .axis import AxisError
+
+    try:
+        return CanopenLink(config)
+    except (AxisError, ValueError) as exc:
+        raise LinkError(str(exc)) from None
+
+
+register_link("canopen", make_canopen_link, options=(
+    LinkOption("--axis", "axis", "CANopen axis file (TOML), default: the shipped one (eds/axis.toml)", "FILE.toml"),
+    LinkOption("--noise-shaping", "noise_shaping", "on|off: sigma-delta quantiser of an INT16 setpoint "
+               "(default: the axis file's)", "on|off", _on_off)),
               help="a CANopen axis: CiA 408 valve, CiA 406 encoder, CiA 404 pressures, SYNC-driven "
                    "(--axis FILE, default eds/axis.toml; docs/canopen.md)")
