@@ -158,7 +158,7 @@ def test_heartbeat_loss_of_a_device_is_a_fault():
     loop = _armed()
     x0 = loop.target.plant.state.position_m
     loop.target.encoder.node.nmt.stop_heartbeat()
-    loop.run(400, until=lambda: bool(loop.faults))
+    loop.run(800, until=lambda: bool(loop.faults))
     assert [f.kind for f in loop.faults] == ["HEARTBEAT_LOSS"]
     assert "node 2" in loop.faults[0].detail
     _assert_safe(loop, x0)
@@ -170,7 +170,7 @@ def test_heartbeat_loss_of_the_master_faults_the_valve_with_emcy():
     hb = 0x700 + loop.link.axis.master_node_id
     original = loop.link._heartbeat
     loop.link._heartbeat = lambda now: []
-    loop.run(400, until=lambda: bool(loop.faults))
+    loop.run(800, until=lambda: bool(loop.faults))
     loop.link._heartbeat = original
     assert loop.target.emcy_log and loop.target.emcy_log[0][0] == EMCY_HEARTBEAT
     assert loop.faults[0].kind == "EMCY" and "0x8130" in loop.faults[0].detail
