@@ -89,3 +89,29 @@ def axis_database(axis: AxisConfig, scales: Scales | None = None) -> Database:
 
 def axis_dbc(axis: AxisConfig, scales: Scales | None = None) -> str:
     return axis_database(axis, scales).as_dbc_string()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python3 -m ehs_hil.links.canopen.dbcgen [--axis FILE] -o axis.dbc`: the DBC of an
+    axis (with the scales its axis file gives the virtual devices)."""
+    import argparse
+    import sys
+    from pathlib import Path
+
+    from .axis import AxisError, load_axis
+
+    ap = argparse.ArgumentParser(prog="python3 -m ehs_hil.links.canopen.dbcgen", description=main.__doc__.split("\n")[0])
+    ap.add_argument("--axis", help="axis file (default: the shipped one)")
+    ap.add_argument("-o", "--out", required=True, help="DBC file to write")
+    args = ap.parse_args(argv)
+    try:
+        axis = load_axis(args.axis)
+    except AxisError as exc:
+        print(f"dbcgen: {exc}", file=sys.stderr)
+        return 2
+    Path(args.out).write_text(axis_dbc(axis))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

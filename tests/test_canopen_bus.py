@@ -1,0 +1,48 @@
+"""Link `canopen` over a bus, two processes (`ehs-hil target --link canopen` and `ehs-hil
+run --link canopen`, default axis file) in lock step over udp_multicast: the compensated
+1 mm step with the INT32 setpoint within the existing link's bounds, bit for bit the
+in-process loop; the target's candump log decodes with the generated DBC through plain
+`cantools decode`."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from test_bridge import ROOT, env, start_target, stop_process, unique_group
+
+
+def test_lockstep_step_over_udp_multicast_and_the_log_decodes_with_the_generated_dbc(tmp_path):
+    group = unique_group()
+    log = tmp_path / "target.log"  # candump -L format
+    target, stderr = start_target(["-c", group, "--mode", "lockstep", "--link", "canopen", "--log", str(log)], tmp_path)
+    try:
+        run = subprocess.run([sys.executable, "-m", "ehs_hil", "run", "-c", group, "--mode", "lockstep", "--link",
+                              "canopen", "--scenario", "step", "--controller", "compensated", "--json",
+                              str(tmp_path / "run.json"), "-q"], capture_output=True, text=True, env=env(), cwd=ROOT,
+                             timeout=120)
+    finally:
+        assert stop_process(target) == 0, stderr.read_text()
+    result = json.loads((tmp_path / "run.json").read_text())
+    m = result["metrics"]
+    assert m["settling_time_s"] <= 0.04 and m["overshoot_pct"] <= 8.0, (m, run.stderr)
+    # the quality verdict decides the exit status (3: poor quality, named on stderr)
+    assert run.returncode == (0 if result["quality"]["ok"] else 3), run.stderr
+    # deterministic lock step: the same numbers as the in-process loop
+    from sim_target.canopen.inprocess import run_inprocess
+    from ehs_hil import scenarios
+
+    session, _ = run_inprocess("compensated", scenarios.step())
+    assert session.result()["metrics"]["rms_tracking_error_m"] == pytest.approx(m["rms_tracking_error_m"], rel=1e-9)
+    # the generated DBC decodes the candump log with plain cantools
+    dbc = tmp_path / "axis.dbc"
+    subprocess.run([sys.executable, "-m", "ehs_hil.links.canopen.dbcgen", "-o", str(dbc)], check=True, env=env(),
+                   cwd=ROOT)
+    text = "\n".join(log.read_text().splitlines()[:4000])
+    decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", str(dbc)], input=text, capture_output=True,
+                             text=True, timeout=120).stdout
+    assert "EncoderTPDO1(" in decoded and "Position:" in decoded and "SYNC(" in decoded
+    assert "ValveRPDO1(" in decoded and "StatusWord: 15" in decoded  # ACTIVE = 1111
+    assert "Heartbeat_node1(" in decoded
