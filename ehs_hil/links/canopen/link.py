@@ -224,6 +224,8 @@ class CanopenLink:
         self._counters = {"syncs": 0, "samples": 0, "incomplete_samples": 0, "rpdos": 0, "sdo_transfers": 0,
                           "emcy": 0, "fault_resets": 0, "heartbeats": 0, "boot_ups_missing": 0}
         self._faulted = False
+        self._sync_times: list[float] = []  # tick times of the SYNCs sent (real time: the SYNC clock)
+        self._sync_to_sample: list[float] = []  # SYNC sent -> its last TPDO in, s
 
     # --- the seam ---------------------------------------------------------------------
     def receive_ids(self) -> list[int]:
@@ -330,13 +332,30 @@ class CanopenLink:
         return c
 
     def result_sections(self) -> dict[str, Any]:
-        return {"canopen": {"axis": str(self.axis.path), "bus_load": self.budget.as_dict(),
+        return {"canopen": {"axis": str(self.axis.path), "bus_load": self.budget.as_dict(), "timing": self.timing(),
                             "setpoint": f"{self.axis.valve.setpoint} {self.axis.valve.setpoint_type}",
                             "noise_shaping": self.noise_shaping and self.axis.valve.setpoint_type == "INT16",
                             "emcy": [{"node": n, "code": f"0x{c:04X}"} for n, c in self._emcy],
                             "scales": None if self.scales is None else {
                                 "position_m_per_count": self.scales.position_m_per_count,
                                 "pressure_pa_per_count": self.scales.pressure_pa_per_count}}}
+
+    def timing(self) -> dict[str, Any]:
+        """SYNC production and TPDO answer times (real time; lock step has no clock: None)."""
+        if self.lockstep or len(self._sync_times) < 3:
+            return {"syncs": len(self._sync_times)}
+        import numpy as np
+
+        d = np.diff(np.asarray(self._sync_times)) * 1e6
+        dev = np.abs(d - self.period_s * 1e6)
+        lat = np.asarray(self._sync_to_sample) * 1e6
+        pct = (lambda a, q: float(np.percentile(a, q)) if a.size else None)
+        return {"syncs": len(self._sync_times),
+                "sync_interval_us": {"mean": float(d.mean()), "std": float(d.std()), "max": float(d.max())},
+                "sync_jitter_us": {"p50": pct(dev, 50), "p99": pct(dev, 99), "max": float(dev.max())},
+                "sync_late_over_half_period": int(np.count_nonzero(dev > 0.5 * self.period_s * 1e6)),
+                "sync_to_sample_us": {"p50": pct(lat, 50), "p99": pct(lat, 99),
+                                      "max": float(lat.max()) if lat.size else None}}
 
     def describe(self) -> dict[str, Any]:
         return {"link": self.name, "axis": str(self.axis.path),
@@ -451,6 +470,8 @@ class CanopenLink:
         self.pairer.on_sync(data[0] if data else None, now_s)
         self._last_sync_s = now_s
         self._counters["syncs"] += 1
+        if len(self._sync_times) < 1_000_000:
+            self._sync_times.append(now_s)
         return (0x080, data)
 
     def _rpdo_frames(self, word: int, valve_v: float, with_sync: bool) -> list[Frame]:
@@ -488,6 +509,8 @@ class CanopenLink:
         for (c, i), (name, scale) in self._entry_scale.items():
             pressure[name] = values[c][i] * scale
         first = min(s.arrival_s.values())
+        if not self.lockstep and len(self._sync_to_sample) < 1_000_000:
+            self._sync_to_sample.append(arrival_s - s.sync_time_s)
         sample = DriveSample(s.sync_index % SAMPLE_MODULO, position, pressure["p1"], pressure["p2"], pressure["ps"],
                              first, arrival_s, actual / 16384.0 if self.axis.valve.actual.index == 0x6301 else None)
         return [event, sample]
