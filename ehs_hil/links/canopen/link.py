@@ -516,7 +516,7 @@ class CanopenLink:
         return [event, sample]
 
 
-def _on_off(text: str) -> bool:
+def on_or_off(text: str) -> bool:
     if text not in ("on", "off"):
         raise ValueError(f"expected on or off, got {text!r}")
     return text == "on"
@@ -535,6 +535,6 @@ def make_canopen_link(config: LinkConfig) -> CanopenLink:
 register_link("canopen", make_canopen_link, options=(
     LinkOption("--axis", "axis", "CANopen axis file (TOML), default: the shipped one (eds/axis.toml)", "FILE.toml"),
     LinkOption("--noise-shaping", "noise_shaping", "on|off: sigma-delta quantiser of an INT16 setpoint "
-               "(default: the axis file's)", "on|off", _on_off)),
+               "(default: the axis file's)", "on|off", on_or_off)),
               help="a CANopen axis: CiA 408 valve, CiA 406 encoder, CiA 404 pressures, SYNC-driven "
                    "(--axis FILE, default eds/axis.toml; docs/canopen.md)")
