@@ -2,7 +2,7 @@
 run --link canopen`, default axis file) in lock step over udp_multicast: the compensated
 1 mm step with the INT32 setpoint within the existing link's bounds, bit for bit the
 in-process loop; the target's candump log decodes with the generated DBC through plain
-`cantools decode`."""
+`cantools decode`. The same over SocketCAN vcan0 (marker `vcan`, tools/with-vcan0)."""
 from __future__ import annotations
 
 import json
@@ -15,11 +15,20 @@ from test_bridge import ROOT, env, start_target, stop_process, unique_group
 
 
 def test_lockstep_step_over_udp_multicast_and_the_log_decodes_with_the_generated_dbc(tmp_path):
-    group = unique_group()
+    _lockstep_step_and_decode(tmp_path, ["-c", unique_group()])
+
+
+@pytest.mark.vcan
+def test_lockstep_step_over_vcan0_and_the_log_decodes_with_the_generated_dbc(tmp_path):
+    """tools/with-vcan0 python3 -m pytest -m vcan tests/test_canopen_bus.py"""
+    _lockstep_step_and_decode(tmp_path, ["-i", "socketcan", "-c", "vcan0"])
+
+
+def _lockstep_step_and_decode(tmp_path, bus: list[str]) -> None:
     log = tmp_path / "target.log"  # candump -L format
-    target, stderr = start_target(["-c", group, "--mode", "lockstep", "--link", "canopen", "--log", str(log)], tmp_path)
+    target, stderr = start_target([*bus, "--mode", "lockstep", "--link", "canopen", "--log", str(log)], tmp_path)
     try:
-        run = subprocess.run([sys.executable, "-m", "ehs_hil", "run", "-c", group, "--mode", "lockstep", "--link",
+        run = subprocess.run([sys.executable, "-m", "ehs_hil", "run", *bus, "--mode", "lockstep", "--link",
                               "canopen", "--scenario", "step", "--controller", "compensated", "--json",
                               str(tmp_path / "run.json"), "-q"], capture_output=True, text=True, env=env(), cwd=ROOT,
                              timeout=120)

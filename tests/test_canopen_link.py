@@ -206,6 +206,7 @@ def test_sync_loss_faults_the_valve():
     # the link's on_tick (SYNC, heartbeat) stops: the valve sees no SYNC for 3 cycles
     loop.run(20, until=lambda: bool(loop.target.emcy_log))
     assert loop.target.emcy_log[0][0] == EMCY_SYNC_LOSS
+    assert loop.faults and loop.faults[0].kind == "EMCY" and "0x8100" in loop.faults[0].detail
     assert loop.target.valve_output_v == 0.0
     assert abs(loop.target.plant.state.position_m - x0) < 1e-9
 
