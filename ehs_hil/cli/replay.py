@@ -27,6 +27,7 @@ from typing import Any
 
 from ..control_registry import controller_names
 from ..transport import add_bus_arguments
+from .args import add_session_arguments
 from .main import CliError
 
 
@@ -82,27 +83,12 @@ def read_log_frames_checked(path: str | Path) -> tuple[list, str | None]:
     return frames, file_end_problem(path, reader, len(frames))
 
 
-def _delay_hook(setup):
-    """Real time with the shell's transport-delay estimate (sidecar `auto_delay`): redo it
-    on the log's timestamps (the send time there is taken just before `bus.send`, the
-    shell's just after, so this part of a real-time replay is approximate)."""
+def _delay_note(setup) -> str | None:
+    """A real-time run that adapted its transport-delay correction: replay redoes it from
+    the drive's reports in the log with the shell's own tracker (ehs_hil.replay)."""
     if not setup.auto_delay or setup.mode != "realtime":
-        return None, None
-    try:
-        from .run import TransportDelayEstimator
-    except ImportError:
-        return None, "the run adapted its transport-delay correction, which this version cannot redo"
-    est = TransportDelayEstimator(setup.period_s)
-
-    def hook(session, sent_s, last_pressure_s):
-        set_delay = getattr(session.controller, "set_command_delay", None)
-        if last_pressure_s is None or set_delay is None:
-            return
-        estimate = est.observe(sent_s - last_pressure_s)
-        if estimate is not None:
-            set_delay(estimate)
-
-    return hook, "transport-delay estimate redone from the log's timestamps (approximate)"
+        return None
+    return "transport-delay estimate redone from the drive's reports in the log (the run's own tracker)"
 
 
 def run_replay(log_path: str | Path, *, params_file=None, controller=None, scenario=None, mode=None,
@@ -121,8 +107,8 @@ def run_replay(log_path: str | Path, *, params_file=None, controller=None, scena
                                    params=params, base_dir=log_path.parent)
     except (LogError, ReplayError, ParameterError) as exc:
         raise CliError(str(exc)) from None
-    hook, hook_note = _delay_hook(setup)
-    report = replay(frames, setup, on_command=hook, sidecar=side, file_problem=file_problem)
+    hook_note = _delay_note(setup)
+    report = replay(frames, setup, sidecar=side, file_problem=file_problem)
     report["log"] = str(log_path)
     report["sidecar"] = None if side is None else str(log_path.with_name(log_path.name + ".json"))
     report["params_file"] = params_file
@@ -235,7 +221,7 @@ def render(report: dict) -> list[str]:
     for w in report.get("warnings", []):
         lines.append(f"warning: {w}")
     if report["mode"] == "realtime":
-        lines.append("note: real time: supervision, delay estimate and timing diagnostics depend on when the shell "
+        lines.append("note: real time: supervision and timing diagnostics depend on when the shell "
                      "ran; a divergence at a fault or a stop can be timing (docs/logs.md)")
     comp = report.get("completeness") or {"complete": True, "reasons": []}
     if not comp["complete"]:
@@ -307,12 +293,12 @@ def register(subparsers) -> None:
         epilog="Onto a bus with the original timing: --to-bus, or python -m can.player on other buses (docs/logs.md).",
     )
     p.add_argument("log", metavar="LOG", help="a controller's log (ehs-hil run --log, or can.logger output)")
-    p.add_argument("--params", metavar="FILE.toml", help="parameter file applied over the sidecar's parameters")
+    add_session_arguments(p, mode_default=None, mode_help="timing mode (needed without a sidecar)",
+                          period_help="control period (default: sidecar, else the parameters' [loop] period_s)",
+                          params_help="parameter file applied over the sidecar's parameters")
     p.add_argument("--controller", metavar="NAME", help="another controller than the recorded one: "
                    + ", ".join(controller_names()))
     p.add_argument("--scenario", metavar="step|ramp|FILE.csv", help="scenario (needed when the log has no sidecar)")
-    p.add_argument("--mode", choices=("realtime", "lockstep"), help="timing mode (needed without a sidecar)")
-    p.add_argument("--period-s", type=float, metavar="S", help="control period (default: sidecar, else 0.001)")
     p.add_argument("--json", metavar="OUT.json", help="write the full report as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing; the exit status says it")
     p.add_argument("--allow-incomplete", action="store_true",
