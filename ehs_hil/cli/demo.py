@@ -3,6 +3,7 @@
     ehs-hil demo                      # lock step over udp_multicast on loopback -> out/demo
     ehs-hil demo --mode realtime      # 1 kHz real time (about 45 s)
     ehs-hil demo -i socketcan -c vcan0 --out out/demo-vcan
+    ehs-hil demo --link canopen       # the same against the virtual CANopen axis (docs/canopen.md)
 
 Runs step and ramp with the compensated, uncompensated and PID controllers: six runs,
 each against a freshly started `ehs-hil target` process (the virtual drive) with this
@@ -139,6 +140,26 @@ def _cmd(args: argparse.Namespace) -> int:
 
     params, auto_delay = controller_params_for_mode(loop_base, args.mode, args.period_s,
                                                     args.command_delay_s)
+    from ..links import LinkConfig, LinkError, make_link
+    from .args import link_choice
+
+    link_name, link_options = link_choice(args)
+    if link_name != "ehs" and args.dbc:
+        raise CliError(f"--dbc is an option of link ehs, not of link {link_name}")
+
+    def new_link():
+        """The controller side of the link for one run (link ehs: the session builds its own)."""
+        if link_name == "ehs":
+            return None
+        try:
+            return make_link(link_name, LinkConfig(args.period_s, args.mode, options=dict(link_options)))
+        except LinkError as exc:
+            raise CliError(str(exc)) from None
+
+    first_link = new_link()  # a bad axis file fails here, before any file
+    fixed_delay = getattr(first_link, "controller_command_delay_s", None)  # link canopen: RPDO at the next SYNC
+    if fixed_delay is not None and args.command_delay_s is None:
+        params, auto_delay = params.replace(controller__command_delay_s=fixed_delay), False
     codec = Codec(args.dbc)
     out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
@@ -146,6 +167,8 @@ def _cmd(args: argparse.Namespace) -> int:
     if warning:
         print(f"ehs-hil demo: warning: {warning}", file=sys.stderr)
     extra = rt + (["--params", args.params] if args.params else []) + (["--dbc", args.dbc] if args.dbc else [])
+    if link_name != "ehs":
+        extra += ["--link", link_name] + (["--axis", str(link_options["axis"])] if link_options.get("axis") else [])
     if args.command_timeout_s is not None:
         extra += ["--command-timeout-s", repr(args.command_timeout_s)]
     # Start the next target while the current run goes, but only in lock step: a shared bus
@@ -178,8 +201,10 @@ def _cmd(args: argparse.Namespace) -> int:
                     target = _Target(target_args(i), args.mode, args.period_s,
                                      out / f"target_{scen}_{ctl}_retry{attempt}.log", extra)
                     target.wait_ready()
-                session = ControllerSession(params, ctl, scenario, args.period_s, args.mode, codec,
-                                            SessionLimits(sensor_timeout_cycles=args.sensor_timeout_cycles))
+                link = new_link()
+                session = ControllerSession(params, ctl, scenario, args.period_s, args.mode,
+                                            codec if link is None else None,
+                                            SessionLimits(sensor_timeout_cycles=args.sensor_timeout_cycles), link=link)
                 try:
                     res = execute_run(session, params, run_bus, json_path=out / f"{scen}_{ctl}.json",
                                       log_path=(out / f"{scen}_{ctl}.blf") if args.log else None,
@@ -265,7 +290,7 @@ def register(subparsers) -> None:
     add_session_arguments(p, mode_default="lockstep",
                           mode_help="lockstep (default: deterministic, reproduces `ehs-hil simulate`) or realtime (1 kHz)",
                           period_help="control period (default: the parameter file's [loop] period_s, 0.001)",
-                          params_help="parameter file for drive and controller")
+                          params_help="parameter file for drive and controller", link="controller")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
     p.add_argument("--log", action="store_true", help="also record every frame of each run (DIR/<run>.blf)")
     p.add_argument("--dbc", metavar="FILE", help="DBC file for both sides (default dbc/ehs_hil.dbc)")

@@ -241,7 +241,13 @@ class CanopenLink:
     def on_frame(self, arbitration_id: int, data: bytes, arrival_s: float) -> list[LinkEvent]:
         cid = arbitration_id
         if cid in self._tpdos:
-            return self._on_tpdo(cid, data, arrival_s) if self.phase == "RUN" else []
+            if self.phase != "RUN":
+                return []
+            # The heartbeat and its supervision also run here: in lock step a shell that drains
+            # the socket before ticking may not tick while frames keep coming (seen: the valve
+            # lost the master's heartbeat for 500 ms in the middle of lock-step runs).
+            out = self._heartbeat(arrival_s) + self._supervise(arrival_s)
+            return out + self._on_tpdo(cid, data, arrival_s) if out else self._on_tpdo(cid, data, arrival_s)
         node = cid & 0x7F
         kind = cid & 0x780
         if kind == 0x700 and node in self.axis.node_ids and data:
