@@ -42,8 +42,6 @@ import struct
 from pathlib import Path
 from typing import Any, ClassVar
 
-from canopen.emcy import EmcyError
-
 from .. import LinkOption, register_link
 from ..base import (AxisState, ControlDiag, DriveSample, Frame, LinkConfig, LinkEvent, LinkFault, Notice, Request,
                     StatusEvent, Transmit)
@@ -444,6 +442,8 @@ class CanopenLink:
         self._emcy.append((node, code))
         if self.phase not in ("RUN", "START"):
             return [Notice(f"EMCY 0x{code:04X} from node {node} before the start")]
+        from canopen.emcy import EmcyError  # the library's table of EMCY code meanings (imported when needed)
+
         text = EmcyError(code, register, bytes(data[3:8]), 0.0).get_desc()
         return self._fault("EMCY", f"node {node} EMCY 0x{code:04X} ({text}), error register 0x{register:02X}")
 

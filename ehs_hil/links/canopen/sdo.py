@@ -12,8 +12,6 @@ import struct
 from dataclasses import dataclass
 from typing import Callable
 
-from canopen.sdo.exceptions import SdoAbortedError
-
 __all__ = ["SdoStep", "SdoClient", "SdoFailure", "upload_request", "download_request"]
 
 
@@ -98,6 +96,8 @@ class SdoClient:
         if (index, sub) != (step.index, step.subindex):
             return []  # an answer to something else (another master?): not ours
         if cmd == 0x80:
+            from canopen.sdo.exceptions import SdoAbortedError  # the abort codes' texts
+
             code = struct.unpack_from("<I", data, 4)[0]
             self.failure = SdoFailure(step, f"{step.describe()}: aborted: {SdoAbortedError(code)}")
             return []
