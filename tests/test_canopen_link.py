@@ -212,7 +212,7 @@ def test_sync_loss_faults_the_valve():
 
 
 def _startup_fault(loop: Loop) -> LinkFault:
-    loop.run(2000, until=lambda: bool(loop.faults))
+    loop.run(4000, until=lambda: bool(loop.faults))
     assert len(loop.faults) == 1 and loop.rpdos == 0  # no command ever went out
     assert loop.target.plant.state.position_m == 0.0 and loop.target.valve_state is State.INIT
     return loop.faults[0]
@@ -221,7 +221,7 @@ def _startup_fault(loop: Loop) -> LinkFault:
 def test_wrong_node_id_is_an_sdo_timeout_at_startup(tmp_path):
     fault = _startup_fault(_pair(tmp_path, link_text=DEFAULT_TEXT.replace("node_id = 1\n", "node_id = 9\n", 1)))
     assert fault.kind == "SDO_TIMEOUT" and fault.usage
-    assert fault.detail.startswith("node 9: upload 0x1000:00 (device type): no SDO answer within 0.3 s")
+    assert fault.detail.startswith("node 9: upload 0x1000:00 (device type): no SDO answer within 1 s")
 
 
 def test_wrong_device_type_is_refused_at_startup(tmp_path):

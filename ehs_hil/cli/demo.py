@@ -98,7 +98,6 @@ class _Target:
 
 def _cmd(args: argparse.Namespace) -> int:
     from ..params import load_params
-    from ..protocol import Codec
     from ..scenarios import by_name
     from ..session import ControllerSession, SessionLimits
     from .report import build_report, render_text
@@ -111,7 +110,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} exists and is not a directory")
     from ..params import check_period_s
-    from .args import loop_params
+    from .args import link_choice, loop_params
 
     loop_base = loop_params(args, load_params(args.params))  # the period: --period-s, else the file's [loop]
     check_period_s(args.period_s)
@@ -140,37 +139,29 @@ def _cmd(args: argparse.Namespace) -> int:
 
     params, auto_delay = controller_params_for_mode(loop_base, args.mode, args.period_s,
                                                     args.command_delay_s)
-    from ..links import LinkConfig, LinkError, make_link
-    from .args import link_choice
+    from ..links import LinkError, controller_link
+    from .args import _link_options
 
-    link_name, link_options = link_choice(args)
-    if link_name != "ehs" and args.dbc:
-        raise CliError(f"--dbc is an option of link ehs, not of link {link_name}")
-
-    def new_link():
-        """The controller side of the link for one run (link ehs: the session builds its own)."""
-        if link_name == "ehs":
-            return None
-        try:
-            return make_link(link_name, LinkConfig(args.period_s, args.mode, options=dict(link_options)))
-        except LinkError as exc:
-            raise CliError(str(exc)) from None
-
-    first_link = new_link()  # a bad axis file fails here, before any file
+    link_name, link_opts = link_choice(args)
+    try:  # built once here so a bad link configuration is one line before any process starts
+        first_link = controller_link(link_name, args.period_s, args.mode, None, {"dbc": args.dbc, **link_opts})
+    except LinkError as exc:
+        raise CliError(str(exc)) from None
     fixed_delay = getattr(first_link, "controller_command_delay_s", None)  # link canopen: RPDO at the next SYNC
     if fixed_delay is not None and args.command_delay_s is None:
         params, auto_delay = params.replace(controller__command_delay_s=fixed_delay), False
-    codec = Codec(args.dbc)
     out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
     warning = set_realtime_priority(args.rt_priority, args.cpu)
     if warning:
         print(f"ehs-hil demo: warning: {warning}", file=sys.stderr)
     extra = rt + (["--params", args.params] if args.params else []) + (["--dbc", args.dbc] if args.dbc else [])
-    if link_name != "ehs":
-        extra += ["--link", link_name] + (["--axis", str(link_options["axis"])] if link_options.get("axis") else [])
     if args.command_timeout_s is not None:
         extra += ["--command-timeout-s", repr(args.command_timeout_s)]
+    extra += ["--link", link_name]  # the drive speaks the same link, with the same link options
+    for opt in _link_options(True).get(link_name, ()):  # the target side's options (canopen: --axis, not --noise-shaping)
+        if opt.dest in link_opts:
+            extra += [opt.flag, str(link_opts[opt.dest])]
     # Start the next target while the current run goes, but only in lock step: a shared bus
     # (vcan0) cannot host two drives, and in real time a process starting up (0.6 s of CPU)
     # would steal the CPU the drive and the controller need.
@@ -201,10 +192,10 @@ def _cmd(args: argparse.Namespace) -> int:
                     target = _Target(target_args(i), args.mode, args.period_s,
                                      out / f"target_{scen}_{ctl}_retry{attempt}.log", extra)
                     target.wait_ready()
-                link = new_link()
-                session = ControllerSession(params, ctl, scenario, args.period_s, args.mode,
-                                            codec if link is None else None,
-                                            SessionLimits(sensor_timeout_cycles=args.sensor_timeout_cycles), link=link)
+                limits = SessionLimits(sensor_timeout_cycles=args.sensor_timeout_cycles)
+                session = ControllerSession(params, ctl, scenario, args.period_s, args.mode, limits=limits,
+                                            link=controller_link(link_name, args.period_s, args.mode, limits,
+                                                                 {"dbc": args.dbc, **link_opts}))
                 try:
                     res = execute_run(session, params, run_bus, json_path=out / f"{scen}_{ctl}.json",
                                       log_path=(out / f"{scen}_{ctl}.blf") if args.log else None,

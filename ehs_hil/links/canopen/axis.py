@@ -306,7 +306,7 @@ def parse_axis(text: str, path: Path | str = "<axis>") -> AxisConfig:
         max_load_pct=r.get(bus, "bus", "max_load_pct", float, 50.0, lo=1.0, hi=100.0),
         allow_over_budget=r.get(bus, "bus", "allow_over_budget", bool, False),
         heartbeat_ms=hb, heartbeat_consumer_ms=r.get(bus, "bus", "heartbeat_consumer_ms", int, 3 * hb, lo=0, hi=65535),
-        master_node_id=master, sdo_timeout_s=r.get(bus, "bus", "sdo_timeout_s", float, 0.3, lo=0.01, hi=10.0),
+        master_node_id=master, sdo_timeout_s=r.get(bus, "bus", "sdo_timeout_s", float, 1.0, lo=0.01, hi=10.0),
         valve=valve, encoder=encoder, pressures=tuple(pressures),
     )
     if axis.heartbeat_consumer_ms and axis.heartbeat_consumer_ms <= axis.heartbeat_ms:

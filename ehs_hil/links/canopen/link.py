@@ -241,10 +241,12 @@ class CanopenLink:
         if cid in self._tpdos:
             if self.phase != "RUN":
                 return []
-            # The heartbeat and its supervision also run here: in lock step a shell that drains
-            # the socket before ticking may not tick while frames keep coming (seen: the valve
-            # lost the master's heartbeat for 500 ms in the middle of lock-step runs).
-            out = self._heartbeat(arrival_s) + self._supervise(arrival_s)
+            # The master's heartbeat also goes out here: in lock step a shell that drains the
+            # socket before ticking may not tick while frames keep coming (seen: the valve lost
+            # the master's heartbeat for 500 ms in the middle of lock-step runs). The devices'
+            # heartbeats are judged in on_tick only, after the shell has read what is queued:
+            # judged here, a stall of this process would read as a lost heartbeat.
+            out = self._heartbeat(arrival_s)
             return out + self._on_tpdo(cid, data, arrival_s) if out else self._on_tpdo(cid, data, arrival_s)
         node = cid & 0x7F
         kind = cid & 0x780
