@@ -3,6 +3,7 @@
     ehs-hil demo                      # lock step over udp_multicast on loopback -> out/demo
     ehs-hil demo --mode realtime      # 1 kHz real time (about 45 s)
     ehs-hil demo -i socketcan -c vcan0 --out out/demo-vcan
+    ehs-hil demo --link canopen       # the same against the virtual CANopen axis (docs/canopen.md)
 
 Runs step and ramp with the compensated, uncompensated and PID controllers: six runs,
 each against a freshly started `ehs-hil target` process (the virtual drive) with this
@@ -138,13 +139,17 @@ def _cmd(args: argparse.Namespace) -> int:
 
     params, auto_delay = controller_params_for_mode(loop_base, args.mode, args.period_s,
                                                     args.command_delay_s)
-    from ..links import LinkError, controller_link, link_options
+    from ..links import LinkError, controller_link
+    from .args import _link_options
 
     link_name, link_opts = link_choice(args)
     try:  # built once here so a bad link configuration is one line before any process starts
-        controller_link(link_name, args.period_s, args.mode, None, {"dbc": args.dbc, **link_opts})
+        first_link = controller_link(link_name, args.period_s, args.mode, None, {"dbc": args.dbc, **link_opts})
     except LinkError as exc:
         raise CliError(str(exc)) from None
+    fixed_delay = getattr(first_link, "controller_command_delay_s", None)  # link canopen: RPDO at the next SYNC
+    if fixed_delay is not None and args.command_delay_s is None:
+        params, auto_delay = params.replace(controller__command_delay_s=fixed_delay), False
     out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
     warning = set_realtime_priority(args.rt_priority, args.cpu)
@@ -154,7 +159,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.command_timeout_s is not None:
         extra += ["--command-timeout-s", repr(args.command_timeout_s)]
     extra += ["--link", link_name]  # the drive speaks the same link, with the same link options
-    for opt in link_options().get(link_name, ()):
+    for opt in _link_options(True).get(link_name, ()):  # the target side's options (canopen: --axis, not --noise-shaping)
         if opt.dest in link_opts:
             extra += [opt.flag, str(link_opts[opt.dest])]
     # Start the next target while the current run goes, but only in lock step: a shared bus
