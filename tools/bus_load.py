@@ -23,15 +23,9 @@ from pathlib import Path
 
 import cantools
 
+from ehs_hil.busload import frame_bits  # one implementation of the frame arithmetic
+
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "ehs_hil.dbc"
-
-
-def frame_bits(dlc: int, extended: bool = False, stuffing: bool = True) -> int:
-    # fixed bits: SOF..CRC are stuffable (34 / 54 + 8n); CRC delimiter, ACK, EOF and
-    # intermission (13 bits) are not
-    stuffable = (54 if extended else 34) + 8 * dlc
-    stuff = (stuffable - 1) // 4 if stuffing else 0
-    return stuffable + 13 + stuff
 
 
 def _attribute(message, name: str, default=None):
