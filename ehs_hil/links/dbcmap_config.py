@@ -60,6 +60,8 @@ __all__ = [
     "REQUIRED_INPUTS",
     "REQUIRED_OUTPUTS",
     "FLAGS",
+    "examples_dir",
+    "resolve_map_path",
 ]
 
 
@@ -236,6 +238,24 @@ class Mapping:
             "resolution": {q: s.lsb_si for q, s in {**self.inputs, **self.outputs}.items()},
             "warnings": list(self.warnings), "predictions": dict(self.predictions),
         }
+
+
+def examples_dir() -> Path:
+    """The example axes: `ehs_hil/data/axes` in an installed wheel (pyproject.toml maps the
+    repo's `axes/` folder there), else `axes/` of the source tree."""
+    here = Path(__file__).resolve()
+    installed = here.parents[1] / "data" / "axes"
+    return installed if installed.is_dir() else here.parents[2] / "axes"
+
+
+def resolve_map_path(name: str | Path) -> Path:
+    """A mapping file by path; a name that is no file but an example axis (`plc_gateway`,
+    `bare_drive.toml`) is that example."""
+    path = Path(name)
+    if path.exists():
+        return path
+    example = examples_dir() / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
+    return example if path.parent == Path(".") and example.is_file() else path
 
 
 # -- loader -------------------------------------------------------------------------
