@@ -33,7 +33,7 @@ import logging
 from typing import Any
 
 from ehs_hil.links import TargetConfig, register_target_link
-from ehs_hil.links.dbcmap import mapping_from_options, mapping_identity
+from ehs_hil.links.dbcmap import MAP_OPTION, mapping_from_options, mapping_identity
 from ehs_hil.links.dbcmap_codec import DriveCodec
 from ehs_hil.links.base import LinkConfig
 from ehs_hil.params import SystemParams
@@ -243,5 +243,5 @@ class DbcMapTarget:
         self.machine.fault(FaultCode.INTERNAL)
 
 
-register_target_link("dbcmap", lambda params, config: DbcMapTarget(params, config),
+register_target_link("dbcmap", lambda params, config: DbcMapTarget(params, config), options=(MAP_OPTION,),
                      help="a user's DBC through a mapping file, mirrored (--map AXIS.toml, docs/dbcmap.md)")

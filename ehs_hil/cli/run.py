@@ -103,9 +103,11 @@ def _cmd(args: argparse.Namespace) -> int:
     link_name, options = link_choice(args)
     try:
         link = make_link(link_name, LinkConfig(args.period_s, args.mode, limits.max_invalid_frames,
-                                               limits.max_delta_counter, options={"dbc": args.dbc, **options}))
+                                               limits.max_delta_counter, options={"dbc": args.dbc, "params": params, **options}))
     except LinkError as exc:
         raise CliError(str(exc)) from None
+    for text in getattr(link, "startup_warnings", ()):  # what the link's configuration costs (dbcmap)
+        print(f"ehs-hil run: warning: {text}", file=sys.stderr)
     session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, limits=limits, link=link)
     codec = getattr(link, "codec", None)
     if args.fault and codec is None:

@@ -144,3 +144,4 @@ def _load_builtin() -> None:
     if not _loaded:
         _loaded = True
         from . import ehs  # noqa: F401  (registers "ehs")
+        from . import dbcmap  # noqa: F401  (registers "dbcmap")

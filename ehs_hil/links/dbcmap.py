@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from ..protocol import Command, DriveState, control_word
-from . import register_link
+from . import LinkOption, register_link
 from .base import (
     AxisState,
     ControlDiag,
@@ -46,6 +46,7 @@ from .base import (
     LinkConfig,
     LinkEvent,
     LinkFault,
+    Notice,
     Rejected,
     Request,
     StatusEvent,
@@ -153,8 +154,15 @@ class DbcMapLink:
     def receive_ids(self) -> list[int]:
         return list(self.codec.input_ids)
 
+    @property
+    def startup_warnings(self) -> list[str]:
+        """What the mapping costs or lacks (the CLI prints them before the run starts)."""
+        return list(self.mapping.warnings)
+
     def start(self, now_s: float) -> list[LinkEvent]:
-        return []  # no handshake: the drive's first status ends CONNECTING
+        # no handshake: the drive's first status ends CONNECTING; the mapping's warnings
+        # go into the result
+        return [Notice(f"mapping {self.mapping.path.name}: {w}") for w in self.mapping.warnings]
 
     def on_frame(self, arbitration_id: int, data: bytes, arrival_s: float) -> list[LinkEvent]:
         codec = self.codec.by_id.get(arbitration_id)
@@ -308,5 +316,8 @@ def _factory(config: LinkConfig) -> DbcMapLink:
     return DbcMapLink(config)
 
 
-register_link("dbcmap", _factory,
+MAP_OPTION = LinkOption("--map", "map", help="the mapping file (TOML) of a user's DBC, or an example's name "
+                        "(plc_gateway, bare_drive); docs/dbcmap.md", metavar="AXIS.toml")
+
+register_link("dbcmap", _factory, options=(MAP_OPTION,),
               help="any drive with a DBC, through a mapping file: --map AXIS.toml (docs/dbcmap.md)")

@@ -35,6 +35,7 @@ from typing import Any, Callable
 import cantools
 
 from ..busload import load_pct
+from . import LinkError
 from ..params import SystemParams
 from ..protocol.messages import DriveState
 
@@ -65,8 +66,9 @@ __all__ = [
 ]
 
 
-class MappingError(ValueError):
-    """A mapping file that cannot be used; the message is one line."""
+class MappingError(LinkError):
+    """A mapping file that cannot be used; the message is one line (a LinkError: the CLI
+    prints it and exits 2, before anything is sent)."""
 
 
 # -- units ------------------------------------------------------------------------
