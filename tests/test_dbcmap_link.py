@@ -1,0 +1,160 @@
+"""Link `dbcmap` end to end on simulated time (sim_target/dbcmap_lab.py): both example axes
+in lock step and real time, the predicted resolution cost against the measured one, a
+third-party decoding with plain cantools, the mapped-axis fault rows, and the CLI's
+one-line mapping errors."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import cantools
+import numpy as np
+import pytest
+
+from ehs_hil import scenarios
+from ehs_hil.cli.main import main
+from ehs_hil.links.dbcmap_config import load_mapping
+from sim_target.dbcmap_lab import FAULTS, ONSET_S, run_fault, run_mapped
+
+ROOT = Path(__file__).resolve().parents[1]
+AXES = ROOT / "axes"
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("axis", ["plc_gateway", "bare_drive"])
+def test_compensated_step_settles_within_the_issue_bounds(axis, mode):
+    run = run_mapped(axis, scenarios.step(), mode=mode)
+    result = run.session.result()
+    assert run.outcome == "completed", result["fault"]
+    m = result["metrics"]
+    assert m["settling_time_s"] <= 0.04
+    assert m["overshoot_pct"] <= 8.0
+    assert result["e2e"]["violations"] == {} and result["counters"]["stale_samples"] == 0
+    # the mapping's warnings are part of the result
+    assert any("mapping" in w for w in result["warnings"])
+
+
+def _ramp_error(axis: str):
+    run = run_mapped(axis, scenarios.ramp(duration_s=2.0), mode="lockstep")
+    assert run.outcome == "completed"
+    tr = run.session.trace()
+    keep = tr["time_s"] >= 0.5  # past the start-up transient
+    err = tr["position_m"][keep] - tr["setpoint_m"][keep]
+    return run, float(np.sqrt(np.mean(err ** 2))), float(np.max(np.abs(err)))
+
+
+def test_ramp_cost_of_a_16_bit_mm_position_is_predicted_at_load():
+    """The PLC's 1 um position cannot carry the 0.01 mm/s ramp: the load-time prediction
+    (quantisation alone: RMS q/sqrt(12)) is a floor the measured error reaches, and the
+    measured error stays of that order (the hunting of about one step on top)."""
+    run, rms, peak = _ramp_error("plc_gateway")
+    pred = run.mapping.predictions
+    q = pred["position_step_m"]
+    assert q == pytest.approx(1e-6)
+    assert 0.8 * pred["ramp_quantisation_error_rms_m"] <= rms <= 3.0 * pred["ramp_quantisation_error_rms_m"]
+    assert pred["ramp_quantisation_error_max_m"] <= peak <= 2.0 * q
+    _, rms_fine, _ = _ramp_error("bare_drive")  # 0.1 um steps: ten times finer
+    assert rms_fine < rms / 3
+
+
+def _cantools_samples(run, axis):
+    """(position_m, p1_pa) of every sample frame, decoded by plain cantools from the user's
+    DBC with the unit, sign and offset written out here by hand."""
+    db = cantools.database.load_file(str(AXES / f"{axis}.dbc"))
+    out = []
+    for _, direction, fid, data in run.frames:
+        if direction != "to_controller":
+            continue
+        msg = db.get_message_by_frame_id(fid)
+        if axis == "plc_gateway" and msg.name == "PLC_Feedback":
+            v = msg.decode(data)
+            out.append((v["ActPos"] * 1e-3, v["PressA"] * 1e5))
+        elif axis == "bare_drive" and msg.name == "Valve_Sample":
+            v = msg.decode(data)
+            out.append((-v["Pos"] * 1e-6, (v["P1"] - 101.325) * 1e3))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("axis", ["plc_gateway", "bare_drive"])
+def test_plain_cantools_decoding_gives_the_trace(axis):
+    run = run_mapped(axis, scenarios.step(duration_s=0.2), mode="lockstep")
+    assert run.outcome == "completed"
+    tr = run.session.trace()
+    ours = np.column_stack([tr["position_m"], tr["p1_pa"]])
+    theirs = _cantools_samples(run, axis)
+    n = len(ours)
+    # the trace is the RUNNING part: a contiguous run of the frames on the bus
+    starts = [k for k in range(len(theirs) - n + 1) if abs(theirs[k, 0] - ours[0, 0]) < 1e-12]
+    assert any(np.allclose(theirs[k:k + n], ours, rtol=0, atol=1e-9) for k in starts)
+    assert np.ptp(ours[:, 0]) > 0.9e-3  # the step is in it
+
+
+@pytest.mark.parametrize("name, outcome, rejected", [
+    ("lost sample message", "stopped: FAULT SENSOR_TIMEOUT", {}),
+    ("wrong counter", "stopped: FAULT E2E_COUNTER", {"REPEATED": 3}),
+    ("wrong checksum, sample", "stopped: FAULT E2E_CRC", {"WRONG_CRC": 3}),
+    ("wrong checksum, command", "stopped: FAULT DRIVE_FAULT", {}),
+    ("stale frame, one", "completed", {"WRONG_SEQUENCE": 2}),
+    ("stale frame, stuck", "stopped: FAULT E2E_COUNTER", {"REPEATED": 3}),
+    ("stale frame, unprotected", "completed", {}),
+])
+def test_mapped_fault_rows(name, outcome, rejected):
+    run = run_fault(name)
+    result = run.session.result()
+    assert run.outcome == outcome
+    assert result["e2e"]["violations"] == rejected
+    if outcome != "completed":
+        # detected within 3 periods of the onset (+ the hops) and the valve nulled
+        assert run.controller_fault_s - ONSET_S <= 3.5e-3 or run.drive_fault[0] - ONSET_S <= 3.5e-3
+        assert run.valve_null_s is not None and run.valve_null_s - ONSET_S <= 3.5e-3
+    if name == "wrong checksum, command":
+        assert run.drive_fault[1].name == "E2E_CRC"
+    if name == "stale frame, unprotected":
+        # nothing can tell: the controller held a frozen position while the piston drifted
+        sp = run.session.trace()["setpoint_m"][-1]
+        assert max(abs(x - sp) for t, x in run.truth if t >= ONSET_S) > 1e-3
+
+
+def _bad_map(tmp_path, old, new, source="plc_gateway"):
+    text = (AXES / f"{source}.toml").read_text()
+    assert old in text
+    (tmp_path / f"{source}.dbc").write_text((AXES / f"{source}.dbc").read_text())
+    path = tmp_path / f"{source}.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+_RUN = ["run", "--scenario", "step", "--controller", "compensated", "--mode", "lockstep", "--link", "dbcmap",
+        "--connect-timeout-s", "0.2"]
+
+
+@pytest.mark.parametrize("old, new, expected", [
+    ('message = "PLC_Feedback"\nsignal = "ActPos"', 'message = "Feedback"\nsignal = "ActPos"',
+     "message 'Feedback' is not in plc_gateway.dbc"),
+    ('signal = "ActPos"', 'signal = "Pos"', "signal 'Pos' is not in message PLC_Feedback"),
+    ('unit = "mm"', 'unit = "inch"', "unknown unit 'inch'"),
+    ('full_scale = "10 V"\n\n[outputs.enable]', 'full_scale = "5 V"\n\n[outputs.enable]',
+     "too narrow for the command range -10..10 V"),
+    ('[inputs.p2]\nmessage = "PLC_Feedback"\nsignal = "PressB"', '[inputs.p2]\nmessage = "HIL_Command"\nsignal = "Alive"',
+     "is sent by HIL, not by the drive (PLC)"),
+    ('[inputs.position]\nmessage = "PLC_Feedback"\nsignal = "ActPos"\nunit = "mm"\n', '',
+     "required input inputs.position is missing"),
+])
+def test_cli_mapping_errors_are_one_line_exit_2(tmp_path, capsys, old, new, expected):
+    path = _bad_map(tmp_path, old, new)
+    status = main(_RUN + ["--map", str(path)])
+    err = capsys.readouterr().err.strip()
+    assert status == 2
+    assert err.count("\n") == 0 and err.startswith("ehs-hil run: error: mapping plc_gateway.toml: ")
+    assert expected in err
+
+
+def test_cli_mapping_error_exit_status_from_a_process(tmp_path):
+    path = _bad_map(tmp_path, 'unit = "mm"', 'unit = "furlong"')
+    proc = subprocess.run([sys.executable, "-m", "ehs_hil", *_RUN, "--map", str(path)], capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "unknown unit 'furlong'" in proc.stderr
