@@ -61,11 +61,16 @@ def run_mapped(map_path, scenario=None, mode: str = "lockstep", controller: str 
                period_s: float = 1e-3, fault: Fault | None = None, hop_s: float = 1e-4,
                limits: SessionLimits | None = None, max_s: float | None = None) -> MappedRun:
     params = params or SystemParams()
+    if mode == "realtime" and params.controller.command_delay_s == 0.0:
+        # the command lands two hops after its sample: the controller corrects for that,
+        # as `ehs-hil run` does with its measured delay (sim_target/faultlab.py does the same)
+        params = params.replace(controller__command_delay_s=2 * hop_s)
     scenario = scenario or _scenarios.step(duration_s=0.3)
     mapping = load_mapping(resolve_map_path(map_path), params, period_s)
     link = DbcMapLink(LinkConfig(period_s, mode), mapping)
     target = DbcMapTarget(plant_params or params, TargetConfig(period_s, mode, options={"mapping": mapping}))
-    session = ControllerSession(params, controller, scenario, period_s, mode, limits=limits, link=link)
+    session = ControllerSession(link.design_params(params), controller, scenario, period_s, mode, limits=limits,
+                                link=link)  # as `ehs-hil run` does
     run = MappedRun(session, target, mapping)
     dt = period_s / STEPS_PER_PERIOD
     queue: list = []  # (deliver_s, seq, direction, id, data)

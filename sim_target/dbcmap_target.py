@@ -101,6 +101,11 @@ class DbcMapTarget:
         self.plant_resets = 0
         self.resends = 0
 
+    @property
+    def startup_warnings(self) -> list[str]:
+        """What the mapping costs or lacks (the CLI prints them before the drive starts)."""
+        return list(self.mapping.warnings)
+
     # -- TargetNode ---------------------------------------------------------------
 
     def receive_ids(self) -> list[int]:
@@ -171,8 +176,14 @@ class DbcMapTarget:
     def describe(self) -> dict[str, Any]:
         m = self.mapping
         return {"link": "dbcmap", "map": str(m.path), "dbc": str(m.dbc_path), "protocol": mapping_identity(m),
-                "mode": self.mode, "period_s": self.period_s, "sample": list(m.sample_trigger),
-                "warnings": list(m.warnings)}
+                "mode": self.mode, "period_s": self.period_s, "params": self.params.to_dict(),
+                "command_timeout_s": self.command_timeout_s, "sample": list(m.sample_trigger),
+                "mapping_text": m.text, "warnings": list(m.warnings)}
+
+    def start_text(self) -> str:
+        return (f"mode {self.mode}, period {self.period_s * 1e3:g} ms, command timeout "
+                f"{self.command_timeout_s * 1e3:g} ms, mapping {self.mapping.path.name} ({mapping_identity(self.mapping)}), "
+                f"plant reset when the controller goes away")
 
     def exit_summary(self) -> dict[str, Any]:
         return {"commands_applied": self.commands_applied, "commands_rejected": self.commands_rejected,

@@ -20,3 +20,5 @@ def make_ehs_target(params, config: TargetConfig):
 
 register_target_link("ehs", make_ehs_target,
                      help="the ehs-hil DBC's virtual drive: plant + CiA 408-style state machine (docs/protocol.md)")
+
+from . import dbcmap_target  # noqa: E402,F401  (registers "dbcmap": a user's DBC through a mapping, mirrored)

@@ -299,12 +299,14 @@ def save_result_files(result: dict, session, params, json_path=None, plot_path=N
     from ..results import Result, library_versions, save_result, utc_now_iso
 
     extra = {k: v for k, v in result.items() if k not in ("metrics", "scenario", "controller", "period_s")}
-    # what the controller saw: at least the wire's resolution (docs/protocol.md)
-    extra["wire_quantisation"] = dict(WIRE_QUANTISATION)
+    # what the controller saw: at least the wire's resolution (docs/protocol.md; a link
+    # with its own scalings, such as dbcmap, says its own as `wire_quantisation`)
+    wire = dict(getattr(session.link, "wire_quantisation", None) or WIRE_QUANTISATION)
+    extra["wire_quantisation"] = wire
     doc_params = params.to_dict()
     sensors = doc_params.get("sensors", {})
-    sensors["position_quantum_m"] = max(sensors.get("position_quantum_m") or 0.0, WIRE_QUANTISATION["position_m"])
-    sensors["pressure_quantum_pa"] = max(sensors.get("pressure_quantum_pa") or 0.0, WIRE_QUANTISATION["p1_p2_pa"])
+    sensors["position_quantum_m"] = max(sensors.get("position_quantum_m") or 0.0, wire["position_m"])
+    sensors["pressure_quantum_pa"] = max(sensors.get("pressure_quantum_pa") or 0.0, wire["p1_p2_pa"])
     res = Result(kind="run", scenario=session.scenario.describe(), controller=session.controller_kind,
                  period_s=session.period_s, metrics=result["metrics"], params=doc_params,
                  trace=session.trace(), versions=library_versions(), created_utc=utc_now_iso(), extra=extra)

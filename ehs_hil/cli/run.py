@@ -108,6 +108,9 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     for text in getattr(link, "startup_warnings", ()):  # what the link's configuration costs (dbcmap)
         print(f"ehs-hil run: warning: {text}", file=sys.stderr)
+    design = getattr(link, "design_params", None)  # a link with its own scalings (dbcmap): the sensor quanta
+    if design is not None:
+        params = design(params)
     session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, limits=limits, link=link)
     codec = getattr(link, "codec", None)
     if args.fault and codec is None:

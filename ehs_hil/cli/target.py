@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 
 from ..transport import add_bus_arguments
 from .args import add_session_arguments, link_choice
@@ -51,6 +52,8 @@ def _cmd(args: argparse.Namespace) -> int:
                 args.max_late_commands or 25, options={"dbc": args.dbc, **options}))
         except LinkError as exc:
             raise CliError(str(exc)) from None
+        for text in getattr(node, "startup_warnings", ()):  # what the link's configuration costs (dbcmap)
+            print(f"ehs-hil target: warning: {text}", file=sys.stderr)
         return run_target_node(node, bus_kwargs_from_args(args), target_run_from_args(args),
                                write_stats=write_stats if link_name == "ehs" else None)
     except (TransportError, RecorderError) as exc:

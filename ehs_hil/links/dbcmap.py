@@ -155,6 +155,27 @@ class DbcMapLink:
         return list(self.codec.input_ids)
 
     @property
+    def wire_quantisation(self) -> dict[str, float]:
+        """The resolution the mapping gives each quantity (the run's quality judgement and
+        its result file use it, as the ehs link's docs/protocol.md figures)."""
+        m = self.mapping
+        return {"position_m": m.inputs["position"].lsb_si,
+                "p1_p2_pa": max(m.inputs["p1"].lsb_si, m.inputs["p2"].lsb_si),
+                "ps_pa": m.inputs["ps"].lsb_si, "valve_command_v": m.outputs["valve_command"].lsb_si}
+
+    def design_params(self, params):
+        """The controller's model with the sensor quanta raised to what the mapping carries
+        (the design reduces its velocity observer for a coarse encoder, ehs_hil.controller):
+        a 1 um position is a 1 um encoder to the controller, whatever the plant has."""
+        import dataclasses
+
+        s = params.sensors
+        wire = self.wire_quantisation
+        sensors = dataclasses.replace(s, position_quantum_m=max(s.position_quantum_m, wire["position_m"]),
+                                      pressure_quantum_pa=max(s.pressure_quantum_pa, wire["p1_p2_pa"]))
+        return dataclasses.replace(params, sensors=sensors)
+
+    @property
     def startup_warnings(self) -> list[str]:
         """What the mapping costs or lacks (the CLI prints them before the run starts)."""
         return list(self.mapping.warnings)
