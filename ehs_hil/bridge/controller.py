@@ -199,7 +199,7 @@ def log_sidecar_final(session, shell: dict) -> dict[str, Any]:
         "exit": {k: res[k] for k in ("status", "exit_status", "fault", "stop_signal", "samples_run",
                                      "samples_planned", "warnings", "drive_fault_at_connect")},
         "metrics": res["metrics"], "timing": res["timing"], "e2e": res["e2e"], "counters": res["counters"],
-        "session": res["session"],
+        "session": res.get("session"),  # link ehs only (other links have no session handshake)
         "shell": {k: v for k, v in shell.items() if k != "stop"},
     }
 

@@ -1,0 +1,89 @@
+"""Link `dbcmap` over a real bus: `ehs-hil target --link dbcmap` and `ehs-hil run --link
+dbcmap` as two processes, lock step, for both example axes (udp_multicast here; the same
+tests marked `vcan` run on SocketCAN vcan0 through tools/with-vcan0). The PLC run is also
+recorded, and its frames decoded by plain cantools with the user's DBC give the trace."""
+
+from __future__ import annotations
+
+import json
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from ehs_hil.results import read_result as load_result
+from test_bridge import ROOT, start_run, start_target, stop_process, unique_group
+
+AXES = ROOT / "axes"
+
+
+def _bus(interface: str) -> list[str]:
+    return ["-i", "udp_multicast", "-c", unique_group()] if interface == "udp_multicast" else ["-i", "socketcan",
+                                                                                              "-c", "vcan0"]
+
+
+def _mapped_step(tmp_path, axis: str, interface: str, log: bool = False):
+    bus = _bus(interface)
+    target, target_log = start_target(bus, tmp_path, "--link", "dbcmap", "--map", axis, "--mode", "lockstep")
+    out = tmp_path / f"{axis}.json"
+    extra = ["--log", str(tmp_path / f"{axis}.blf")] if log else []
+    try:
+        run = start_run(bus, tmp_path, "--link", "dbcmap", "--map", axis, "--mode", "lockstep", "--scenario", "step",
+                        "--controller", "compensated", "--json", str(out), "-q", *extra)
+        stdout, stderr = run.communicate(timeout=120)
+    finally:
+        stop_process(target)
+    assert run.returncode == 0, f"{stdout}\n{stderr}\n{target_log.read_text()}"
+    return load_result(out), stderr, target_log.read_text()
+
+
+def _check_step(result, stderr, target_text, axis):
+    m = result.metrics
+    assert m["settling_time_s"] <= 0.04 and m["overshoot_pct"] <= 8.0, m
+    assert result.extra["status"] == "completed"
+    assert result.quality["ok"] and result.quality["quantum_m"] == result.extra["wire_quantisation"]["position_m"]
+    if axis == "bare_drive":  # said loudly by both processes, before anything ran
+        assert stderr.count("warning: UNPROTECTED message") == 3
+        assert target_text.count("warning: UNPROTECTED message") == 3
+    assert result.extra["wire_quantisation"]["position_m"] == pytest.approx(1e-6 if axis == "plc_gateway" else 1e-7)
+
+
+def _cantools_check(result, log_path):
+    """Every PLC_Feedback in the log, decoded by cantools alone (mm -> m, bar -> Pa by hand),
+    against the trace the controller recorded."""
+    db = cantools.database.load_file(str(AXES / "plc_gateway.dbc"))
+    feedback = db.get_message_by_name("PLC_Feedback")
+    theirs = []
+    for msg in can.LogReader(str(log_path)):
+        if msg.arbitration_id == feedback.frame_id and not msg.is_error_frame:
+            v = feedback.decode(bytes(msg.data))
+            theirs.append((v["ActPos"] * 1e-3, v["PressA"] * 1e5, v["PressB"] * 1e5))
+    theirs = np.array(theirs)
+    tr = result.trace
+    ours = np.column_stack([tr["position_m"], tr["p1_pa"], tr["p2_pa"]])
+    n = len(ours)
+    assert n > 400 and len(theirs) >= n
+    match = [k for k in range(len(theirs) - n + 1) if np.allclose(theirs[k:k + n], ours, rtol=0, atol=1e-9)]
+    assert match, "the trace is not a contiguous run of the logged PLC_Feedback frames"
+
+
+@pytest.mark.parametrize("axis", ["plc_gateway", "bare_drive"])
+def test_mapped_axis_lockstep_over_udp_multicast(tmp_path, axis):
+    result, stderr, target_text = _mapped_step(tmp_path, axis, "udp_multicast", log=axis == "plc_gateway")
+    _check_step(result, stderr, target_text, axis)
+    if axis == "plc_gateway":
+        _cantools_check(result, tmp_path / "plc_gateway.blf")
+        sidecar = json.loads((tmp_path / "plc_gateway.blf.json").read_text())
+        assert sidecar["link"] == "dbcmap" and sidecar["protocol"].startswith("dbcmap:")
+        assert "[inputs.position]" in sidecar["mapping_text"]  # the mapping travels with the log
+        assert sidecar["exit"]["status"] == "completed"
+
+
+@pytest.mark.vcan
+@pytest.mark.parametrize("axis", ["plc_gateway", "bare_drive"])
+def test_mapped_axis_lockstep_over_vcan0(tmp_path, axis):
+    result, stderr, target_text = _mapped_step(tmp_path, axis, "socketcan", log=axis == "plc_gateway")
+    _check_step(result, stderr, target_text, axis)
+    if axis == "plc_gateway":
+        _cantools_check(result, tmp_path / "plc_gateway.blf")
