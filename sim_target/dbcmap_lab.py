@@ -44,11 +44,17 @@ class MappedRun:
     target: DbcMapTarget
     mapping: Mapping
     frames: list[tuple[float, str, int, bytes]] = field(default_factory=list)
+    onset_s: float | None = None  # run_fault: when the fault first changed a frame
     drive_fault: tuple[float, Any] | None = None
     controller_fault_s: float | None = None
     valve_null_s: float | None = None
     end_s: float = 0.0
+    done_s: float | None = None
     truth: list[tuple[float, float]] = field(default_factory=list)  # (t_s, true piston position) per period, while running
+
+    def session_end_s(self) -> float:
+        """When the session finished (the run's end; inf while it runs)."""
+        return self.done_s if self.done_s is not None else float("inf")
 
     @property
     def outcome(self) -> str:
@@ -117,7 +123,7 @@ def run_mapped(map_path, scenario=None, mode: str = "lockstep", controller: str 
         if session.fault is not None and run.controller_fault_s is None:
             run.controller_fault_s = t
         if session.finished and done_s is None:
-            done_s = t
+            done_s = run.done_s = t
         if done_s is not None and t - done_s > 0.05:  # let the last frames land
             break
         step += 1
@@ -225,6 +231,15 @@ def run_fault(name: str, mode: str = "realtime") -> MappedRun:
     mapping = load_mapping(resolve_map_path(axis))
     inner = make(mapping, message)
 
+    first: list[float] = []
+
     def fault(d, t, fid, data):
-        return inner(d, t, fid, data) if d == direction else [(fid, data)]
-    return run_mapped(axis, _scenarios.step(duration_s=0.3), mode=mode, fault=fault)
+        if d != direction:
+            return [(fid, data)]
+        out = inner(d, t, fid, data)
+        if not first and out != [(fid, data)]:
+            first.append(t)
+        return out
+    run = run_mapped(axis, _scenarios.step(duration_s=0.3), mode=mode, fault=fault)
+    run.onset_s = first[0] if first else None
+    return run
