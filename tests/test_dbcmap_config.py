@@ -55,7 +55,7 @@ def test_warnings_state_the_expected_cost():
     plc = load_mapping(PLC)
     text = "\n".join(plc.warnings)
     assert "position step 1 um: expect hunting of about 1 um" in text
-    assert "ramp crosses one step every 0.1 s" in text
+    assert "cannot carry the 0.01 mm/s ramp, which crosses one step every 0.1 s (100 samples)" in text
     assert plc.predictions["ramp_quantisation_error_rms_m"] == pytest.approx(1e-6 / 12 ** 0.5)
     assert "less than the stroke" in text  # 16-bit mm position: +-32.767 mm of a +-100 mm stroke
     assert not any("UNPROTECTED" in w for w in plc.warnings)

@@ -807,9 +807,9 @@ class _Loader:
             })
             text = (f"position step {_length(q)}: expect hunting of about {_length(q)}")
             if q > ramp * period_s:
-                text += (f"; the {ramp * 1e3:g} mm/s ramp crosses one step every {q / ramp:.3g} s, so expect a ramp "
-                         f"tracking error of about +-{_length(q / 2)} (RMS {_length(q / math.sqrt(12.0))}) from the "
-                         f"quantisation alone")
+                text += (f"; it cannot carry the {ramp * 1e3:g} mm/s ramp, which crosses one step every "
+                         f"{q / ramp:.3g} s ({q / ramp / period_s:.0f} samples): expect a ramp tracking error of about "
+                         f"+-{_length(q / 2)} (RMS {_length(q / math.sqrt(12.0))}) from the quantisation alone")
             if q > 0.02 * STEP_AMPLITUDE_M / 2:
                 text += f"; the 2 % band of the {STEP_AMPLITUDE_M * 1e3:g} mm step is only {0.02 * STEP_AMPLITUDE_M / q:.3g} steps wide"
             self.warnings.append(text)
