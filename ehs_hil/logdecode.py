@@ -55,6 +55,7 @@ __all__ = [
     "resampled_rows",
     "trace_from_log",
     "sidecar_path",
+    "refuse_other_link",
     "read_sidecar",
     "result_from_log",
 ]
@@ -621,6 +622,21 @@ def _counted(frames: Iterable, progress, every: int = 4096):
     progress(n)
 
 
+def refuse_other_link(path: str | Path) -> None:
+    """A log whose sidecar names another drive link than `ehs` (a mapped axis, docs/dbcmap.md)
+    holds other frames under the same IDs: decoding it with our DBC would be a silent wrong
+    result, so it is refused (one line)."""
+    try:
+        side = read_sidecar(path)
+    except LogError:
+        return  # an unreadable sidecar is reported where it is needed
+    link = (side or {}).get("link")
+    if link not in (None, "ehs"):
+        what = f" (mapping {Path(side['map']).name}, DBC {Path(side['dbc']).name})" if side.get("map") else ""
+        raise LogError(f"{path} is a log of link {link}{what}: decode, plot, report and replay read logs of link "
+                       f"ehs only so far; decode its frames with cantools and the DBC the sidecar names")
+
+
 def decode_log(
     path: str | Path,
     dbc=None,
@@ -647,6 +663,7 @@ def decode_log(
     if suffix not in LOG_SUFFIXES:
         raise LogError(f"{path}: unknown log format {suffix or '(no extension)'!r}; "
                        f"python-can reads {', '.join(LOG_SUFFIXES)} (text formats also as .gz)")
+    refuse_other_link(path)
     fmt_name = _FORMAT_NAMES[suffix]
     direction = _direction_recorded(path, suffix, gz)
     attempts = [{"relative_timestamp": False}, {}] if suffix == ".asc" else [{}]

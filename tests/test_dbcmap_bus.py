@@ -68,6 +68,23 @@ def _cantools_check(result, log_path):
     assert match, "the trace is not a contiguous run of the logged PLC_Feedback frames"
 
 
+def _log_tools_refuse(log_path):
+    """decode / plot / report / replay do not read a mapped log yet: never our DBC's reading
+    of other frames under the same IDs (HIL_Command is 0x201, our ControllerDiagObserver)."""
+    import io
+    from contextlib import redirect_stderr
+
+    from ehs_hil.cli.main import main
+
+    for argv in (["decode", str(log_path), "-o", str(log_path.with_suffix(".csv"))], ["plot", str(log_path)],
+                 ["report", str(log_path)], ["replay", str(log_path)]):
+        err = io.StringIO()
+        with redirect_stderr(err):
+            status = main(argv)
+        text = err.getvalue().strip()
+        assert status == 2 and text.count("\n") == 0 and "is a log of link dbcmap" in text, (argv, text)
+
+
 @pytest.mark.parametrize("axis", ["plc_gateway", "bare_drive"])
 def test_mapped_axis_lockstep_over_udp_multicast(tmp_path, axis):
     result, stderr, target_text = _mapped_step(tmp_path, axis, "udp_multicast", log=axis == "plc_gateway")
@@ -78,6 +95,7 @@ def test_mapped_axis_lockstep_over_udp_multicast(tmp_path, axis):
         assert sidecar["link"] == "dbcmap" and sidecar["protocol"].startswith("dbcmap:")
         assert "[inputs.position]" in sidecar["mapping_text"]  # the mapping travels with the log
         assert sidecar["exit"]["status"] == "completed"
+        _log_tools_refuse(tmp_path / "plc_gateway.blf")
 
 
 @pytest.mark.vcan

@@ -108,11 +108,15 @@ def _delay_hook(setup):
 def run_replay(log_path: str | Path, *, params_file=None, controller=None, scenario=None, mode=None,
                period_s=None) -> dict[str, Any]:
     """Read the log and its sidecar, replay, return the report (CliError for bad input)."""
-    from ..logdecode import LogError, read_sidecar
+    from ..logdecode import LogError, read_sidecar, refuse_other_link
     from ..params import ParameterError, load_params
     from ..replay import ReplayError, replay, setup_from_sidecar
 
     log_path = Path(log_path)
+    try:
+        refuse_other_link(log_path)  # a mapped axis' log (docs/dbcmap.md): not replayed yet
+    except LogError as exc:
+        raise CliError(str(exc)) from None
     frames, file_problem = read_log_frames_checked(log_path)
     try:
         side = read_sidecar(log_path)
