@@ -633,8 +633,8 @@ def refuse_other_link(path: str | Path) -> None:
     link = (side or {}).get("link")
     if link not in (None, "ehs"):
         what = f" (mapping {Path(side['map']).name}, DBC {Path(side['dbc']).name})" if side.get("map") else ""
-        raise LogError(f"{path} is a log of link {link}{what}: decode, plot, report and replay read logs of link "
-                       f"ehs only so far; decode its frames with cantools and the DBC the sidecar names")
+        raise LogError(f"{path} is a log of link {link}{what}, not of our DBC: plot, report and replay read logs of "
+                       f"link ehs only so far (`ehs-hil decode` reads a log of link dbcmap with its mapping)")
 
 
 def decode_log(

@@ -68,16 +68,35 @@ def _cantools_check(result, log_path):
     assert match, "the trace is not a contiguous run of the logged PLC_Feedback frames"
 
 
+def _decode_with_the_mapping(log_path, result):
+    """`ehs-hil decode` reads a mapped log with the mapping its sidecar names: every frame
+    accepted (lock-step re-sends as RESENT), positions in metres equal to the trace's."""
+    import csv
+
+    from ehs_hil.cli.main import main
+
+    out = log_path.with_suffix(".csv")
+    assert main(["decode", str(log_path), "-o", str(out), "-q"]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert {r["message"] for r in rows} == {"PLC_Feedback", "PLC_Status", "HIL_Command"}
+    assert all(r["accepted"] == "1" and r["status"] in ("OK", "INITIAL", "RESENT") for r in rows)
+    positions = np.array([float(r["position_m"]) for r in rows if r["message"] == "PLC_Feedback"])
+    trace = result.trace["position_m"]
+    assert any(np.allclose(positions[k:k + len(trace)], trace, rtol=0, atol=1e-12)
+               for k in range(len(positions) - len(trace) + 1))
+    commands = [r for r in rows if r["message"] == "HIL_Command" and r["active"] == "1"]
+    assert len(commands) >= len(trace)
+
+
 def _log_tools_refuse(log_path):
-    """decode / plot / report / replay do not read a mapped log yet: never our DBC's reading
-    of other frames under the same IDs (HIL_Command is 0x201, our ControllerDiagObserver)."""
+    """plot / report / replay do not read a mapped log yet: never our DBC's reading of other
+    frames under the same IDs (HIL_Command is 0x201, our ControllerDiagObserver)."""
     import io
     from contextlib import redirect_stderr
 
     from ehs_hil.cli.main import main
 
-    for argv in (["decode", str(log_path), "-o", str(log_path.with_suffix(".csv"))], ["plot", str(log_path)],
-                 ["report", str(log_path)], ["replay", str(log_path)]):
+    for argv in (["plot", str(log_path)], ["report", str(log_path)], ["replay", str(log_path)]):
         err = io.StringIO()
         with redirect_stderr(err):
             status = main(argv)
@@ -95,6 +114,7 @@ def test_mapped_axis_lockstep_over_udp_multicast(tmp_path, axis):
         assert sidecar["link"] == "dbcmap" and sidecar["protocol"].startswith("dbcmap:")
         assert "[inputs.position]" in sidecar["mapping_text"]  # the mapping travels with the log
         assert sidecar["exit"]["status"] == "completed"
+        _decode_with_the_mapping(tmp_path / "plc_gateway.blf", result)
         _log_tools_refuse(tmp_path / "plc_gateway.blf")
 
 

@@ -161,6 +161,9 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError("--split and --resample-s need an output file (-o OUT.csv)")
     if out is not None and out.suffix.lower() == ".parquet":
         require_pyarrow()  # fail before the decoding work
+    mapped = _decode_mapped(args, out, messages)  # a log of link dbcmap (docs/dbcmap.md)
+    if mapped is not None:
+        return mapped
     from ..progress import Progress
 
     bar = Progress(0, f"decode {Path(args.log).name}", quiet=args.quiet or args.json, keep=False)
@@ -208,6 +211,42 @@ def _cmd(args: argparse.Namespace) -> int:
     if decoded.problem:
         print(f"ehs-hil decode: warning: {decoded.path}: {decoded.problem}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _decode_mapped(args: argparse.Namespace, out: Path | None, messages) -> int | None:
+    """A log whose sidecar names link dbcmap: decoded with the mapping (one row per frame,
+    SI columns, ehs_hil.links.dbcmap_log); None for any other log."""
+    from ..links.dbcmap_config import MappingError
+    from ..links.dbcmap_log import COLUMNS, decode_mapped_log, is_mapped
+    from ..logdecode import read_sidecar
+
+    try:
+        side = read_sidecar(args.log)
+    except LogError:
+        return None  # reported by the ordinary path
+    if not is_mapped(side):
+        return None
+    if args.dbc or args.split or args.resample_s is not None or messages or (out and out.suffix.lower() != ".csv"):
+        raise CliError("a log of link dbcmap is decoded with the mapping its sidecar names: -o OUT.csv and --json "
+                       "only (no --dbc, --messages, --split, --resample-s or parquet yet)")
+    try:
+        log = decode_mapped_log(args.log, side)
+    except (MappingError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    if out is not None:
+        with out.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(COLUMNS)
+            w.writerows(log.rows)
+    if args.json:
+        doc = log.summary()
+        doc["written"] = [] if out is None else [{"file": str(out), "rows": len(log.rows)}]
+        print(json.dumps(doc, indent=2))
+    elif not args.quiet:
+        print(log.summary_text())
+        if out is not None:
+            print(f"wrote {out}: {len(log.rows)} rows (one row per frame, SI quantities of the mapping)")
     return 0
 
 
