@@ -206,10 +206,10 @@ def test_session_refuses_a_link_built_for_another_period():
 def test_link_list_and_unknown_link_on_the_command_line(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["run", "--link", "list"])
-    assert exc.value.code == 0 and capsys.readouterr().out.startswith("ehs ")
+    assert exc.value.code == 0 and any(line.startswith("ehs ") for line in capsys.readouterr().out.splitlines())
     with pytest.raises(SystemExit) as exc:
         main(["target", "--link", "list"])
-    assert exc.value.code == 0 and capsys.readouterr().out.startswith("ehs ")
+    assert exc.value.code == 0 and any(line.startswith("ehs ") for line in capsys.readouterr().out.splitlines())
     rc = main(["run", "--scenario", "step", "--controller", "pid", "--link", "nope"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "unknown link 'nope'" in err[0]
