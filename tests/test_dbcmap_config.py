@@ -133,3 +133,23 @@ def test_missing_dbc_and_bad_toml(tmp_path):
     (tmp_path / "bad.toml").write_text("dbc = \n")
     with pytest.raises(MappingError, match="not valid TOML"):
         load_mapping(tmp_path / "bad.toml")
+
+
+def test_flag_words_the_signal_cannot_carry(tmp_path):
+    # CtrlWord limited to 0..5 in the DBC: ENABLE|HOLD|ACTIVE = 7 cannot be sent: an error
+    narrow = (' SG_ CtrlWord : 23|8@0+ (1,0) [0|255] "" PLC', ' SG_ CtrlWord : 23|8@0+ (1,0) [0|5] "" PLC')
+    path = _variant(tmp_path, PLC, 'bit = 2', 'bit = 2', narrow)
+    with pytest.raises(MappingError, match="the ACTIVE word sets HIL_Command.CtrlWord to 7.*could never be armed"):
+        load_mapping(path)
+    # 0..7: ACTIVE fits, the reset bit (8) does not: a warning, and the reset word is sent as 0
+    path = _variant(tmp_path, PLC, 'bit = 2', 'bit = 2', (narrow[0], narrow[1].replace("[0|5]", "[0|7]")))
+    mapping = load_mapping(path)
+    assert any("FAULT_RESET word" in w and "never be reset" in w for w in mapping.warnings)
+    from ehs_hil.links.dbcmap_codec import ControllerCodec, DriveCodec
+    from ehs_hil.protocol.cia408 import Command, control_word
+
+    ctl, drive = ControllerCodec(mapping), DriveCodec(mapping)
+    for command, expected in ((Command.ENABLE_ACTIVE, 7), (Command.FAULT_RESET, 0), (Command.HOLD, 3)):
+        (fid, data), = ctl.encode_command(control_word(command), 0.0)
+        bits = drive.decode_command(fid, data).word_bits
+        assert sum(bit for bit, on in bits.items() if on) == expected  # fail safe: never a clamped 7

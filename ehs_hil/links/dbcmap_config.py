@@ -350,6 +350,7 @@ class _Loader:
                    for q in OUTPUTS if q in outputs_t}
         flags = {f: self._flag_map(f, self._table(outputs_t, f, "outputs")) for f in FLAGS if f in outputs_t}
         self._check_flag_sharing(flags)
+        self._check_flag_words(flags)
         state = self._state_map(self._table(inputs_t, "drive_state", "inputs"))
         fault_code = None
         if "fault_code" in inputs_t:
@@ -558,8 +559,6 @@ class _Loader:
                 raise self.fail(f"{where}: give either bit or on/off, not both")
             if not isinstance(bit, int) or isinstance(bit, bool) or not 0 <= bit < sig.length:
                 raise self.fail(f"{where}.bit must be 0..{sig.length - 1} (signal {sig.name} is {sig.length} bits)")
-            if (1 << bit) > hi:
-                raise self.fail(f"{where}: bit {bit} is above the DBC maximum {hi:g} of signal {sig.name}")
             return FlagMap(name, msg.name, sig.name, bit)
         on, off = table.get("on", 1), table.get("off", 0)
         for key, value in (("on", on), ("off", off)):
@@ -581,6 +580,26 @@ class _Loader:
                 bits = [f.bit for f in group]
                 if len(set(bits)) != len(bits):
                     raise self.fail(f"outputs: {', '.join(f.name for f in group)} use the same bit of {msg}.{sig}")
+
+    def _check_flag_words(self, flags: dict[str, FlagMap]) -> None:
+        """Bits sharing a signal compose one raw value; one the signal cannot carry is sent as
+        0 (every flag off: fail safe). The words the controller needs must fit: ACTIVE
+        (enable|hold|active) or the axis can never run (error), FAULT_RESET alone (warning)."""
+        words = {"ACTIVE": ("enable", "hold", "active"), "FAULT_RESET": ("fault_reset",)}
+        for word, names in words.items():
+            raws: dict[tuple[str, str], int] = {}
+            for f in flags.values():
+                if f.bit is not None and f.name in names:
+                    raws[(f.message, f.signal)] = raws.get((f.message, f.signal), 0) | (1 << f.bit)
+            for (msg, sig), raw in raws.items():
+                signal = self.db.get_message_by_name(msg).get_signal_by_name(sig)
+                lo, hi, _ = self._signal_range(signal)
+                if not lo <= raw <= hi:
+                    text = (f"outputs: the {word} word sets {msg}.{sig} to {raw}, outside its DBC range "
+                            f"{lo:g}..{hi:g}: it would be sent as 0 (every flag off)")
+                    if word == "ACTIVE":
+                        raise self.fail(text + ", so the drive could never be armed")
+                    self.warnings.append(text + ", so a fault can never be reset from here")
 
     def _state_map(self, table: dict) -> StateMap:
         where = "inputs.drive_state"
