@@ -158,3 +158,41 @@ def test_cli_mapping_error_exit_status_from_a_process(tmp_path):
                           text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "unknown unit 'furlong'" in proc.stderr
+
+
+@pytest.mark.parametrize("axis, direction, message", [
+    ("plc_gateway", "to_controller", "PLC_Feedback"),  # the first frame of the pair
+    ("plc_gateway", "to_controller", "PLC_Status"),  # the frame that completes it
+    ("plc_gateway", "to_drive", "HIL_Command"),
+    ("bare_drive", "to_controller", "Valve_Sample"),
+    ("bare_drive", "to_drive", "Master_Command"),
+])
+def test_lockstep_recovers_a_lost_frame_by_the_targets_resend(axis, direction, message):
+    """One frame lost in lock step: the target re-sends its sample unchanged after 50 ms,
+    the link takes it as the same sample (or, if part of it was new, as the next one) and
+    the session re-sends the command; the run completes with the plant one period per
+    command, as without the loss."""
+    mapping = load_mapping(AXES / f"{axis}.toml")
+    fid = mapping.messages[message].frame_id
+    dropped = []
+
+    def fault(d, t, frame_id, data):
+        if d == direction and frame_id == fid and t >= 0.03 and not dropped:  # lab time: 0.2 ms per lock-step period
+            dropped.append(t)
+            return []
+        return [(frame_id, data)]
+    run = run_mapped(axis, scenarios.step(duration_s=0.3), mode="lockstep", fault=fault)
+    result = run.session.result()
+    assert dropped and run.outcome == "completed", result["fault"]
+    assert run.target.resends == 1  # the target re-sent its sample once, 50 ms later
+    if direction == "to_drive" and axis == "plc_gateway":
+        # the whole sample came again, counters unchanged: the same sample, the command again
+        assert result["counters"]["resent_commands"] == 1 and result["counters"]["stale_samples"] == 1
+    elif direction == "to_drive":
+        # unprotected: nothing tells the re-send from a new sample; it is taken as new (one
+        # period of scenario time slips, docs/dbcmap.md), the run goes on
+        assert result["counters"]["stale_samples"] == 0 and result["counters"]["resent_commands"] == 0
+    assert result["metrics"]["settling_time_s"] <= 0.04
+    if axis == "plc_gateway":  # protected: no sample lost or counted twice, the trace is the plain run's
+        plain = run_mapped(axis, scenarios.step(duration_s=0.3), mode="lockstep").session.trace()
+        assert np.array_equal(run.session.trace()["position_m"], plain["position_m"])

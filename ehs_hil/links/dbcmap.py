@@ -13,8 +13,9 @@ link on the seam (ehs_hil/links/base.py):
   counted here (a user's DBC has no sample index): real time, +1 per completed sample;
   lock step, +1 only when a command went out since the last sample, so a re-sent sample
   (the target waits for a command) keeps its index. A protected frame re-sent unchanged
-  (same bytes, same counter) in lock step is such a re-send, not a stale frame; in real
-  time it is REPEATED, rejected. An unprotected axis in lock step cannot tell a re-sent
+  (same bytes, same counter) in lock step is such a re-send, not a stale frame (a sample
+  is the same one only when every frame of it came again unchanged: one frame of it may
+  have been lost the first time); in real time it is REPEATED, rejected. An unprotected axis in lock step cannot tell a re-sent
   sample from a new one: if a command is lost, it costs one period of scenario time.
 * Status: every accepted frame of the drive-state message is a StatusEvent (before the
   sample it completes, so the state holds for that sample's command).
@@ -125,6 +126,7 @@ class DbcMapLink:
         # sample assembly
         self._pending: dict[str, dict[str, float]] = {}
         self._pending_s: float | None = None
+        self._pending_resent = False  # every frame of the pending sample is an unchanged re-send
         self._latest: dict[str, float] = {}
         self._last_bytes: dict[int, bytes] = {}
         self._index = -1
@@ -223,7 +225,9 @@ class DbcMapLink:
                 return out
         if not self._pending:
             self._pending_s = arrival_s
+            self._pending_resent = True
         self._pending[name] = frame.values
+        self._pending_resent = self._pending_resent and resent
         if len(self._pending) < len(self.trigger):
             return out
         values = dict(self._latest)
@@ -233,7 +237,7 @@ class DbcMapLink:
         first_s = self._pending_s
         self._pending.clear()
         self._pending_s = None
-        if resent:
+        if self._pending_resent:  # every frame of it came again unchanged: the same sample
             index = self._index
         elif self.lockstep and not self._commanded:
             index = self._index  # lock step: the drive only advances on a command
@@ -279,6 +283,7 @@ class DbcMapLink:
         if self._last_command is None:
             return []
         word, valve = self._last_command
+        self._commanded = True  # the drive advances on it: its next sample is a new one
         return self.codec.encode_command(word, valve)  # new counter values: a fresh frame for the drive
 
     def diagnostics(self, diag: ControlDiag) -> list[Frame]:
