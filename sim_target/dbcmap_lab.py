@@ -9,7 +9,8 @@ with an optional fault between them (tests/test_dbcmap_link.py, tools/dbcmap_fau
     run.valve_null_s            # from when on the drive's valve stayed at null
 
 What runs is exactly what runs over a bus (`DbcMapLink` inside `ControllerSession`,
-`DbcMapTarget`), frames as bytes, each through `fault(direction, t_s, id, data) -> [frames]`
+`DbcMapTarget`), frames as bytes, each through `fault(direction, t_s, id, data) -> [frames]` (a frame
+`(id, data, extra_s)` is delivered `extra_s` later)
 (directions `to_drive`, `to_controller`) and then a fixed delay per hop (`hop_s`, 100 us),
 as sim_target/faultlab.py does for link `ehs`. Time moves in steps of period/20; the drive
 ticks every period, the session is supervised every step. Nothing depends on the machine's
@@ -86,9 +87,11 @@ def run_mapped(map_path, scenario=None, mode: str = "lockstep", controller: str 
         nonlocal seq
         for fid, data in frames:
             out = fault(direction, t, fid, bytes(data)) if fault is not None else [(fid, bytes(data))]
-            for fid2, data2 in out:
+            for item in out:  # (id, data), or (id, data, extra delay in s)
+                fid2, data2 = item[0], item[1]
+                extra = item[2] if len(item) > 2 else 0.0
                 seq += 1
-                heapq.heappush(queue, (t + hop_s, seq, direction, fid2, data2))
+                heapq.heappush(queue, (t + hop_s + extra, seq, direction, fid2, data2))
 
     end = max_s if max_s is not None else scenario.duration_s + 3.0
     step = 0

@@ -20,6 +20,8 @@ before the sample). A command acts from its arrival (zero-order hold, VirtualAxi
 Lock step: each complete valid command advances the plant one period and sends the next
 sample; while no command comes, `on_tick` re-sends the last frames unchanged (same bytes,
 same counters) every `resend_interval_s` (50 ms), so the controller sees them as a re-send.
+An unprotected axis (a sample message without alive counter) is re-sent only before the
+first command: the controller could not tell a re-send from a new sample.
 Supervision in lock step is wall time (0.5 s), as for link `ehs`.
 
 No session handshake (a user's drive has none): when the command timeout trips (the
@@ -100,6 +102,11 @@ class DbcMapTarget:
         self.unknown_frames = 0
         self.plant_resets = 0
         self.resends = 0
+        # lock step re-sends: a protected sample (an alive counter in every sample message)
+        # can be told from a new one, an unprotected one cannot: it is re-sent only before
+        # the first command (while a controller connects), never as an ambiguous duplicate
+        self._protected = all(m.messages[n].counter is not None for n in self._sample_names)
+        self._commanded = False
 
     @property
     def startup_warnings(self) -> list[str]:
@@ -137,6 +144,7 @@ class DbcMapTarget:
         self._pending_names.clear()
         self.machine.on_command(word, valve)
         self.commands_applied += 1
+        self._commanded = True
         if not self.lockstep:
             return self._state_change_frames()
         self._last_tick_s = now_s
@@ -155,7 +163,7 @@ class DbcMapTarget:
         self._supervise(elapsed)
         if self._last_send_s is None:
             return self._send(self._input_frames(force_state=True), now_s)
-        if now_s - self._last_send_s >= self.resend_interval_s:
+        if now_s - self._last_send_s >= self.resend_interval_s and (self._protected or not self._commanded):
             if self._state_moved():
                 return self._send(self._input_frames(force_state=True), now_s)  # a new state: new frames
             self.resends += 1
@@ -209,6 +217,7 @@ class DbcMapTarget:
                 FaultCode.COMMAND_TIMEOUT, FaultCode.COMMAND_LATE):
             self.axis.reset()  # the controller went away: the next run starts from the initial state
             self.plant_resets += 1
+            self._commanded = False  # re-send again for the next controller to connect
             self.notices.append("command timeout: drive in FAULT, plant reset to its initial state for the next run")
 
     def _state_moved(self) -> bool:

@@ -47,6 +47,18 @@ def test_counter_gap_repeat_and_jump(lost, modulo):
     assert status == expected
 
 
+def test_an_old_frame_costs_only_itself():
+    """A late or replayed frame (behind the reference) is rejected without moving the
+    reference, so the next frame in sequence is OK; a jump ahead re-synchronises."""
+    checker = CounterChecker(256, 1, max_delta_counter=3)
+    for c in range(10, 20):
+        checker.check(c)
+    assert checker.check(12) == "WRONG_SEQUENCE"  # 7 behind: old
+    assert checker.check(20) == "OK"
+    assert checker.check(40) == "WRONG_SEQUENCE"  # far ahead: the new reference
+    assert checker.check(41) == "OK"
+
+
 def _frames(mapping, word=ACTIVE, valve=1.2345):
     return ControllerCodec(mapping).encode_command(word, valve)
 

@@ -97,7 +97,7 @@ def test_plain_cantools_decoding_gives_the_trace(axis):
     ("wrong counter", "stopped: FAULT E2E_COUNTER", {"REPEATED": 3}),
     ("wrong checksum, sample", "stopped: FAULT E2E_CRC", {"WRONG_CRC": 3}),
     ("wrong checksum, command", "stopped: FAULT DRIVE_FAULT", {}),
-    ("stale frame, one", "completed", {"WRONG_SEQUENCE": 2}),
+    ("stale frame, one", "completed", {"WRONG_SEQUENCE": 1}),  # an old frame costs only itself
     ("stale frame, stuck", "stopped: FAULT E2E_COUNTER", {"REPEATED": 3}),
     ("stale frame, unprotected", "completed", {}),
 ])
@@ -183,16 +183,41 @@ def test_lockstep_recovers_a_lost_frame_by_the_targets_resend(axis, direction, m
         return [(frame_id, data)]
     run = run_mapped(axis, scenarios.step(duration_s=0.3), mode="lockstep", fault=fault)
     result = run.session.result()
+    if axis == "bare_drive":
+        # unprotected: a re-send could not be told from a new sample, so none is sent after
+        # the first command: the run stops in the lock-step timeout, valve null, never lagging
+        assert dropped and run.outcome in ("stopped: FAULT SENSOR_TIMEOUT", "stopped: FAULT DRIVE_FAULT"), run.outcome
+        assert run.target.resends == 0 and run.valve_null_s is not None
+        return
     assert dropped and run.outcome == "completed", result["fault"]
     assert run.target.resends == 1  # the target re-sent its sample once, 50 ms later
     if direction == "to_drive" and axis == "plc_gateway":
         # the whole sample came again, counters unchanged: the same sample, the command again
         assert result["counters"]["resent_commands"] == 1 and result["counters"]["stale_samples"] == 1
-    elif direction == "to_drive":
-        # unprotected: nothing tells the re-send from a new sample; it is taken as new (one
-        # period of scenario time slips, docs/dbcmap.md), the run goes on
-        assert result["counters"]["stale_samples"] == 0 and result["counters"]["resent_commands"] == 0
     assert result["metrics"]["settling_time_s"] <= 0.04
     if axis == "plc_gateway":  # protected: no sample lost or counted twice, the trace is the plain run's
         plain = run_mapped(axis, scenarios.step(duration_s=0.3), mode="lockstep").session.trace()
         assert np.array_equal(run.session.trace()["position_m"], plain["position_m"])
+
+
+def test_lockstep_late_command_does_not_leave_the_drive_a_period_ahead():
+    """A command later than the target's re-send (60 ms > 50 ms): the controller repeats it
+    with the same bytes; the drive applies whichever comes first and rejects the other (the
+    same counter: REPEATED, or behind its reference by then: WRONG_SEQUENCE), so drive and
+    controller stay in step: the trace is the plain run's."""
+    mapping = load_mapping(AXES / "plc_gateway.toml")
+    fid = mapping.messages["HIL_Command"].frame_id
+    late = []
+
+    def fault(d, t, frame_id, data):
+        if d == "to_drive" and frame_id == fid and t >= 0.03 and not late:
+            late.append(t)
+            return [(frame_id, data, 0.06)]
+        return [(frame_id, data)]
+    run = run_mapped("plc_gateway", scenarios.step(duration_s=0.3), mode="lockstep", fault=fault)
+    result = run.session.result()
+    assert late and run.outcome == "completed", result["fault"]
+    # the late original is behind the drive's counter reference by then: rejected as old
+    assert result["counters"]["resent_commands"] == 1 and run.target.rejected_by_kind == {"WRONG_SEQUENCE": 1}
+    plain = run_mapped("plc_gateway", scenarios.step(duration_s=0.3), mode="lockstep").session.trace()
+    assert np.array_equal(run.session.trace()["position_m"], plain["position_m"])

@@ -142,9 +142,15 @@ def _cmd(args: argparse.Namespace) -> int:
 
     link_name, link_opts = link_choice(args)
     try:  # built once here so a bad link configuration is one line before any process starts
-        controller_link(link_name, args.period_s, args.mode, None, {"dbc": args.dbc, **link_opts})
+        first = controller_link(link_name, args.period_s, args.mode, None, {"dbc": args.dbc, "params": params,
+                                                                             **link_opts})
     except LinkError as exc:
         raise CliError(str(exc)) from None
+    for text in getattr(first, "startup_warnings", ()):  # what the link's configuration costs (dbcmap)
+        print(f"ehs-hil demo: warning: {text}", file=sys.stderr)
+    design = getattr(first, "design_params", None)  # a link with its own scalings (dbcmap): the sensor quanta
+    if design is not None:
+        params = design(params)
     out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
     warning = set_realtime_priority(args.rt_priority, args.cpu)

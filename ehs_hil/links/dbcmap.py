@@ -16,7 +16,10 @@ link on the seam (ehs_hil/links/base.py):
   (same bytes, same counter) in lock step is such a re-send, not a stale frame (a sample
   is the same one only when every frame of it came again unchanged: one frame of it may
   have been lost the first time); in real time it is REPEATED, rejected. An unprotected axis in lock step cannot tell a re-sent
-  sample from a new one: if a command is lost, it costs one period of scenario time.
+  sample from a new one, so its target re-sends only before the first command (a lost
+  frame then ends the run in the lock-step timeout, never a silent period of lag).
+* A repeated command (lock step, the drive re-sent its sample) is the same bytes again:
+  a late original and its repeat cannot both advance a protected drive.
 * Status: every accepted frame of the drive-state message is a StatusEvent (before the
   sample it completes, so the state holds for that sample's command).
 * Commands: the CiA 408-style words of link `ehs` (ehs_hil.protocol.cia408) become the
@@ -135,6 +138,7 @@ class DbcMapLink:
         self.drive_status: _Status | None = None
         self._last_word = _WORD[Request.DISABLE]
         self._last_command: tuple[int, float] | None = None
+        self._last_frames: list[Frame] = []
         self._arm_target: int | None = None
         self._arm_since = 0
         self._fault_resets = 0
@@ -282,9 +286,11 @@ class DbcMapLink:
     def repeat_command(self) -> list[Frame]:
         if self._last_command is None:
             return []
-        word, valve = self._last_command
-        self._commanded = True  # the drive advances on it: its next sample is a new one
-        return self.codec.encode_command(word, valve)  # new counter values: a fresh frame for the drive
+        # The same bytes again (same counters): if the first one was only late, not lost, the
+        # drive drops this one as REPEATED instead of advancing twice (which would leave it a
+        # period ahead of the controller for the rest of the run).
+        self._commanded = True  # the drive advances on one of them: its next sample is a new one
+        return list(self._last_frames)
 
     def diagnostics(self, diag: ControlDiag) -> list[Frame]:
         return []  # a user's DBC has no diagnostics of ours
@@ -320,7 +326,8 @@ class DbcMapLink:
         self._last_word = word
         self._last_command = (word, valve_v)
         self._commanded = True
-        return self.codec.encode_command(word, valve_v)
+        self._last_frames = self.codec.encode_command(word, valve_v)
+        return self._last_frames
 
     def _status_event(self, frame: InputFrame, now_s: float) -> StatusEvent:
         code = frame.fault_code or 0

@@ -9,8 +9,10 @@ parsing):
 * Alive counter (per message): `signal`, `modulo`, `increment`. The sender's first
   frame carries 0, each next one (c + increment) mod modulo. The receiver accepts a
   step of 1..max_delta_counter increments (more than one: OK_SOME_LOST, frames lost),
-  calls a step of 0 REPEATED (a stale frame) and anything else WRONG_SEQUENCE (then
-  takes the new value as its reference, so one jump costs one frame).
+  calls a step of 0 REPEATED (a stale frame) and anything else WRONG_SEQUENCE: a value
+  behind the reference (more than half the modulo back: an old frame, late or replayed)
+  leaves the reference where it is, a jump ahead becomes the new reference (so one jump
+  costs one frame, and one old frame costs only itself).
 * Checksum (per message), over the whole frame with the checksum signal's bits zeroed:
   - `crc8_j1850`: CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xor-out 0xFF; the same
     function as our protocol's E2E, ehs_hil.protocol.e2e) over the 16-bit data ID (low
@@ -110,8 +112,10 @@ class CounterChecker:
         delta = (value - last) % self.modulo
         if delta == 0:
             return "REPEATED"
-        self.last = value
         steps = self._steps.get(delta, self.modulo)
+        if self.modulo > 2 * self.max_delta + 1 and steps > self.modulo // 2:
+            return "WRONG_SEQUENCE"  # behind the reference: an old frame; the reference stays
+        self.last = value
         if steps == 1:
             return "OK"
         if steps <= self.max_delta:
