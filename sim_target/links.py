@@ -22,3 +22,4 @@ register_target_link("ehs", make_ehs_target,
                      help="the ehs-hil DBC's virtual drive: plant + CiA 408-style state machine (docs/protocol.md)")
 
 from . import canopen as _canopen  # noqa: E402,F401  (registers "canopen")
+from . import dbcmap_target  # noqa: E402,F401  (registers "dbcmap": a user's DBC through a mapping, mirrored)

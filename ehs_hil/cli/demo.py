@@ -144,12 +144,18 @@ def _cmd(args: argparse.Namespace) -> int:
 
     link_name, link_opts = link_choice(args)
     try:  # built once here so a bad link configuration is one line before any process starts
-        first_link = controller_link(link_name, args.period_s, args.mode, None, {"dbc": args.dbc, **link_opts})
+        first_link = controller_link(link_name, args.period_s, args.mode, None, {"dbc": args.dbc, "params": params,
+                                                                                   **link_opts})
     except LinkError as exc:
         raise CliError(str(exc)) from None
     fixed_delay = getattr(first_link, "controller_command_delay_s", None)  # link canopen: RPDO at the next SYNC
     if fixed_delay is not None and args.command_delay_s is None:
         params, auto_delay = params.replace(controller__command_delay_s=fixed_delay), False
+    for text in getattr(first_link, "startup_warnings", ()):  # what the link's configuration costs (dbcmap)
+        print(f"ehs-hil demo: warning: {text}", file=sys.stderr)
+    design = getattr(first_link, "design_params", None)  # a link with its own scalings (dbcmap): the sensor quanta
+    if design is not None:
+        params = design(params)
     out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
     warning = set_realtime_priority(args.rt_priority, args.cpu)

@@ -156,3 +156,4 @@ def _load_builtin() -> None:
         _loaded = True
         from . import ehs  # noqa: F401  (registers "ehs")
         from .canopen import link as _canopen  # noqa: F401  (registers "canopen")
+        from . import dbcmap  # noqa: F401  (registers "dbcmap")

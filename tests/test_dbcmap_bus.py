@@ -1,0 +1,127 @@
+"""Link `dbcmap` over a real bus: `ehs-hil target --link dbcmap` and `ehs-hil run --link
+dbcmap` as two processes, lock step, for both example axes (udp_multicast here; the same
+tests marked `vcan` run on SocketCAN vcan0 through tools/with-vcan0). The PLC run is also
+recorded, and its frames decoded by plain cantools with the user's DBC give the trace."""
+
+from __future__ import annotations
+
+import json
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from ehs_hil.results import read_result as load_result
+from test_bridge import ROOT, start_run, start_target, stop_process, unique_group
+
+AXES = ROOT / "axes"
+
+
+def _bus(interface: str) -> list[str]:
+    return ["-i", "udp_multicast", "-c", unique_group()] if interface == "udp_multicast" else ["-i", "socketcan",
+                                                                                              "-c", "vcan0"]
+
+
+def _mapped_step(tmp_path, axis: str, interface: str, log: bool = False):
+    bus = _bus(interface)
+    target, target_log = start_target(bus, tmp_path, "--link", "dbcmap", "--map", axis, "--mode", "lockstep")
+    out = tmp_path / f"{axis}.json"
+    extra = ["--log", str(tmp_path / f"{axis}.blf")] if log else []
+    try:
+        run = start_run(bus, tmp_path, "--link", "dbcmap", "--map", axis, "--mode", "lockstep", "--scenario", "step",
+                        "--controller", "compensated", "--json", str(out), "-q", *extra)
+        stdout, stderr = run.communicate(timeout=120)
+    finally:
+        stop_process(target)
+    assert run.returncode == 0, f"{stdout}\n{stderr}\n{target_log.read_text()}"
+    return load_result(out), stderr, target_log.read_text()
+
+
+def _check_step(result, stderr, target_text, axis):
+    m = result.metrics
+    assert m["settling_time_s"] <= 0.04 and m["overshoot_pct"] <= 8.0, m
+    assert result.extra["status"] == "completed"
+    assert result.quality["ok"] and result.quality["quantum_m"] == result.extra["wire_quantisation"]["position_m"]
+    if axis == "bare_drive":  # said loudly by both processes, before anything ran
+        assert stderr.count("warning: UNPROTECTED message") == 3
+        assert target_text.count("warning: UNPROTECTED message") == 3
+    assert result.extra["wire_quantisation"]["position_m"] == pytest.approx(1e-6 if axis == "plc_gateway" else 1e-7)
+
+
+def _cantools_check(result, log_path):
+    """Every PLC_Feedback in the log, decoded by cantools alone (mm -> m, bar -> Pa by hand),
+    against the trace the controller recorded."""
+    db = cantools.database.load_file(str(AXES / "plc_gateway.dbc"))
+    feedback = db.get_message_by_name("PLC_Feedback")
+    theirs = []
+    for msg in can.LogReader(str(log_path)):
+        if msg.arbitration_id == feedback.frame_id and not msg.is_error_frame:
+            v = feedback.decode(bytes(msg.data))
+            theirs.append((v["ActPos"] * 1e-3, v["PressA"] * 1e5, v["PressB"] * 1e5))
+    theirs = np.array(theirs)
+    tr = result.trace
+    ours = np.column_stack([tr["position_m"], tr["p1_pa"], tr["p2_pa"]])
+    n = len(ours)
+    assert n > 400 and len(theirs) >= n
+    match = [k for k in range(len(theirs) - n + 1) if np.allclose(theirs[k:k + n], ours, rtol=0, atol=1e-9)]
+    assert match, "the trace is not a contiguous run of the logged PLC_Feedback frames"
+
+
+def _decode_with_the_mapping(log_path, result):
+    """`ehs-hil decode` reads a mapped log with the mapping its sidecar names: every frame
+    accepted (lock-step re-sends as RESENT), positions in metres equal to the trace's."""
+    import csv
+
+    from ehs_hil.cli.main import main
+
+    out = log_path.with_suffix(".csv")
+    assert main(["decode", str(log_path), "-o", str(out), "-q"]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert {r["message"] for r in rows} == {"PLC_Feedback", "PLC_Status", "HIL_Command"}
+    assert all(r["accepted"] == "1" and r["status"] in ("OK", "INITIAL", "RESENT") for r in rows)
+    positions = np.array([float(r["position_m"]) for r in rows if r["message"] == "PLC_Feedback"])
+    trace = result.trace["position_m"]
+    assert any(np.allclose(positions[k:k + len(trace)], trace, rtol=0, atol=1e-12)
+               for k in range(len(positions) - len(trace) + 1))
+    commands = [r for r in rows if r["message"] == "HIL_Command" and r["active"] == "1"]
+    assert len(commands) >= len(trace)
+
+
+def _log_tools_refuse(log_path):
+    """plot / report / replay do not read a mapped log yet: never our DBC's reading of other
+    frames under the same IDs (HIL_Command is 0x201, our ControllerDiagObserver)."""
+    import io
+    from contextlib import redirect_stderr
+
+    from ehs_hil.cli.main import main
+
+    for argv in (["plot", str(log_path)], ["report", str(log_path)], ["replay", str(log_path)]):
+        err = io.StringIO()
+        with redirect_stderr(err):
+            status = main(argv)
+        text = err.getvalue().strip()
+        assert status == 2 and text.count("\n") == 0 and "is a log of link dbcmap" in text, (argv, text)
+
+
+@pytest.mark.parametrize("axis", ["plc_gateway", "bare_drive"])
+def test_mapped_axis_lockstep_over_udp_multicast(tmp_path, axis):
+    result, stderr, target_text = _mapped_step(tmp_path, axis, "udp_multicast", log=axis == "plc_gateway")
+    _check_step(result, stderr, target_text, axis)
+    if axis == "plc_gateway":
+        _cantools_check(result, tmp_path / "plc_gateway.blf")
+        sidecar = json.loads((tmp_path / "plc_gateway.blf.json").read_text())
+        assert sidecar["link"] == "dbcmap" and sidecar["protocol"].startswith("dbcmap:")
+        assert "[inputs.position]" in sidecar["mapping_text"]  # the mapping travels with the log
+        assert sidecar["exit"]["status"] == "completed"
+        _decode_with_the_mapping(tmp_path / "plc_gateway.blf", result)
+        _log_tools_refuse(tmp_path / "plc_gateway.blf")
+
+
+@pytest.mark.vcan
+@pytest.mark.parametrize("axis", ["plc_gateway", "bare_drive"])
+def test_mapped_axis_lockstep_over_vcan0(tmp_path, axis):
+    result, stderr, target_text = _mapped_step(tmp_path, axis, "socketcan", log=axis == "plc_gateway")
+    _check_step(result, stderr, target_text, axis)
+    if axis == "plc_gateway":
+        _cantools_check(result, tmp_path / "plc_gateway.blf")
