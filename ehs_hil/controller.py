@@ -784,19 +784,45 @@ class PIDDesign:
     velocity_gain_m_per_s_v: float
     hydraulic_rad_per_s: float
     hydraulic_damping: float
+    kpf_v_per_n: float = 0.0  # load-pressure (force) feedback
+    bandwidth_rad_per_s: float = 0.0  # the placed quadruple pole (0: not placed)
+    velocity_rad_per_s: float = 0.0  # velocity observer bandwidth
+
+
+def _pid_velocity_bandwidth(params: SystemParams) -> float:
+    """The velocity observer of the PID: the cascade's encoder rule (docs/controller.md)."""
+    cp = params.controller
+    wv = cp.velocity_observer_rad_per_s
+    q = params.sensors.position_quantum_m
+    if q > cp.velocity_reference_quantum_m:
+        wv *= math.sqrt(cp.velocity_reference_quantum_m / q)
+    return wv
 
 
 def design_pid(params: SystemParams, period_s: float) -> PIDDesign:
-    """PI + velocity feedforward by the classic rule for a valve-controlled cylinder.
+    """PID + velocity feedforward + load-pressure feedback, tuned per plant (docs/controller.md).
 
-    The valve makes the axis a velocity source, Kv = Ksv Ka / Ap sqrt(2 (ps - p1_rest)/ps)
-    (m/s per V, unloaded steady motion), behind the
-    hydraulic resonance wh = sqrt(Kh/m), Kh = beta (Ap^2/V1 + Ah^2/V2), damping
-    zeta_h = Kce/Ap sqrt(beta m / Vt) (+ viscous). The position loop Kv Kp/s has a gain
-    margin of 2 zeta_h wh / (Kv Kp) against that resonance: Kp = zeta_h wh / Kv
-    (gain margin 2). Integral zero a decade below the velocity-loop crossover; velocity
-    feedforward 1/Kv; no D (it excites the resonance), unless pid_auto_tune = false,
-    when the pid_* gains of the file are used as they are.
+    The valve makes the sliding axis a velocity source, Kv = Ksv Ka / Ap sqrt(2 (ps - p1_rest)/ps)
+    (m/s per V), behind the hydraulic resonance wh = sqrt(Kh/m), Kh = beta (Ap^2/V1 + Ah^2/V2),
+    damping zeta_h = Kce/Ap sqrt(beta m / Vt) (+ viscous): 7 Hz and 0.12 on the paper's axis.
+    A PI on position alone cannot damp that mode: the classic gain-margin rule Kp = zeta_h wh / Kv
+    gives a 5 rad/s loop that never settles a 1 mm step in 0.5 s, and the same sampled-data
+    search as below, with Kd = Kpf = 0, finds no PI that decays faster than about 9 rad/s.
+    So the baseline feeds back the load pressure as well (what industrial hydraulic axis
+    controllers call pressure or damping feedback):
+
+      u = Kff vd + Kp e + Ki int(e) + Kd (vd - v_hat) - Kpf (Fg - m ad - sigma2 vd)
+
+    1. Pole placement on the linear sliding axis (loop_design.pid_pole_placement): all four
+       poles at -w.
+    2. w: the largest on the grid w_max 0.96^i for which the linearised sampled-data loop
+       (loop_design.pid_loop_matrix: hold, observer, spool, delay) is stable with gain margin
+       outer_gain_margin on the cascade's robustness set (bristles stuck with sigma0 x1, x2, /2,
+       or sliding; spool +-20 %; modelled delay +- delay_error_s): the PID is held to the same
+       robustness as the cascade.
+    3. Velocity observer sized for the encoder (the cascade's rule), velocity feedforward 1/Kv.
+
+    pid_auto_tune = false: the file's pid_* gains as they are (no pressure feedback).
     """
     cyl, val, cp = params.cylinder, params.valve, params.controller
     # Velocity per volt in steady unloaded motion: the orifice law's gain is matched at a
@@ -809,11 +835,54 @@ def design_pid(params: SystemParams, period_s: float) -> PIDDesign:
     wh = math.sqrt(kh / cyl.mass_kg)
     zeta = val.kce_m3_per_s_pa / ap * math.sqrt(cyl.bulk_modulus_pa * cyl.mass_kg / cyl.total_volume_m3)
     zeta += params.friction.sigma2_ns_per_m / (2.0 * math.sqrt(kh * cyl.mass_kg))
+    wv = _pid_velocity_bandwidth(params)
     if not cp.pid_auto_tune:
-        return PIDDesign(cp.pid_kp_v_per_m, cp.pid_ki_v_per_m_s, cp.pid_kd_v_s_per_m, 1.0 / kv, kv, wh, zeta)
-    kp = zeta * wh / kv
-    wc = kv * kp
-    return PIDDesign(kp, kp * wc / 10.0, 0.0, 1.0 / kv, kv, wh, zeta)
+        return PIDDesign(cp.pid_kp_v_per_m, cp.pid_ki_v_per_m_s, cp.pid_kd_v_s_per_m, 1.0 / kv, kv, wh, zeta,
+                         0.0, 0.0, wv)
+    kp, ki, kd, kpf, w = _pid_gains(params, float(period_s), wv)
+    return PIDDesign(kp, ki, kd, 1.0 / kv, kv, wh, zeta, kpf, w, wv)
+
+
+PID_BANDWIDTH_MAX_RAD_PER_S = 400.0
+
+
+@functools.lru_cache(maxsize=256)
+def _pid_gains(params: SystemParams, T: float, wv: float) -> tuple[float, float, float, float, float]:
+    from .loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix, pid_pole_placement
+
+    import numpy as np
+
+    cp, f = params.controller, params.friction
+    m = params.cylinder.mass_kg
+    kq, kh = force_constants(params)
+    tau = params.valve.spool_time_constant_s
+    taus = (tau,) if tau <= 0.0 else (0.8 * tau, 1.2 * tau)
+    d, e = cp.command_delay_s, cp.delay_error_s
+    delays = (d,) if d <= 0.0 else tuple(sorted({max(0.0, d - e), d, min(0.95 * T, d + e)}))
+    frictions = [(s0, f.sigma1_ns_per_m + f.sigma2_ns_per_m)
+                 for s0 in (f.sigma0_n_per_m, 2.0 * f.sigma0_n_per_m, 0.5 * f.sigma0_n_per_m)]
+    frictions.append((0.0, f.sigma2_ns_per_m))
+    plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
+    gm = max(1.0, cp.outer_gain_margin)
+
+    def stable(w: float) -> tuple[float, float, float, float] | None:
+        kp, ki, kd, kpf = pid_pole_placement(m, f.sigma2_ns_per_m, kq, kh, w)
+        kd, kpf = max(0.0, kd), max(0.0, kpf)
+        ctl = LinearPID(T, m, kp, ki, kd, kpf, wv)
+        for p in plants:
+            for g in (1.0, gm):
+                if np.max(np.abs(np.linalg.eigvals(pid_loop_matrix(p, ctl, g)))) >= 1.0:
+                    return None
+        return kp, ki, kd, kpf
+
+    w = min(PID_BANDWIDTH_MAX_RAD_PER_S, 0.25 * wv)
+    while w > 1.0:
+        g = stable(w)
+        if g is not None:
+            return (*g, w)
+        w *= 0.96
+    kp, ki, kd, kpf = pid_pole_placement(m, f.sigma2_ns_per_m, kq, kh, 1.0)
+    return kp, ki, max(0.0, kd), max(0.0, kpf), 1.0
 
 
 class PIDController(_Base):
@@ -824,9 +893,12 @@ class PIDController(_Base):
     kind = "pid"
 
     def __init__(self, params: SystemParams, period_s: float) -> None:
-        super().__init__(params, period_s, feasible_reference=True)
-        self.design = d = design_pid(params, period_s)
+        d = design_pid(params, period_s)
+        super().__init__(params, period_s, velocity_rad_per_s=d.velocity_rad_per_s, feasible_reference=True)
+        self.design = d
         self._kp, self._ki, self._kd, self._kff = d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kff_v_s_per_m
+        self._kpf = d.kpf_v_per_n
+        self._c = params.friction.sigma2_ns_per_m
         self._q = params.sensors.position_quantum_m
         self.reset(0.0)
 
@@ -837,6 +909,7 @@ class PIDController(_Base):
     def diagnostics(self) -> dict[str, Any]:
         d = super().diagnostics()
         d.update(kp_v_per_m=self._kp, ki_v_per_m_s=self._ki, kd_v_s_per_m=self._kd, kff_v_s_per_m=self._kff,
+                 kpf_v_per_n=self._kpf, bandwidth_rad_per_s=self.design.bandwidth_rad_per_s,
                  integral_v=self._ki * self._integral)
         return d
 
@@ -844,9 +917,10 @@ class PIDController(_Base):
         x = meas.position_m
         fg = self._ap * meas.p1_pa - self._ah * meas.p2_pa
         v = self.velocity.update(x, fg)
-        xd, vd, _ = self.prefilter.update(setpoint_m)
+        xd, vd, ad = self.prefilter.update(setpoint_m)
         e = xd - x
-        u_raw = self._kff * vd + self._kp * e + self._ki * self._integral + self._kd * (vd - v)
+        u_raw = (self._kff * vd + self._kp * e + self._ki * self._integral + self._kd * (vd - v)
+                 - self._kpf * (fg - self._m * ad - self._c * vd))
         u, sat = self._saturate(u_raw)
         if not sat and self._ki > 0.0:
             self._integral += _deadzone(e, self._q) * self.period_s
@@ -858,7 +932,7 @@ class PIDController(_Base):
             tracking_error_m=-e,
             velocity_estimate_m_per_s=v,
             hydraulic_force_n=fg,
-            force_demand_n=0.0,
+            force_demand_n=self._m * ad + self._c * vd,
             friction_estimate_n=0.0,
             z0_hat_m=0.0,
             z1_hat_m=0.0,

@@ -55,8 +55,9 @@ class Prefilter:
     With `rate_feedforward` the filter tracks a ramp without its steady lag n/p (n the
     order): when the raw setpoint moved by the same amount (within rate_tolerance) over the
     last two periods -- a ramp of slope s, as a setpoint stream sends it -- the filter's input
-    is the setpoint plus (n/p) s: xd then leads the sampled ramp by the half period the held
-    setpoint leads it (T s / 2, 5 nm at 0.01 mm/s). A linear type-2 prefilter would have to overshoot every
+    is the setpoint plus (n/p - T/2) s: xd is then on the sampled ramp at the samples (the
+    held setpoint's half-period lead T s / 2 taken out too). A linear type-2 prefilter would
+    have to overshoot every
     step (the area between a step response and its target is the velocity lag); this one
     keeps the step response of the plain filter, since a step is never two equal moves.
     """
@@ -147,9 +148,10 @@ class Prefilter:
             else:
                 d1, d0 = setpoint_m - self._sp1, self._sp1 - self._sp2
                 if d1 != 0.0 and abs(d1 - d0) <= self.rate_tolerance * abs(d1):
-                    # n/p: the continuous filter's lag. (n/p - T/2 would put xd on the ramp at
-                    # the samples; measured on the quick matrix it was one nm-level cell worse.)
-                    r = setpoint_m + self._order / self._p_now * d1 / self._dt
+                    # n/p - T/2: the continuous filter's lag less the held input's half-period
+                    # lead, so xd is on the ramp at the samples (n/p alone left xd T s / 2
+                    # ahead: 5 nm at 0.01 mm/s, which a tuned PID beat by lagging its xd).
+                    r = setpoint_m + (self._order / self._p_now - 0.5 * self._dt) * d1 / self._dt
             self._sp2, self._sp1 = self._sp1, setpoint_m
         st = self._state
         new = [sum(a * x for a, x in zip(row, st)) + b * r for row, b in zip(self._ad, self._bd)]

@@ -154,3 +154,73 @@ def stable_outer_gain(plants: list[LinearPlant], make_ctl, k_max: float, k_min: 
             return k
         k *= 0.96
     return 0.0  # none
+
+
+# --- the PID baseline (PI + velocity feedforward + D + load-pressure feedback) -----------
+
+
+@dataclass(frozen=True)
+class LinearPID:
+    """The PID baseline as discretised: u = -Kp x + Ki I - Kd v_hat - Kpf Fg (regulation,
+    reference 0), I += -x T after the command, v_hat from the extended-state observer."""
+
+    period_s: float
+    mass_kg: float
+    kp_v_per_m: float
+    ki_v_per_m_s: float
+    kd_v_s_per_m: float
+    kpf_v_per_n: float
+    velocity_rad_per_s: float
+
+
+def pid_loop_matrix(plant: LinearPlant, ctl: LinearPID, gain: float = 1.0) -> np.ndarray:
+    """One period of the PID's linearised closed loop: X = (x, v, Fg, spool, observer x, v,
+    d, integral, previous u). `gain` multiplies the command (gain margin)."""
+    T, m = ctl.period_s, plant.mass_kg
+    tau, d = plant.spool_tau_s, plant.delay_s
+    a = np.zeros((4, 4))
+    b = np.zeros((4, 1))
+    a[0, 1] = 1.0
+    a[1, 0] = -plant.stiffness_n_per_m / m
+    a[1, 1] = -plant.damping_ns_per_m / m
+    a[1, 2] = 1.0 / m
+    a[2, 1] = -plant.hydraulic_stiffness_n_per_m
+    if tau > 0.0:
+        a[2, 3] = plant.force_rate_per_v
+        a[3, 3] = -1.0 / tau
+        b[3, 0] = 1.0 / tau
+    else:
+        b[2, 0] = plant.force_rate_per_v
+        a[3, 3] = -1.0 / T
+    ar, br = zoh(a, b, T - d)
+    obs = VelocityObserver(ctl.velocity_rad_per_s, T, ctl.mass_kg)
+    phi, gam, lg = np.array(obs._phi), np.array(obs._gam), np.array(obs._gain)
+    n = 9
+    X = np.eye(n)
+    x, fg = X[0], X[2]
+    s = X[0:4]
+    est = X[4:7] + np.outer(lg, x - X[4])
+    vnow = est[1]
+    est_next = phi @ est + np.outer(gam, fg / ctl.mass_kg)
+    u = gain * (-ctl.kp_v_per_m * x + ctl.ki_v_per_m_s * X[7] - ctl.kd_v_s_per_m * vnow - ctl.kpf_v_per_n * fg)
+    if d > 0.0:
+        ad, bd = zoh(a, b, d)
+        s = ad @ s + np.outer(bd[:, 0], X[8])
+    s = ar @ s + np.outer(br[:, 0], u)
+    return np.vstack([s, est_next, X[7] - T * x, u])
+
+
+def pid_pole_placement(mass_kg: float, damping_ns_per_m: float, force_rate_per_v: float,
+                       hydraulic_stiffness_n_per_m: float, w_rad_per_s: float) -> tuple[float, float, float, float]:
+    """(Kp, Ki, Kd, Kpf) placing the four closed-loop poles of the sliding axis at -w.
+
+    Model: x' = v, m v' = Fg - c v, Fg' = Kq u - Kh v, I' = -x; u = -Kp x - Kd v - Kpf Fg + Ki I.
+    Characteristic polynomial, matched to (s + w)^4 = s^4 + 4w s^3 + 6w^2 s^2 + 4w^3 s + w^4:
+      s^4 + (c/m + Kq Kpf) s^3 + ((Kh + Kq Kd + c Kq Kpf)/m) s^2 + (Kq Kp / m) s + Kq Ki / m.
+    """
+    m, c, kq, kh, w = mass_kg, damping_ns_per_m, force_rate_per_v, hydraulic_stiffness_n_per_m, w_rad_per_s
+    kpf = (4.0 * w - c / m) / kq
+    kd = (6.0 * w * w * m - kh - c * kq * kpf) / kq
+    kp = 4.0 * w**3 * m / kq
+    ki = w**4 * m / kq
+    return kp, ki, kd, kpf

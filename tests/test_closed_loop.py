@@ -65,10 +65,15 @@ def test_low_speed_ramp(runs, sensors):
     assert comp["stick_slip_events"] == 0
 
 
-def test_pid_baseline_is_slower_than_the_compensator(runs):
-    comp, pid = runs["realistic", "compensated", "step"], runs["realistic", "pid", "step"]
-    assert math.isnan(pid["settling_time_s"]) or pid["settling_time_s"] > 3 * comp["settling_time_s"]
-    assert pid["rise_time_s"] > 2 * comp["rise_time_s"]
+@pytest.mark.parametrize("sensors", ["ideal", "realistic"])
+def test_pid_baseline_is_an_honest_one(runs, sensors):
+    # design_pid (pole placement + the cascade's robustness search) must give a PID that
+    # settles the paper's step like a tuned industrial axis controller does: the old
+    # resonance rule (Kp = 2.4 V/m) never settled in 0.5 s.
+    pid = runs[sensors, "pid", "step"]
+    assert pid["settling_time_s"] <= 0.05
+    assert pid["overshoot_pct"] <= 5.0
+    assert abs(pid["steady_state_error_m"]) < 0.005 * scenarios.STEP_AMPLITUDE_M
 
 
 def test_runs_are_deterministic_even_with_noise():

@@ -427,11 +427,97 @@ def test_prefilter_rate_feedforward_removes_the_ramp_lag_and_keeps_the_step():
         ff.update(rate * k * dt)
     target = rate * 299 * dt
     assert target - plain.xd == pytest.approx((4.0 / p - dt / 2) * rate, rel=0.01)  # the order-4 lag, held input
-    # what is left is the held input's half-period lead T rate / 2
-    assert ff.xd - target == pytest.approx(0.5 * dt * rate, rel=1e-2)
+    # the feedforward (n/p - T/2) rate also takes out the held input's half-period lead:
+    # xd is on the ramp at the samples (within 1 % of that lead)
+    assert abs(ff.xd - target) <= 0.01 * 0.5 * dt * rate
     assert ff.vd == pytest.approx(rate, rel=1e-3)
     plain, ff = Prefilter(p, dt), Prefilter(p, dt, rate_feedforward=True)
     a = [plain.update(1e-3)[0] for _ in range(100)]
     b = [ff.update(1e-3)[0] for _ in range(100)]
     assert max(abs(x - y) for x, y in zip(a, b)) == 0.0
     assert max(b) <= 1e-3 * (1.0 + 1e-9)
+
+
+# --- the PID baseline's tuning procedure (design_pid) ---------------------------------------
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(m=st.floats(10.0, 300.0), c=st.floats(0.0, 500.0), kq=st.floats(5e4, 2e6), kh=st.floats(1e4, 1e6),
+       w=st.floats(20.0, 400.0))
+def test_pid_pole_placement_puts_the_sliding_axis_poles_at_minus_w(m, c, kq, kh, w):
+    from ehs_hil.loop_design import pid_pole_placement
+
+    kp, ki, kd, kpf = pid_pole_placement(m, c, kq, kh, w)
+    # x' = v, m v' = Fg - c v, Fg' = Kq u - Kh v, I' = -x, u = -Kp x - Kd v - Kpf Fg + Ki I
+    a = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, -c / m, 1.0 / m, 0.0],
+                  [-kq * kp, -kh - kq * kd, -kq * kpf, kq * ki], [-1.0, 0.0, 0.0, 0.0]])
+    coeffs = np.poly(a)
+    assert np.allclose(coeffs, np.poly([-w] * 4), rtol=1e-6, atol=0.0)
+
+
+@pytest.mark.parametrize("sigma0, tau, delay", [(1.2e5, 0.0, 0.0), (1e7, 0.0, 0.0), (1e8, 2.5e-3, 0.0),
+                                                (1e6, 5e-3, 5e-4)])
+def test_designed_pid_is_stable_with_margin_on_the_robustness_set_and_the_next_bandwidth_is_not(sigma0, tau, delay):
+    from ehs_hil.controller import PID_BANDWIDTH_MAX_RAD_PER_S, design_pid
+    from ehs_hil.loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix, pid_pole_placement
+
+    p = P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5),
+                  valve__spool_time_constant_s=tau, controller__command_delay_s=delay)
+    d = design_pid(p, 1e-3)
+    kq, kh = force_constants(p)
+    m, f, gm = p.cylinder.mass_kg, p.friction, P.controller.outer_gain_margin
+
+    def rho(plant, kp, ki, kd, kpf, g=1.0):
+        c = LinearPID(1e-3, m, kp, ki, kd, kpf, d.velocity_rad_per_s)
+        return float(np.max(np.abs(np.linalg.eigvals(pid_loop_matrix(plant, c, g)))))
+
+    taus = (tau,) if tau == 0.0 else (0.8 * tau, 1.2 * tau)
+    e = P.controller.delay_error_s
+    delays = (delay,) if delay == 0.0 else (max(0.0, delay - e), delay, min(0.95e-3, delay + e))
+    plants = [LinearPlant(m, s0, f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, t, dd)
+              for s0 in (sigma0, 2 * sigma0, sigma0 / 2) for t in taus for dd in delays]
+    plants += [LinearPlant(m, 0.0, f.sigma2_ns_per_m, kq, kh, t, dd) for t in taus for dd in delays]
+    gains = (d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kpf_v_per_n)
+    assert all(rho(pl, *gains, g) < 1.0 for pl in plants for g in (1.0, gm))
+    assert d.kpf_v_per_n > 0.0 and d.kp_v_per_m > 0.0 and d.ki_v_per_m_s > 0.0
+    # the search took the largest bandwidth on its grid: one grid step faster fails somewhere
+    # (or the design sits at the cap)
+    w_up = d.bandwidth_rad_per_s / 0.96
+    if w_up <= min(PID_BANDWIDTH_MAX_RAD_PER_S, 0.25 * d.velocity_rad_per_s):
+        kp, ki, kd, kpf = pid_pole_placement(m, f.sigma2_ns_per_m, kq, kh, w_up)
+        up = (kp, ki, max(0.0, kd), max(0.0, kpf))
+        assert any(rho(pl, *up, g) >= 1.0 for pl in plants for g in (1.0, gm))
+
+
+def test_pi_on_position_alone_cannot_damp_the_paper_axis():
+    # why the baseline feeds back the load pressure: with Kd = Kpf = 0 no PI on a grid decays
+    # faster than ~10 rad/s on the paper's axis (stuck bristles) with the same gain margin.
+    from ehs_hil.loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix
+
+    kq, kh = force_constants(P)
+    m, f = P.cylinder.mass_kg, P.friction
+    plants = [LinearPlant(m, f.sigma0_n_per_m, f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, 0.0, 0.0),
+              LinearPlant(m, 0.0, f.sigma2_ns_per_m, kq, kh, 0.0, 0.0)]
+    best = 0.0
+    for kp in np.geomspace(0.3, 300.0, 25):
+        for wi in (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0):
+            c = LinearPID(1e-3, m, kp, kp * wi, 0.0, 0.0, 1500.0)
+            rates = []
+            for pl in plants:
+                if max(np.max(np.abs(np.linalg.eigvals(pid_loop_matrix(pl, c, g)))) for g in (1.0, 1.5)) >= 1.0:
+                    break
+                lam = np.linalg.eigvals(pid_loop_matrix(pl, c))
+                lam = lam[np.abs(lam) > 1e-12].astype(complex)
+                rates.append(-np.max(np.log(lam).real) / 1e-3)
+            else:
+                best = max(best, min(rates))
+    assert 0.0 < best < 15.0
+    # the designed PID's slowest pole on the same plants is an order of magnitude faster
+    from ehs_hil.controller import design_pid
+
+    d = design_pid(P, 1e-3)
+    c = LinearPID(1e-3, m, d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kpf_v_per_n, d.velocity_rad_per_s)
+    slow = min(-np.max(np.log(np.linalg.eigvals(pid_loop_matrix(pl, c)).astype(complex)).real) / 1e-3 for pl in plants)
+    assert slow > 10.0 * best
