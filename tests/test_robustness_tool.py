@@ -50,3 +50,19 @@ def test_one_cell_runs_and_reports_metrics_and_verdict():
     for c in cells:
         assert isinstance(c["stable"], bool) and isinstance(c["limit_cycle"], bool)
         assert "rms_tracking_error_m" in c and c["case"]["friction_sigma0_n_per_m"] == 1.2e5
+
+
+def test_random_plants_keep_a_physical_bristle_damping_ratio():
+    # sigma1 follows sigma0 and m (zeta 0.1-0.5), as the matrix's rows do; it used to stay at
+    # the paper's 759.3 N s/m, which left stiff seals a presliding mode with zeta ~ 0.006
+    from random_plants import RANGES, random_plant
+
+    lo, hi, _ = RANGES["bristle_damping_ratio"]
+    zetas = []
+    for i in range(40):
+        p = random_plant(5, i)
+        f, m = p.friction, p.cylinder.mass_kg
+        zetas.append(f.sigma1_ns_per_m / (2.0 * math.sqrt(f.sigma0_n_per_m * m)))
+    assert lo <= min(zetas) and max(zetas) <= hi and max(zetas) - min(zetas) > 0.2 * (hi - lo)
+    # drawn last: the other draws of a plant are those of the generator without it
+    assert list(RANGES)[-1] == "bristle_damping_ratio"

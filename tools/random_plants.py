@@ -6,7 +6,12 @@
 
 Ranges (issue 9): sigma0 1e5-1e8 N/m, Fc 100-1000 N, Fs/Fc 1.1-2, vs 2-30 mm/s, sigma2
 10-200 N s/m (log-uniform where the range spans a decade or more, else uniform), spool
-lag 0-5 ms, mass 20-200 kg, flow gain +-30 % of the paper's (Ksv scaled). Sensors: even
+lag 0-5 ms, mass 20-200 kg, flow gain +-30 % of the paper's (Ksv scaled), bristle damping
+ratio zeta = sigma1 / (2 sqrt(sigma0 m)) 0.1-0.5 (sigma1 from it: the paper's plant has 0.152,
+Canudas de Wit et al.'s LuGre example 0.5). Until this was drawn, sigma1 stayed at the paper's
+759.3 N s/m whatever sigma0 and m, so a stiff seal got a presliding mode with zeta down to
+0.006 (sigma0 4.2e7, 94 kg: Q about 80 at 106 Hz), which no seal has and which the robustness
+matrix (sigma1 scaled to keep 0.152) never contains. Sensors: even
 plants a 1 nm encoder (2 nm noise), odd plants a 1 um encoder (no noise: quantisation
 only); pressures 125 Pa resolution with 5 kPa noise; each plant its own sensor seed.
 Everything else is the paper's default. Prints one JSON line per plant.
@@ -35,6 +40,8 @@ RANGES = {
     "spool_time_constant_s": (0.0, 5e-3, "lin"),
     "mass_kg": (20.0, 200.0, "log"),
     "flow_gain_factor": (0.7, 1.3, "lin"),
+    # drawn last, so every earlier draw (and so every plant's other parameters) is what it was
+    "bristle_damping_ratio": (0.1, 0.5, "lin"),
 }
 
 
@@ -54,6 +61,7 @@ def random_plant(seed: int, index: int) -> SystemParams:
         friction__sigma0_n_per_m=d["sigma0_n_per_m"], friction__coulomb_n=d["coulomb_n"],
         friction__static_n=d["coulomb_n"] * d["fs_over_fc"],
         friction__stribeck_velocity_m_per_s=d["stribeck_velocity_m_per_s"],
+        friction__sigma1_ns_per_m=2.0 * d["bristle_damping_ratio"] * math.sqrt(d["sigma0_n_per_m"] * d["mass_kg"]),
         friction__sigma2_ns_per_m=d["sigma2_ns_per_m"],
         valve__spool_time_constant_s=d["spool_time_constant_s"], cylinder__mass_kg=d["mass_kg"],
         valve__ksv_m3_per_s_a=base.valve.ksv_m3_per_s_a * d["flow_gain_factor"],
@@ -66,7 +74,9 @@ def random_plant(seed: int, index: int) -> SystemParams:
 
 def describe(p: SystemParams) -> dict:
     f, v, c, s = p.friction, p.valve, p.cylinder, p.sensors
-    return {"sigma0_n_per_m": f.sigma0_n_per_m, "coulomb_n": f.coulomb_n, "static_n": f.static_n,
+    return {"sigma0_n_per_m": f.sigma0_n_per_m, "sigma1_ns_per_m": f.sigma1_ns_per_m,
+            "bristle_damping_ratio": f.sigma1_ns_per_m / (2.0 * math.sqrt(f.sigma0_n_per_m * c.mass_kg)),
+            "coulomb_n": f.coulomb_n, "static_n": f.static_n,
             "stribeck_velocity_m_per_s": f.stribeck_velocity_m_per_s, "sigma2_ns_per_m": f.sigma2_ns_per_m,
             "spool_time_constant_s": v.spool_time_constant_s, "mass_kg": c.mass_kg,
             "flow_gain_m3_per_s_v": v.flow_gain_m3_per_s_v, "encoder_m": s.position_quantum_m}
