@@ -129,9 +129,17 @@ class _Base:
         # reference_accel_fraction * Ap (ps - pt) / m (Prefilter, the move's pole latched).
         a_max = (cp.reference_accel_fraction * cyl.area_cap_m2 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa)
                  / cyl.mass_kg) if feasible_reference else 0.0
+        # ... and its force rate m * jerk within reference_jerk_fraction of the valve's
+        # authority Kq * u_sat (Kq at the rest pressures: ehs_hil.loop_design.force_constants).
+        j_max = 0.0
+        if feasible_reference and cp.reference_jerk_fraction > 0.0:
+            from .loop_design import force_constants
+
+            j_max = cp.reference_jerk_fraction * force_constants(params)[0] * val.saturation_v / cyl.mass_kg
         p = cp.prefilter_rad_per_s if prefilter_rad_per_s is None else prefilter_rad_per_s
         self.prefilter = Prefilter(p, period_s, cp.prefilter_order, a_max,
-                                   rate_feedforward=feasible_reference and cp.reference_rate_feedforward)
+                                   rate_feedforward=feasible_reference and cp.reference_rate_feedforward,
+                                   jerk_limit_m_per_s3=j_max)
         wv = cp.velocity_observer_rad_per_s if velocity_rad_per_s is None else velocity_rad_per_s
         self.velocity = VelocityObserver(wv, period_s, cyl.mass_kg)
         self._wv = float(wv)

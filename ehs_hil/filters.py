@@ -51,6 +51,8 @@ class Prefilter:
     p_move = min(p, sqrt(a_max / (c A))), A = |setpoint - xd| the distance still to go and
     c the peak acceleration of the unit-pole step response (0.131 for order 4), so the
     step's peak acceleration c p^2 A stays below a_max. Small steps and ramps keep p.
+    With `jerk_limit_m_per_s3` the same for the jerk: p_move <= (j_max / (c_j A))^(1/3),
+    c_j = 0.168 for order 4 (the force rate m * jerk the valve must deliver).
 
     With `rate_feedforward` the filter tracks a ramp without its steady lag n/p (n the
     order): when the raw setpoint moved by the same amount (within rate_tolerance) over the
@@ -64,22 +66,24 @@ class Prefilter:
 
     __slots__ = ("_ad", "_bd", "_a_last", "_gain", "_order", "_state", "xd", "vd", "ad", "jd",
                  "_p", "_dt", "_amax", "_c", "_cache", "_p_now", "_last_sp", "_rate_ff", "_sp1",
-                 "_sp2", "_fresh")
+                 "_sp2", "_fresh", "_jmax", "_cj")
 
     rate_tolerance = 0.25  # |step_k - step_k-1| <= this * |step_k|: a ramp
 
     def __init__(self, pole_rad_per_s: float, dt_s: float, order: int = 4, accel_limit_m_per_s2: float = 0.0,
-                 rate_feedforward: bool = False) -> None:
+                 rate_feedforward: bool = False, jerk_limit_m_per_s3: float = 0.0) -> None:
         if order not in (3, 4):
             raise ValueError("prefilter order must be 3 or 4")
         self._order = order
         self._p = float(pole_rad_per_s)
         self._dt = float(dt_s)
         self._amax = float(accel_limit_m_per_s2)
+        self._jmax = float(jerk_limit_m_per_s3)
         self._rate_ff = bool(rate_feedforward)
         self._cache: dict = {}
         self._set_pole(self._p)
         self._c = self._unit_peak_accel() if self._amax > 0.0 else 0.0
+        self._cj = self._unit_peak_jerk() if self._jmax > 0.0 else 0.0
         self.reset(0.0)
 
     def _set_pole(self, p: float) -> None:
@@ -111,6 +115,15 @@ class Prefilter:
             acc = np.exp(-u) * (2.0 * u - u**2) / 2.0
         return float(np.max(np.abs(acc)))
 
+    def _unit_peak_jerk(self) -> float:
+        """Peak |d3xd/dt3| of the unit step response over p^3 (order 4: 0.168; order 3: 1)."""
+        u = np.linspace(0.0, 12.0, 24001)
+        if self._order == 4:  # d2/dt2 of p^4 t^3 e^{-pt} / 6, in units of p^3
+            jerk = np.exp(-u) * (6.0 * u - 6.0 * u**2 + u**3) / 6.0
+        else:  # d/dt of p^3 (2 t - p t^2) e^{-pt} / 2
+            jerk = np.exp(-u) * (2.0 - 4.0 * u + u**2) / 2.0
+        return float(np.max(np.abs(jerk)))
+
     @property
     def pole_rad_per_s(self) -> float:
         """The pole in use (the latched move pole with an acceleration limit)."""
@@ -130,15 +143,19 @@ class Prefilter:
 
         The jerk d3xd/dt3 at that instant (setpoint still held) is left in `jd`.
         """
-        if self._amax > 0.0 and setpoint_m != self._last_sp:
+        if (self._amax > 0.0 or self._jmax > 0.0) and setpoint_m != self._last_sp:
             self._last_sp = setpoint_m
             dist = abs(setpoint_m - self._state[0])
             p = self._p
+            p_move = p
             den = self._c * dist
-            if den > 0.0:  # (a denormal distance underflows to 0 here)
+            if self._amax > 0.0 and den > 0.0:  # (a denormal distance underflows to 0 here)
                 p_move = math.sqrt(self._amax / den)
-                if p_move < p:
-                    p = float(np.round(p_move, 0)) or 1.0  # whole rad/s: a small cache
+            den = self._cj * dist
+            if self._jmax > 0.0 and den > 0.0:
+                p_move = min(p_move, (self._jmax / den) ** (1.0 / 3.0))
+            if p_move < p:
+                p = float(np.round(p_move, 0)) or 1.0  # whole rad/s: a small cache
             if p != self._p_now:
                 self._set_pole(p)
         r = setpoint_m

@@ -292,6 +292,11 @@ class ControllerParams:
     # Feasible reference (robust laws and pid): the prefilter's peak acceleration stays below
     # this fraction of Ap (ps - pt) / m (0 = off; the paper law never limits).
     reference_accel_fraction: float = 0.4
+    # ... and its peak force rate m * jerk below this fraction of the valve's force-rate
+    # authority Kq * saturation_v (Kq at the rest pressures; 0 = off). Measured on random plants
+    # of 154 and 179 kg: without it the 1 mm step saturates the valve and overshoots 14-50 %
+    # (every controller); the paper's axis is not limited by it (p would be 408 > 350 rad/s).
+    reference_jerk_fraction: float = 0.25
     # Robust laws and pid: a ramp setpoint (equal moves two periods running) is tracked
     # without the prefilter's steady lag n/p (filters.Prefilter, rate_feedforward).
     reference_rate_feedforward: bool = True
@@ -333,7 +338,7 @@ class ControllerParams:
         if not 0.0 <= self.delay_compensation <= 1.0:
             raise ParameterError("controller.delay_compensation must be in [0, 1]")
         _non_negative(self, "prefilter_k_ratio", "prefilter_k_ratio_min_spool_s", "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta",
-                      "outer_gain_margin", "reference_accel_fraction", "sliding_damping_min", "delay_error_s")
+                      "outer_gain_margin", "reference_accel_fraction", "reference_jerk_fraction", "sliding_damping_min", "delay_error_s")
         if not self.force_loop_phase_margin_deg < 90.0:
             raise ParameterError("controller.force_loop_phase_margin_deg must be in (0, 90)")
         if self.spool_lead_ratio > 1.0:

@@ -492,32 +492,68 @@ def test_designed_pid_is_stable_with_margin_on_the_robustness_set_and_the_next_b
 
 
 def test_pi_on_position_alone_cannot_damp_the_paper_axis():
-    # why the baseline feeds back the load pressure: with Kd = Kpf = 0 no PI on a grid decays
-    # faster than ~10 rad/s on the paper's axis (stuck bristles) with the same gain margin.
+    # why the baseline feeds back the load pressure: with Kd = Kpf = 0 no PI on a wide grid
+    # is stable with the gain margin on the linearised paper axis (stuck and sliding; the
+    # linear model has no valve leakage, so the sliding mode is damped by sigma2 only) or,
+    # if one were, it would decay slower than 15 rad/s; the designed PID decays faster than
+    # 100 rad/s on the same models.
+    from ehs_hil.controller import design_pid
     from ehs_hil.loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix
 
     kq, kh = force_constants(P)
     m, f = P.cylinder.mass_kg, P.friction
     plants = [LinearPlant(m, f.sigma0_n_per_m, f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, 0.0, 0.0),
               LinearPlant(m, 0.0, f.sigma2_ns_per_m, kq, kh, 0.0, 0.0)]
-    best = 0.0
-    for kp in np.geomspace(0.3, 300.0, 25):
-        for wi in (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0):
-            c = LinearPID(1e-3, m, kp, kp * wi, 0.0, 0.0, 1500.0)
-            rates = []
-            for pl in plants:
-                if max(np.max(np.abs(np.linalg.eigvals(pid_loop_matrix(pl, c, g)))) for g in (1.0, 1.5)) >= 1.0:
-                    break
-                lam = np.linalg.eigvals(pid_loop_matrix(pl, c))
-                lam = lam[np.abs(lam) > 1e-12].astype(complex)
-                rates.append(-np.max(np.log(lam).real) / 1e-3)
-            else:
-                best = max(best, min(rates))
-    assert 0.0 < best < 15.0
-    # the designed PID's slowest pole on the same plants is an order of magnitude faster
-    from ehs_hil.controller import design_pid
 
+    def slowest(c):
+        rates = []
+        for pl in plants:
+            if max(np.max(np.abs(np.linalg.eigvals(pid_loop_matrix(pl, c, g)))) for g in (1.0, 1.5)) >= 1.0:
+                return 0.0
+            lam = np.linalg.eigvals(pid_loop_matrix(pl, c))
+            lam = lam[np.abs(lam) > 1e-12].astype(complex)
+            rates.append(-np.max(np.log(lam).real) / 1e-3)
+        return min(rates)
+
+    best = max(slowest(LinearPID(1e-3, m, kp, kp * wi, 0.0, 0.0, 1500.0))
+               for kp in np.geomspace(0.3, 300.0, 25) for wi in (0.5, 1.0, 2.0, 5.0, 10.0, 20.0))
+    assert best < 15.0
     d = design_pid(P, 1e-3)
-    c = LinearPID(1e-3, m, d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kpf_v_per_n, d.velocity_rad_per_s)
-    slow = min(-np.max(np.log(np.linalg.eigvals(pid_loop_matrix(pl, c)).astype(complex)).real) / 1e-3 for pl in plants)
-    assert slow > 10.0 * best
+    assert slowest(LinearPID(1e-3, m, d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kpf_v_per_n,
+                             d.velocity_rad_per_s)) > 100.0
+
+
+@pytest.mark.parametrize("amplitude", [1e-4, 1e-3, 1e-2])
+def test_prefilter_jerk_limit_keeps_the_steps_force_rate_within_the_valves(amplitude):
+    # feasible reference: m * jerk within reference_jerk_fraction * Kq * u_sat; a move the
+    # plain filter already keeps under the limit is untouched
+    dt, p, jmax = 1e-4, 350.0, 6000.0
+    lim, plain = Prefilter(p, dt, jerk_limit_m_per_s3=jmax), Prefilter(p, dt)
+    jl, jp = [], []
+    for _ in range(4000):
+        lim.update(amplitude)
+        plain.update(amplitude)
+        jl.append(abs(lim.jd))
+        jp.append(abs(plain.jd))
+    assert max(jl) <= jmax * 1.02
+    if max(jp) <= jmax:
+        assert max(jl) == max(jp)
+    else:
+        assert lim.pole_rad_per_s < p
+    assert lim.xd == pytest.approx(amplitude, rel=0.02) and max(abs(lim.xd), 0.0) <= amplitude * (1 + 1e-9)
+
+
+def test_heavy_axis_reference_is_limited_by_the_valve_authority_and_the_paper_axis_is_not():
+    from ehs_hil.loop_design import force_constants
+
+    heavy = P.replace(cylinder__mass_kg=154.0)
+    for params, limited in ((P, False), (heavy, True)):
+        ctl = make_controller("compensated", params, 1e-3)
+        for _ in range(3):
+            ctl.update(Measurement(0.0, *params.cylinder.rest_pressures_pa()), 1e-3)
+        kq = force_constants(params)[0]
+        jmax = params.controller.reference_jerk_fraction * kq * params.valve.saturation_v / params.cylinder.mass_kg
+        assert (ctl.prefilter.pole_rad_per_s < params.controller.prefilter_rad_per_s) == limited
+        if limited:
+            cj = 0.16818
+            assert ctl.prefilter.pole_rad_per_s == pytest.approx((jmax / (cj * 1e-3)) ** (1 / 3), abs=1.0)
