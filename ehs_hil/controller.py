@@ -690,6 +690,12 @@ class AdaptiveLuGreController(_Cascade):
         self._dz2 = cp.adaptation_deadzone_quanta * self._k * self._q
         self._rho_max = self._z1_ratio() * self._h
         self._f_cap = cp.static_feedforward_fraction * f.static_n
+        # The bristle observer z0 is driven by vr = vd - c k dz(e1, w) (docs/controller.md,
+        # change 11): beyond w = band * q of error the estimate follows the motion the loop asks
+        # for, so a held breakaway force flips when the axis must go back.
+        self._vr_c = cp.bristle_correction_gain
+        # (ideal sensors, q = 0: the wire's 1 nm, so the band and the |vd| gate never vanish)
+        self._vr_band = cp.bristle_correction_band_quanta * max(self._q, 1e-9)
         self.reset(0.0)
 
 
@@ -773,7 +779,14 @@ class AdaptiveLuGreController(_Cascade):
             inj1 = min(r, self._rho_max / self.sigma1_hat) * e2a
         else:
             inj1 = 0.0
-        self.z0_hat = min(zmax, max(-zmax, fr.step_z(vd, z0, T)))
+        vr = vd
+        if self._vr_c > 0.0 and not saturated:
+            # not while saturated (like the adaptation and the integral); only once the reference has (nearly) stopped: |vd| at most the correction's speed
+            # at the band's edge, c k w (the move's transient keeps the desired-compensation form)
+            ck = self._vr_c * self._k
+            if abs(vd) <= ck * self._vr_band:
+                vr = vd - ck * _deadzone(e1, self._vr_band)
+        self.z0_hat = min(zmax, max(-zmax, fr.step_z(vr, z0, T)))
         self.z1_hat = min(zmax, max(-zmax, fr.step_z(vd, z1, T, injection=inj1)))
 
     def diagnostics(self) -> dict[str, Any]:

@@ -281,6 +281,14 @@ class ControllerParams:
     outer_gain_margin: float = 1.5
     # The bristle-force feedforward sigma0_hat z0_hat is bounded to this fraction of Fs.
     static_feedforward_fraction: float = 0.99
+    # The bristle observer z0 is driven by vr = vd - c k dz(e1, w), c = bristle_correction_gain
+    # (0 = off: vd alone, the desired-compensation form), w = bristle_correction_band_quanta
+    # encoder quanta: after an overshoot on a stiff seal the held breakaway feedforward (up to
+    # 0.99 Fs in the direction of the move) flips with the correction instead of being unwound
+    # by the integral (measured: 1e8/600 with 2.5 ms spool 19 % -> 9 %, 1e7 with 2.5 ms 0.19-0.46 s
+    # -> 0.056-0.074 s; c = 1 or w = 5 quanta made 1 um encoders hunt at 50-500 mV).
+    bristle_correction_gain: float = 0.25
+    bristle_correction_band_quanta: float = 20.0
     # Transport delay d (command_delay_s): the command gets gamma * d/(T-d) * (u - u_prev)
     # added, gamma this fraction of the exact average-opening correction (gamma = 1).
     delay_compensation: float = 0.5
@@ -338,7 +346,8 @@ class ControllerParams:
         if not 0.0 <= self.delay_compensation <= 1.0:
             raise ParameterError("controller.delay_compensation must be in [0, 1]")
         _non_negative(self, "prefilter_k_ratio", "prefilter_k_ratio_min_spool_s", "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta",
-                      "outer_gain_margin", "reference_accel_fraction", "reference_jerk_fraction", "sliding_damping_min", "delay_error_s")
+                      "outer_gain_margin", "reference_accel_fraction", "reference_jerk_fraction", "bristle_correction_gain",
+                      "bristle_correction_band_quanta", "sliding_damping_min", "delay_error_s")
         if not self.force_loop_phase_margin_deg < 90.0:
             raise ParameterError("controller.force_loop_phase_margin_deg must be in (0, 90)")
         if self.spool_lead_ratio > 1.0:

@@ -557,3 +557,56 @@ def test_heavy_axis_reference_is_limited_by_the_valve_authority_and_the_paper_ax
         if limited:
             cj = 0.16818
             assert ctl.prefilter.pole_rad_per_s == pytest.approx((jmax / (cj * 1e-3)) ** (1 / 3), abs=1.0)
+
+
+# --- change 11: the bristle observer follows the correction once the reference has stopped ---
+
+
+def _stiff(gain=None):
+    p = P.replace(friction__sigma0_n_per_m=1e8, friction__sigma1_ns_per_m=759.3 * math.sqrt(1e8 / 1.2e5),
+                  friction__coulomb_n=600.0, friction__static_n=900.0)
+    return p if gain is None else p.replace(controller__bristle_correction_gain=gain)
+
+
+def test_held_breakaway_feedforward_flips_when_the_axis_overshot_and_not_inside_the_band():
+    p = _stiff()
+    band = AdaptiveLuGreController(p, 1e-3)._vr_band
+    assert band == p.controller.bristle_correction_band_quanta * max(p.sensors.position_quantum_m, 1e-9) > 0.0
+    for e1, case in ((150e-6, "ahead"), (-150e-6, "behind"), (0.5 * band, "band"), (-0.5 * band, "band")):
+        ctl, off = AdaptiveLuGreController(p, 1e-3), AdaptiveLuGreController(_stiff(0.0), 1e-3)
+        for c in (ctl, off):
+            c.reset(0.0)
+            c.z0_hat = 0.99 * c.friction.z_bound()  # the breakaway force held after a forward move
+        z0 = ctl.z0_hat
+        for _ in range(50):  # reference at rest, the axis held at e1 (observers and adaptation)
+            for c in (ctl, off):
+                c.adapt(0.0, e1, c._k * e1, 1e-3)
+            assert abs(ctl.z0_hat) <= ctl._z_max
+        # and never while saturated
+        z_sat = ctl.z0_hat
+        ctl.adapt(0.0, -e1, -ctl._k * e1, 1e-3, saturated=True)
+        assert ctl.z0_hat == z_sat
+        # without the correction the desired-compensation observer stays frozen at rest
+        assert off.z0_hat == z0
+        if case == "ahead":  # past the target in the direction the force is held: it reverses
+            assert ctl.z0_hat < -0.5 * ctl.friction.z_bound()
+        elif case == "behind":  # keep pushing: at least the Coulomb level, same direction
+            assert ctl.z0_hat >= 0.95 * p.friction.coulomb_n / p.friction.sigma0_n_per_m
+        else:  # inside the band: the desired-compensation observer, frozen at rest
+            assert ctl.z0_hat == z0
+
+
+def test_bristle_correction_leaves_the_moving_reference_alone():
+    # while |vd| > c k w the observer is the desired-compensation one: a step's transient
+    # is the same with and without the correction until the reference has nearly stopped
+    p = _stiff()
+    rest = p.cylinder.rest_pressures_pa()
+    a, b = AdaptiveLuGreController(p, 1e-3), AdaptiveLuGreController(_stiff(0.0), 1e-3)
+    ck_w = p.controller.bristle_correction_gain * a._k * a._vr_band
+    for k in range(40):
+        x = 0.5e-3 * (1.0 - math.exp(-k / 10.0))  # a made-up measured trajectory
+        oa, ob = a.update(Measurement(x, *rest), 1e-3), b.update(Measurement(x, *rest), 1e-3)
+        if abs(a.prefilter.vd) <= ck_w:
+            break
+        assert oa.command_v == ob.command_v and a.z0_hat == b.z0_hat
+    assert k > 10
