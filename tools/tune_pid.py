@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Grid search of the PID baseline's gains on the 1 mm step (batch mode), JSON out.
 
-The PID baseline in ehs_hil/params.py comes from this search: the shortest 2 % settling
-time (ties: lower overshoot) with the sensors the wire carries.
+A cross-check of the parallel PID form without pressure feedback (pid_auto_tune = false):
+the shortest 2 % settling time (ties: lower overshoot) with realistic sensors. The
+registered baseline tunes itself per plant instead (controller.design_pid).
 
     python3 tools/tune_pid.py [--top 10]
 """
@@ -33,7 +34,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--top", type=int, default=10, help="how many of the best gain sets to print")
     args = ap.parse_args()
-    base = SystemParams(sensors=SensorParams.realistic())
+    # pid_auto_tune off: the members' pid_* gains are used as given (design_pid would ignore them)
+    base = SystemParams(sensors=SensorParams.realistic()).replace(controller__pid_auto_tune=False)
     grid = list(itertools.product(KP_V_PER_M, KI_V_PER_M_S, KD_V_S_PER_M))
     members = [base.replace(controller__pid_kp_v_per_m=kp, controller__pid_ki_v_per_m_s=ki, controller__pid_kd_v_s_per_m=kd) for kp, ki, kd in grid]
     t0 = time.perf_counter()
