@@ -36,11 +36,14 @@ def test_a_clean_result_says_clean_and_each_problem_is_named():
 
 
 def _lockstep_run(tmp_path, *extra):
+    # compensated, not pid: the tuned PID baseline (design_pid, pressure feedback) dithers the
+    # paper's soft seal by 5-6 nm through the wire's 125 Pa pressure quantum, which the
+    # 4-quanta limit-cycle rule flags (exit 3); this test is about the link summary
     group = unique_group()
     target, tlog = start_target(["-c", group], tmp_path, "--mode", "lockstep")
     try:
         proc = subprocess.run([sys.executable, "-m", "ehs_hil", "run", "-c", group, "--mode", "lockstep",
-                               "--scenario", "step", "--controller", "pid", "--duration-s", "0.3", *extra],
+                               "--scenario", "step", "--controller", "compensated", "--duration-s", "0.3", *extra],
                               capture_output=True, text=True, env=env(), cwd=ROOT, timeout=120)
     finally:
         stop_process(target)

@@ -100,7 +100,9 @@ def test_paper_numbers_are_markers_on_our_step_curves_not_text_boxes(runs):
         (peak,) = _by_gid(ax, "ours-peak")
         m = runs[("step", ctl)].metrics
         x = runs[("step", ctl)].trace["position_m"]
-        assert peak.get_ydata()[0] == pytest.approx((x.max() - x[0]) * 1e3)  # on our curve, at its top
+        t = runs[("step", ctl)].trace["time_s"]
+        shown = t - t[0] <= ax.get_xlim()[1] + 1e-9  # the panel's window (step_window_s)
+        assert peak.get_ydata()[0] == pytest.approx((x[shown].max() - x[0]) * 1e3)  # on our curve, at its top
         if m["overshoot_pct"] > 0:
             assert peak.get_ydata()[0] == pytest.approx(amp_mm * (1 + m["overshoot_pct"] / 100), rel=1e-6)
         assert _by_gid(ax, "ours-settling")
@@ -112,8 +114,10 @@ def test_step_panels_are_not_cut_while_the_pid_still_moves(runs):
     fig = paper_figure(runs)
     ax = next(ax for ax in fig.axes if ax.get_title().startswith("Fig. 1"))
     pid_settling = runs[("step", "pid")].metrics["settling_time_s"]
-    assert not pid_settling <= 0.3  # the PID still moves at 0.3 s (NaN: it never settles), the case the issue saw
+    # (the PID of issue 8 still moved at 0.3 s; design_pid's settles in 0.027 s: either way
+    # the panel must show it until it has settled, and never less than the paper's 0.3 s)
     right = ax.get_xlim()[1]
+    assert right >= 0.3 - 1e-9
     pid_line = next(ln for ln in ax.get_lines() if ln.get_label() == "position, PID")
     if np.isnan(pid_settling):  # a curve that never settles (2 %): the whole record is shown
         assert right == pytest.approx(STEP_S)
@@ -220,7 +224,10 @@ def test_step_tracking_rows_carry_information(runs):
     assert all(v < 0.5 * amp for v in mx[:2]) and len(set(mx)) == 3
     for c, v in zip(("uncompensated", "compensated", "pid"), rms):
         assert v < runs[("step", c)].metrics["rms_tracking_error_m"]
-    assert rms[1] < rms[0] < rms[2]  # the compensator follows x_d best, the P-only PID worst
+    # the compensator follows x_d better than the same cascade without compensation; the PID
+    # (pole placement with pressure feedback, change 13 of docs/controller.md) follows its
+    # x_d closest of the three on the paper's soft seal
+    assert rms[1] < rms[0] and rms[2] < rms[1]
 
 
 def test_notes_explain_each_disagreement_with_the_paper(runs):
