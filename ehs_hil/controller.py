@@ -696,6 +696,7 @@ class AdaptiveLuGreController(_Cascade):
         self._vr_c = cp.bristle_correction_gain
         # (ideal sensors, q = 0: the wire's 1 nm, so the band and the |vd| gate never vanish)
         self._vr_band = cp.bristle_correction_band_quanta * max(self._q, 1e-9)
+        self._vr_settle = max(1, int(round(0.02 / self.period_s)))  # 20 ms in the band: settled
         self.reset(0.0)
 
 
@@ -716,6 +717,7 @@ class AdaptiveLuGreController(_Cascade):
         self.z0_hat = 0.0
         self.z1_hat = 0.0
         self.sigma0_hat, self.sigma1_hat, self.beta_hat = self._nominal
+        self._vr_armed, self._vr_inside = False, 0
 
     def _z0(self) -> float:
         return self.z0_hat
@@ -780,12 +782,25 @@ class AdaptiveLuGreController(_Cascade):
         else:
             inj1 = 0.0
         vr = vd
-        if self._vr_c > 0.0 and not saturated:
-            # not while saturated (like the adaptation and the integral); only once the reference has (nearly) stopped: |vd| at most the correction's speed
-            # at the band's edge, c k w (the move's transient keeps the desired-compensation form)
+        if self._vr_c > 0.0:
+            # Only once the reference has (nearly) stopped, |vd| <= c k w (a move's transient and
+            # ramps keep the desired-compensation form), never while saturated, and once per
+            # move: the first time the axis is inside the band it is disarmed until the
+            # reference moves again (measured: left armed at rest, it dithered 4-37 nm).
             ck = self._vr_c * self._k
-            if abs(vd) <= ck * self._vr_band:
-                vr = vd - ck * _deadzone(e1, self._vr_band)
+            if abs(vd) > ck * self._vr_band:
+                self._vr_armed, self._vr_inside = True, 0
+            elif self._vr_armed and not saturated:
+                if -self._vr_band <= e1 <= self._vr_band:
+                    # disarmed once the axis has stayed in the band for a settle time (an
+                    # overshoot passes through it in a few periods)
+                    self._vr_inside += 1
+                    if self._vr_inside >= self._vr_settle:
+                        self._vr_armed = False
+                else:
+                    self._vr_inside = 0
+                    vr = vd - ck * _deadzone(e1, self._vr_band)
+
         self.z0_hat = min(zmax, max(-zmax, fr.step_z(vr, z0, T)))
         self.z1_hat = min(zmax, max(-zmax, fr.step_z(vd, z1, T, injection=inj1)))
 

@@ -283,11 +283,13 @@ class ControllerParams:
     static_feedforward_fraction: float = 0.99
     # The bristle observer z0 is driven by vr = vd - c k dz(e1, w), c = bristle_correction_gain
     # (0 = off: vd alone, the desired-compensation form), w = bristle_correction_band_quanta
-    # encoder quanta: after an overshoot on a stiff seal the held breakaway feedforward (up to
-    # 0.99 Fs in the direction of the move) flips with the correction instead of being unwound
-    # by the integral (measured: 1e8/600 with 2.5 ms spool 19 % -> 9 %, 1e7 with 2.5 ms 0.19-0.46 s
-    # -> 0.056-0.074 s; c = 1 or w = 5 quanta made 1 um encoders hunt at 50-500 mV).
-    bristle_correction_gain: float = 0.25
+    # encoder quanta, once the reference has stopped and until the axis has stayed 20 ms in the
+    # band: after an overshoot on a stiff seal the held breakaway feedforward (up to 0.99 Fs in
+    # the direction of the move) flips with the correction instead of being unwound by the
+    # integral (docs/controller.md, change 11). c = 0.25 was faster on the spool cells but made
+    # Fc, Fs +30 % on 1e8/600 a 220 um limit cycle; left armed at rest it dithered 4-37 nm;
+    # c = 1 or w = 5 quanta made 1 um encoders hunt at 50-500 mV.
+    bristle_correction_gain: float = 0.1
     bristle_correction_band_quanta: float = 20.0
     # Transport delay d (command_delay_s): the command gets gamma * d/(T-d) * (u - u_prev)
     # added, gamma this fraction of the exact average-opening correction (gamma = 1).

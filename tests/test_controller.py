@@ -577,6 +577,8 @@ def test_held_breakaway_feedforward_flips_when_the_axis_overshot_and_not_inside_
         for c in (ctl, off):
             c.reset(0.0)
             c.z0_hat = 0.99 * c.friction.z_bound()  # the breakaway force held after a forward move
+            c.adapt(1e-3, 0.0, 0.0, 1e-3)  # the move (|vd| > c k w) arms the correction
+            c.z0_hat = 0.99 * c.friction.z_bound()
         z0 = ctl.z0_hat
         for _ in range(50):  # reference at rest, the axis held at e1 (observers and adaptation)
             for c in (ctl, off):
@@ -592,7 +594,11 @@ def test_held_breakaway_feedforward_flips_when_the_axis_overshot_and_not_inside_
             assert ctl.z0_hat < -0.5 * ctl.friction.z_bound()
         elif case == "behind":  # keep pushing: at least the Coulomb level, same direction
             assert ctl.z0_hat >= 0.95 * p.friction.coulomb_n / p.friction.sigma0_n_per_m
-        else:  # inside the band: the desired-compensation observer, frozen at rest
+        else:  # inside the band: the desired-compensation observer, frozen at rest, and the
+            # correction disarmed after 20 ms there: a later excursion leaves z0 alone
+            assert ctl.z0_hat == z0 and not ctl._vr_armed
+            for _ in range(20):
+                ctl.adapt(0.0, 150e-6, ctl._k * 150e-6, 1e-3)
             assert ctl.z0_hat == z0
 
 
