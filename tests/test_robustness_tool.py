@@ -66,3 +66,18 @@ def test_random_plants_keep_a_physical_bristle_damping_ratio():
     assert lo <= min(zetas) and max(zetas) <= hi and max(zetas) - min(zetas) > 0.2 * (hi - lo)
     # drawn last: the other draws of a plant are those of the generator without it
     assert list(RANGES)[-1] == "bristle_damping_ratio"
+
+
+def test_merged_matrices_take_each_controllers_cells_from_the_last_run_that_has_it():
+    def cell(ctl, stable):
+        return {"controller": ctl, "case": {"name": "nominal"}, "scenario": "step 1 mm", "stable": stable,
+                "limit_cycle": not stable}
+
+    old = {"controllers": ["a", "b"], "source": {"commit": "old"}, "cells": [cell("a", False), cell("b", True)]}
+    new = {"controllers": ["a"], "source": {"commit": "new"}, "cells": [cell("a", True)]}
+    doc = R.merge_matrices([old, new], ["old.json", "new.json"])
+    assert doc["controllers"] == ["a", "b"]
+    assert [(c["controller"], c["stable"]) for c in doc["cells"]] == [("a", True), ("b", True)]
+    assert doc["summary"]["a"]["stable"] == 1 and doc["summary"]["b"]["stable"] == 1
+    assert doc["merged_from"]["a"]["file"] == "new.json" and doc["merged_from"]["b"]["source"] == {"commit": "old"}
+    assert R.merge_matrices([old]) is old

@@ -482,6 +482,26 @@ def markdown(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def merge_matrices(docs: list[dict], names: list[str] | None = None) -> dict:
+    """One matrix from several runs: per controller, the cells of the last run that has it.
+    The summary is recomputed; `merged_from` says which run (file, commit) each controller's
+    cells come from."""
+    if len(docs) == 1:
+        return docs[0]
+    names = names or [f"run {i}" for i in range(len(docs))]
+    owner: dict[str, int] = {}
+    for i, d in enumerate(docs):
+        for c in d.get("controllers") or sorted({cell["controller"] for cell in d["cells"]}):
+            owner[c] = i
+    controllers = list(owner)
+    cells = [cell for c in controllers for cell in docs[owner[c]]["cells"] if cell["controller"] == c]
+    out = dict(docs[0])
+    out.update(controllers=controllers, cells=cells, summary=summarise(cells, controllers),
+               merged_from={c: {"file": names[owner[c]], "source": docs[owner[c]].get("source"),
+                                "started_utc": docs[owner[c]].get("started_utc")} for c in controllers})
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog=__doc__.split("\n\n", 1)[1])
@@ -492,11 +512,16 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--controller", action="append", help="only this controller (repeatable; default: all registered)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    ap.add_argument("--from", dest="from_json", metavar="IN.json",
-                    help="do not run: render --png / --markdown from a matrix written earlier")
+    ap.add_argument("--from", dest="from_json", metavar="IN.json", action="append",
+                    help="do not run: render --png / --markdown (and --json) from a matrix written earlier; "
+                         "repeated, the files are merged controller by controller (a later file's cells of a "
+                         "controller replace the earlier ones: rerun one controller, keep the others)")
     args = ap.parse_args(argv)
     if args.from_json:
-        doc = json.loads(Path(args.from_json).read_text())
+        doc = merge_matrices([json.loads(Path(f).read_text()) for f in args.from_json], args.from_json)
+        if args.json and len(args.from_json) > 1:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(json_safe(doc), indent=1) + "\n")
         if args.png:
             plot_heatmap(doc, args.png)
         if args.markdown:
