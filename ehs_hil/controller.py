@@ -935,6 +935,7 @@ class PIDController(_Base):
         self._kp, self._ki, self._kd, self._kff = d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kff_v_s_per_m
         self._kpf = d.kpf_v_per_n
         self._c = params.friction.sigma2_ns_per_m
+        self._fq = (self._ap + self._ah) * params.sensors.pressure_quantum_pa
         self._q = params.sensors.position_quantum_m
         self.reset(0.0)
 
@@ -955,8 +956,10 @@ class PIDController(_Base):
         v = self.velocity.update(x, fg)
         xd, vd, ad = self.prefilter.update(setpoint_m)
         e = xd - x
+        # the pressure feedback ignores the force the pressure quantum cannot resolve (a flip
+        # of one pressure reading is (Ap + Ah) q_p: at 125 Pa it dithered the paper's seal 5 nm)
         u_raw = (self._kff * vd + self._kp * e + self._ki * self._integral + self._kd * (vd - v)
-                 - self._kpf * (fg - self._m * ad - self._c * vd))
+                 - self._kpf * _deadzone(fg - self._m * ad - self._c * vd, self._fq))
         u, sat = self._saturate(u_raw)
         if not sat and self._ki > 0.0:
             self._integral += _deadzone(e, self._q) * self.period_s

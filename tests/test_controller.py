@@ -616,3 +616,17 @@ def test_bristle_correction_leaves_the_moving_reference_alone():
             break
         assert oa.command_v == ob.command_v and a.z0_hat == b.z0_hat
     assert k > 10
+
+
+def test_pid_pressure_feedback_ignores_a_flip_of_one_pressure_reading():
+    # the wire's 125 Pa quantum: a one-count change of p1 must not move the command through
+    # Kpf (it dithered the paper's seal by 5 nm), a real force change must
+    p = P.replace(sensors__pressure_quantum_pa=125.0)
+    p1, p2 = p.cylinder.rest_pressures_pa()
+    outs = []
+    for dp in (0.0, 125.0, 2000.0):
+        pid = make_controller("pid", p, 1e-3)
+        pid.reset(0.0)
+        outs.append(pid.update(Measurement(0.0, p1 + dp, p2), 0.0).command_v)
+    assert outs[1] == outs[0]
+    assert outs[2] < outs[0] - 1e-3  # more force pushing forward: the feedback backs off

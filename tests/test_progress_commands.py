@@ -80,6 +80,9 @@ def test_run_and_decode_show_a_bar(tmp_path):
     try:
         status, out, tty = _on_a_terminal(["run", "-c", group, "--mode", "lockstep", "--scenario", "ramp",
                                            "--duration-s", "1.5", "--controller", "pid",
+                                           # the tuned PID's ramp dithers 5-6 nm on the 1 nm wire,
+                                           # which the 4-quanta rule flags (exit 3): not this test's subject
+                                           "--allow-poor-quality",
                                            "--log", str(tmp_path / "run.log")])
     finally:
         stop_process(target)
