@@ -14,7 +14,7 @@ derives the laws, lists every design rule and gives the equations as implemented
     compensated    robust dual-observer adaptive LuGre compensator (AdaptiveLuGreController)
     uncompensated  the same cascade with integral action, no friction compensation
     static_ff      the same cascade with static Coulomb+Stribeck+viscous feedforward
-    pid            PI + velocity feedforward (+ D on the velocity estimate), gains by rule
+    pid            PID + velocity feedforward + load-pressure feedback, gains by pole placement
     paper          the paper's law as first implemented here (PaperAdaptiveLuGreController)
 """
 
@@ -922,9 +922,10 @@ def _pid_gains(params: SystemParams, T: float, wv: float) -> tuple[float, float,
 
 
 class PIDController(_Base):
-    """Baseline (c): PI + velocity feedforward on the position error, in volts; optional D
-    on the velocity estimate. Gains by design_pid. Integral with conditional anti-windup
-    (frozen while saturated) and clamped to the command range."""
+    """Baseline (c): PID on the position error (D on the velocity estimate) + velocity
+    feedforward + load-pressure feedback, in volts. Gains by design_pid (pole placement per
+    plant). Integral with conditional anti-windup (frozen while saturated) and clamped to the
+    command range."""
 
     kind = "pid"
 
@@ -995,7 +996,7 @@ register_controller("uncompensated", "baseline a: the same cascade with integral
 register_controller("static_ff", "baseline b: the same cascade plus static Coulomb+Stribeck+viscous feedforward")(
     lambda params, period_s: StaticFrictionController(params, period_s)
 )
-register_controller("pid", "baseline c: PI + velocity feedforward, gains by the hydraulic-resonance rule")(
+register_controller("pid", "baseline c: PID + velocity feedforward + load-pressure feedback, gains by pole placement per plant")(
     lambda params, period_s: PIDController(params, period_s)
 )
 register_controller("paper", "the paper's law as first implemented (exact valve inversion, unit injections)")(
