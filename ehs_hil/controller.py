@@ -14,7 +14,7 @@ derives the laws, lists every design rule and gives the equations as implemented
     compensated    robust dual-observer adaptive LuGre compensator (AdaptiveLuGreController)
     uncompensated  the same cascade with integral action, no friction compensation
     static_ff      the same cascade with static Coulomb+Stribeck+viscous feedforward
-    pid            PI + velocity feedforward (+ D on the velocity estimate), gains by rule
+    pid            PID + velocity feedforward + load-pressure feedback, gains by pole placement
     paper          the paper's law as first implemented here (PaperAdaptiveLuGreController)
 """
 
@@ -129,9 +129,17 @@ class _Base:
         # reference_accel_fraction * Ap (ps - pt) / m (Prefilter, the move's pole latched).
         a_max = (cp.reference_accel_fraction * cyl.area_cap_m2 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa)
                  / cyl.mass_kg) if feasible_reference else 0.0
+        # ... and its force rate m * jerk within reference_jerk_fraction of the valve's
+        # authority Kq * u_sat (Kq at the rest pressures: ehs_hil.loop_design.force_constants).
+        j_max = 0.0
+        if feasible_reference and cp.reference_jerk_fraction > 0.0:
+            from .loop_design import force_constants
+
+            j_max = cp.reference_jerk_fraction * force_constants(params)[0] * val.saturation_v / cyl.mass_kg
         p = cp.prefilter_rad_per_s if prefilter_rad_per_s is None else prefilter_rad_per_s
         self.prefilter = Prefilter(p, period_s, cp.prefilter_order, a_max,
-                                   rate_feedforward=feasible_reference and cp.reference_rate_feedforward)
+                                   rate_feedforward=feasible_reference and cp.reference_rate_feedforward,
+                                   jerk_limit_m_per_s3=j_max)
         wv = cp.velocity_observer_rad_per_s if velocity_rad_per_s is None else velocity_rad_per_s
         self.velocity = VelocityObserver(wv, period_s, cyl.mass_kg)
         self._wv = float(wv)
@@ -682,6 +690,13 @@ class AdaptiveLuGreController(_Cascade):
         self._dz2 = cp.adaptation_deadzone_quanta * self._k * self._q
         self._rho_max = self._z1_ratio() * self._h
         self._f_cap = cp.static_feedforward_fraction * f.static_n
+        # The bristle observer z0 is driven by vr = vd - c k dz(e1, w) (docs/controller.md,
+        # change 11): beyond w = band * q of error the estimate follows the motion the loop asks
+        # for, so a held breakaway force flips when the axis must go back.
+        self._vr_c = cp.bristle_correction_gain
+        # (ideal sensors, q = 0: the wire's 1 nm, so the band and the |vd| gate never vanish)
+        self._vr_band = cp.bristle_correction_band_quanta * max(self._q, 1e-9)
+        self._vr_settle = max(1, int(round(0.02 / self.period_s)))  # 20 ms in the band: settled
         self.reset(0.0)
 
 
@@ -702,6 +717,7 @@ class AdaptiveLuGreController(_Cascade):
         self.z0_hat = 0.0
         self.z1_hat = 0.0
         self.sigma0_hat, self.sigma1_hat, self.beta_hat = self._nominal
+        self._vr_armed, self._vr_inside = False, 0
 
     def _z0(self) -> float:
         return self.z0_hat
@@ -765,7 +781,27 @@ class AdaptiveLuGreController(_Cascade):
             inj1 = min(r, self._rho_max / self.sigma1_hat) * e2a
         else:
             inj1 = 0.0
-        self.z0_hat = min(zmax, max(-zmax, fr.step_z(vd, z0, T)))
+        vr = vd
+        if self._vr_c > 0.0:
+            # Only once the reference has (nearly) stopped, |vd| <= c k w (a move's transient and
+            # ramps keep the desired-compensation form), never while saturated, and once per
+            # move: the first time the axis is inside the band it is disarmed until the
+            # reference moves again (measured: left armed at rest, it dithered 4-37 nm).
+            ck = self._vr_c * self._k
+            if abs(vd) > ck * self._vr_band:
+                self._vr_armed, self._vr_inside = True, 0
+            elif self._vr_armed and not saturated:
+                if -self._vr_band <= e1 <= self._vr_band:
+                    # disarmed once the axis has stayed in the band for a settle time (an
+                    # overshoot passes through it in a few periods)
+                    self._vr_inside += 1
+                    if self._vr_inside >= self._vr_settle:
+                        self._vr_armed = False
+                else:
+                    self._vr_inside = 0
+                    vr = vd - ck * _deadzone(e1, self._vr_band)
+
+        self.z0_hat = min(zmax, max(-zmax, fr.step_z(vr, z0, T)))
         self.z1_hat = min(zmax, max(-zmax, fr.step_z(vd, z1, T, injection=inj1)))
 
     def diagnostics(self) -> dict[str, Any]:
@@ -784,19 +820,45 @@ class PIDDesign:
     velocity_gain_m_per_s_v: float
     hydraulic_rad_per_s: float
     hydraulic_damping: float
+    kpf_v_per_n: float = 0.0  # load-pressure (force) feedback
+    bandwidth_rad_per_s: float = 0.0  # the placed quadruple pole (0: not placed)
+    velocity_rad_per_s: float = 0.0  # velocity observer bandwidth
+
+
+def _pid_velocity_bandwidth(params: SystemParams) -> float:
+    """The velocity observer of the PID: the cascade's encoder rule (docs/controller.md)."""
+    cp = params.controller
+    wv = cp.velocity_observer_rad_per_s
+    q = params.sensors.position_quantum_m
+    if q > cp.velocity_reference_quantum_m:
+        wv *= math.sqrt(cp.velocity_reference_quantum_m / q)
+    return wv
 
 
 def design_pid(params: SystemParams, period_s: float) -> PIDDesign:
-    """PI + velocity feedforward by the classic rule for a valve-controlled cylinder.
+    """PID + velocity feedforward + load-pressure feedback, tuned per plant (docs/controller.md).
 
-    The valve makes the axis a velocity source, Kv = Ksv Ka / Ap sqrt(2 (ps - p1_rest)/ps)
-    (m/s per V, unloaded steady motion), behind the
-    hydraulic resonance wh = sqrt(Kh/m), Kh = beta (Ap^2/V1 + Ah^2/V2), damping
-    zeta_h = Kce/Ap sqrt(beta m / Vt) (+ viscous). The position loop Kv Kp/s has a gain
-    margin of 2 zeta_h wh / (Kv Kp) against that resonance: Kp = zeta_h wh / Kv
-    (gain margin 2). Integral zero a decade below the velocity-loop crossover; velocity
-    feedforward 1/Kv; no D (it excites the resonance), unless pid_auto_tune = false,
-    when the pid_* gains of the file are used as they are.
+    The valve makes the sliding axis a velocity source, Kv = Ksv Ka / Ap sqrt(2 (ps - p1_rest)/ps)
+    (m/s per V), behind the hydraulic resonance wh = sqrt(Kh/m), Kh = beta (Ap^2/V1 + Ah^2/V2),
+    damping zeta_h = Kce/Ap sqrt(beta m / Vt) (+ viscous): 7 Hz and 0.12 on the paper's axis.
+    A PI on position alone cannot damp that mode: the classic gain-margin rule Kp = zeta_h wh / Kv
+    gives a 5 rad/s loop that never settles a 1 mm step in 0.5 s, and the same sampled-data
+    search as below, with Kd = Kpf = 0, finds no PI that decays faster than about 9 rad/s.
+    So the baseline feeds back the load pressure as well (what industrial hydraulic axis
+    controllers call pressure or damping feedback):
+
+      u = Kff vd + Kp e + Ki int(e) + Kd (vd - v_hat) - Kpf (Fg - m ad - sigma2 vd)
+
+    1. Pole placement on the linear sliding axis (loop_design.pid_pole_placement): all four
+       poles at -w.
+    2. w: the largest on the grid w_max 0.96^i for which the linearised sampled-data loop
+       (loop_design.pid_loop_matrix: hold, observer, spool, delay) is stable with gain margin
+       outer_gain_margin on the cascade's robustness set (bristles stuck with sigma0 x1, x2, /2,
+       or sliding; spool +-20 %; modelled delay +- delay_error_s): the PID is held to the same
+       robustness as the cascade.
+    3. Velocity observer sized for the encoder (the cascade's rule), velocity feedforward 1/Kv.
+
+    pid_auto_tune = false: the file's pid_* gains as they are (no pressure feedback).
     """
     cyl, val, cp = params.cylinder, params.valve, params.controller
     # Velocity per volt in steady unloaded motion: the orifice law's gain is matched at a
@@ -809,24 +871,72 @@ def design_pid(params: SystemParams, period_s: float) -> PIDDesign:
     wh = math.sqrt(kh / cyl.mass_kg)
     zeta = val.kce_m3_per_s_pa / ap * math.sqrt(cyl.bulk_modulus_pa * cyl.mass_kg / cyl.total_volume_m3)
     zeta += params.friction.sigma2_ns_per_m / (2.0 * math.sqrt(kh * cyl.mass_kg))
+    wv = _pid_velocity_bandwidth(params)
     if not cp.pid_auto_tune:
-        return PIDDesign(cp.pid_kp_v_per_m, cp.pid_ki_v_per_m_s, cp.pid_kd_v_s_per_m, 1.0 / kv, kv, wh, zeta)
-    kp = zeta * wh / kv
-    wc = kv * kp
-    return PIDDesign(kp, kp * wc / 10.0, 0.0, 1.0 / kv, kv, wh, zeta)
+        return PIDDesign(cp.pid_kp_v_per_m, cp.pid_ki_v_per_m_s, cp.pid_kd_v_s_per_m, 1.0 / kv, kv, wh, zeta,
+                         0.0, 0.0, wv)
+    kp, ki, kd, kpf, w = _pid_gains(params, float(period_s), wv)
+    return PIDDesign(kp, ki, kd, 1.0 / kv, kv, wh, zeta, kpf, w, wv)
+
+
+PID_BANDWIDTH_MAX_RAD_PER_S = 400.0
+
+
+@functools.lru_cache(maxsize=256)
+def _pid_gains(params: SystemParams, T: float, wv: float) -> tuple[float, float, float, float, float]:
+    from .loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix, pid_pole_placement
+
+    import numpy as np
+
+    cp, f = params.controller, params.friction
+    m = params.cylinder.mass_kg
+    kq, kh = force_constants(params)
+    tau = params.valve.spool_time_constant_s
+    taus = (tau,) if tau <= 0.0 else (0.8 * tau, 1.2 * tau)
+    d, e = cp.command_delay_s, cp.delay_error_s
+    delays = (d,) if d <= 0.0 else tuple(sorted({max(0.0, d - e), d, min(0.95 * T, d + e)}))
+    frictions = [(s0, f.sigma1_ns_per_m + f.sigma2_ns_per_m)
+                 for s0 in (f.sigma0_n_per_m, 2.0 * f.sigma0_n_per_m, 0.5 * f.sigma0_n_per_m)]
+    frictions.append((0.0, f.sigma2_ns_per_m))
+    plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
+    gm = max(1.0, cp.outer_gain_margin)
+
+    def stable(w: float) -> tuple[float, float, float, float] | None:
+        kp, ki, kd, kpf = pid_pole_placement(m, f.sigma2_ns_per_m, kq, kh, w)
+        kd, kpf = max(0.0, kd), max(0.0, kpf)
+        ctl = LinearPID(T, m, kp, ki, kd, kpf, wv)
+        for p in plants:
+            for g in (1.0, gm):
+                if np.max(np.abs(np.linalg.eigvals(pid_loop_matrix(p, ctl, g)))) >= 1.0:
+                    return None
+        return kp, ki, kd, kpf
+
+    w = min(PID_BANDWIDTH_MAX_RAD_PER_S, 0.25 * wv)
+    while w > 1.0:
+        g = stable(w)
+        if g is not None:
+            return (*g, w)
+        w *= 0.96
+    kp, ki, kd, kpf = pid_pole_placement(m, f.sigma2_ns_per_m, kq, kh, 1.0)
+    return kp, ki, max(0.0, kd), max(0.0, kpf), 1.0
 
 
 class PIDController(_Base):
-    """Baseline (c): PI + velocity feedforward on the position error, in volts; optional D
-    on the velocity estimate. Gains by design_pid. Integral with conditional anti-windup
-    (frozen while saturated) and clamped to the command range."""
+    """Baseline (c): PID on the position error (D on the velocity estimate) + velocity
+    feedforward + load-pressure feedback, in volts. Gains by design_pid (pole placement per
+    plant). Integral with conditional anti-windup (frozen while saturated) and clamped to the
+    command range."""
 
     kind = "pid"
 
     def __init__(self, params: SystemParams, period_s: float) -> None:
-        super().__init__(params, period_s, feasible_reference=True)
-        self.design = d = design_pid(params, period_s)
+        d = design_pid(params, period_s)
+        super().__init__(params, period_s, velocity_rad_per_s=d.velocity_rad_per_s, feasible_reference=True)
+        self.design = d
         self._kp, self._ki, self._kd, self._kff = d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kff_v_s_per_m
+        self._kpf = d.kpf_v_per_n
+        self._c = params.friction.sigma2_ns_per_m
+        self._fq = (self._ap + self._ah) * params.sensors.pressure_quantum_pa
         self._q = params.sensors.position_quantum_m
         self.reset(0.0)
 
@@ -837,6 +947,7 @@ class PIDController(_Base):
     def diagnostics(self) -> dict[str, Any]:
         d = super().diagnostics()
         d.update(kp_v_per_m=self._kp, ki_v_per_m_s=self._ki, kd_v_s_per_m=self._kd, kff_v_s_per_m=self._kff,
+                 kpf_v_per_n=self._kpf, bandwidth_rad_per_s=self.design.bandwidth_rad_per_s,
                  integral_v=self._ki * self._integral)
         return d
 
@@ -844,9 +955,12 @@ class PIDController(_Base):
         x = meas.position_m
         fg = self._ap * meas.p1_pa - self._ah * meas.p2_pa
         v = self.velocity.update(x, fg)
-        xd, vd, _ = self.prefilter.update(setpoint_m)
+        xd, vd, ad = self.prefilter.update(setpoint_m)
         e = xd - x
-        u_raw = self._kff * vd + self._kp * e + self._ki * self._integral + self._kd * (vd - v)
+        # the pressure feedback ignores the force the pressure quantum cannot resolve (a flip
+        # of one pressure reading is (Ap + Ah) q_p: at 125 Pa it dithered the paper's seal 5 nm)
+        u_raw = (self._kff * vd + self._kp * e + self._ki * self._integral + self._kd * (vd - v)
+                 - self._kpf * _deadzone(fg - self._m * ad - self._c * vd, self._fq))
         u, sat = self._saturate(u_raw)
         if not sat and self._ki > 0.0:
             self._integral += _deadzone(e, self._q) * self.period_s
@@ -858,7 +972,7 @@ class PIDController(_Base):
             tracking_error_m=-e,
             velocity_estimate_m_per_s=v,
             hydraulic_force_n=fg,
-            force_demand_n=0.0,
+            force_demand_n=self._m * ad + self._c * vd,
             friction_estimate_n=0.0,
             z0_hat_m=0.0,
             z1_hat_m=0.0,
@@ -882,7 +996,7 @@ register_controller("uncompensated", "baseline a: the same cascade with integral
 register_controller("static_ff", "baseline b: the same cascade plus static Coulomb+Stribeck+viscous feedforward")(
     lambda params, period_s: StaticFrictionController(params, period_s)
 )
-register_controller("pid", "baseline c: PI + velocity feedforward, gains by the hydraulic-resonance rule")(
+register_controller("pid", "baseline c: PID + velocity feedforward + load-pressure feedback, gains by pole placement per plant")(
     lambda params, period_s: PIDController(params, period_s)
 )
 register_controller("paper", "the paper's law as first implemented (exact valve inversion, unit injections)")(

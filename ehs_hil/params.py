@@ -293,6 +293,16 @@ class ControllerParams:
     outer_gain_margin: float = 1.5
     # The bristle-force feedforward sigma0_hat z0_hat is bounded to this fraction of Fs.
     static_feedforward_fraction: float = 0.99
+    # The bristle observer z0 is driven by vr = vd - c k dz(e1, w), c = bristle_correction_gain
+    # (0 = off: vd alone, the desired-compensation form), w = bristle_correction_band_quanta
+    # encoder quanta, once the reference has stopped and until the axis has stayed 20 ms in the
+    # band: after an overshoot on a stiff seal the held breakaway feedforward (up to 0.99 Fs in
+    # the direction of the move) flips with the correction instead of being unwound by the
+    # integral (docs/controller.md, change 11). c = 0.25 was faster on the spool cells but made
+    # Fc, Fs +30 % on 1e8/600 a 220 um limit cycle; left armed at rest it dithered 4-37 nm;
+    # c = 1 or w = 5 quanta made 1 um encoders hunt at 50-500 mV.
+    bristle_correction_gain: float = 0.1
+    bristle_correction_band_quanta: float = 20.0
     # Transport delay d (command_delay_s): the command gets gamma * d/(T-d) * (u - u_prev)
     # added, gamma this fraction of the exact average-opening correction (gamma = 1).
     delay_compensation: float = 0.5
@@ -304,6 +314,11 @@ class ControllerParams:
     # Feasible reference (robust laws and pid): the prefilter's peak acceleration stays below
     # this fraction of Ap (ps - pt) / m (0 = off; the paper law never limits).
     reference_accel_fraction: float = 0.4
+    # ... and its peak force rate m * jerk below this fraction of the valve's force-rate
+    # authority Kq * saturation_v (Kq at the rest pressures; 0 = off). Measured on random plants
+    # of 154 and 179 kg: without it the 1 mm step saturates the valve and overshoots 14-50 %
+    # (every controller); the paper's axis is not limited by it (p would be 408 > 350 rad/s).
+    reference_jerk_fraction: float = 0.25
     # Robust laws and pid: a ramp setpoint (equal moves two periods running) is tracked
     # without the prefilter's steady lag n/p (filters.Prefilter, rate_feedforward).
     reference_rate_feedforward: bool = True
@@ -345,7 +360,8 @@ class ControllerParams:
         if not 0.0 <= self.delay_compensation <= 1.0:
             raise ParameterError("controller.delay_compensation must be in [0, 1]")
         _non_negative(self, "prefilter_k_ratio", "prefilter_k_ratio_min_spool_s", "integral_zero_ratio", "adaptation_leak_per_s", "adaptation_deadzone_quanta",
-                      "outer_gain_margin", "reference_accel_fraction", "sliding_damping_min", "delay_error_s")
+                      "outer_gain_margin", "reference_accel_fraction", "reference_jerk_fraction", "bristle_correction_gain",
+                      "bristle_correction_band_quanta", "sliding_damping_min", "delay_error_s")
         if not self.force_loop_phase_margin_deg < 90.0:
             raise ParameterError("controller.force_loop_phase_margin_deg must be in (0, 90)")
         if self.spool_lead_ratio > 1.0:

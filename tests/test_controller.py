@@ -427,11 +427,206 @@ def test_prefilter_rate_feedforward_removes_the_ramp_lag_and_keeps_the_step():
         ff.update(rate * k * dt)
     target = rate * 299 * dt
     assert target - plain.xd == pytest.approx((4.0 / p - dt / 2) * rate, rel=0.01)  # the order-4 lag, held input
-    # what is left is the held input's half-period lead T rate / 2
-    assert ff.xd - target == pytest.approx(0.5 * dt * rate, rel=1e-2)
+    # the feedforward (n/p - T/2) rate also takes out the held input's half-period lead:
+    # xd is on the ramp at the samples (within 1 % of that lead)
+    assert abs(ff.xd - target) <= 0.01 * 0.5 * dt * rate
     assert ff.vd == pytest.approx(rate, rel=1e-3)
     plain, ff = Prefilter(p, dt), Prefilter(p, dt, rate_feedforward=True)
     a = [plain.update(1e-3)[0] for _ in range(100)]
     b = [ff.update(1e-3)[0] for _ in range(100)]
     assert max(abs(x - y) for x, y in zip(a, b)) == 0.0
     assert max(b) <= 1e-3 * (1.0 + 1e-9)
+
+
+# --- the PID baseline's tuning procedure (design_pid) ---------------------------------------
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(m=st.floats(10.0, 300.0), c=st.floats(0.0, 500.0), kq=st.floats(5e4, 2e6), kh=st.floats(1e4, 1e6),
+       w=st.floats(20.0, 400.0))
+def test_pid_pole_placement_puts_the_sliding_axis_poles_at_minus_w(m, c, kq, kh, w):
+    from ehs_hil.loop_design import pid_pole_placement
+
+    kp, ki, kd, kpf = pid_pole_placement(m, c, kq, kh, w)
+    # x' = v, m v' = Fg - c v, Fg' = Kq u - Kh v, I' = -x, u = -Kp x - Kd v - Kpf Fg + Ki I
+    a = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, -c / m, 1.0 / m, 0.0],
+                  [-kq * kp, -kh - kq * kd, -kq * kpf, kq * ki], [-1.0, 0.0, 0.0, 0.0]])
+    coeffs = np.poly(a)
+    assert np.allclose(coeffs, np.poly([-w] * 4), rtol=1e-6, atol=0.0)
+
+
+@pytest.mark.parametrize("sigma0, tau, delay", [(1.2e5, 0.0, 0.0), (1e7, 0.0, 0.0), (1e8, 2.5e-3, 0.0),
+                                                (1e6, 5e-3, 5e-4)])
+def test_designed_pid_is_stable_with_margin_on_the_robustness_set_and_the_next_bandwidth_is_not(sigma0, tau, delay):
+    from ehs_hil.controller import PID_BANDWIDTH_MAX_RAD_PER_S, design_pid
+    from ehs_hil.loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix, pid_pole_placement
+
+    p = P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5),
+                  valve__spool_time_constant_s=tau, controller__command_delay_s=delay)
+    d = design_pid(p, 1e-3)
+    kq, kh = force_constants(p)
+    m, f, gm = p.cylinder.mass_kg, p.friction, P.controller.outer_gain_margin
+
+    def rho(plant, kp, ki, kd, kpf, g=1.0):
+        c = LinearPID(1e-3, m, kp, ki, kd, kpf, d.velocity_rad_per_s)
+        return float(np.max(np.abs(np.linalg.eigvals(pid_loop_matrix(plant, c, g)))))
+
+    taus = (tau,) if tau == 0.0 else (0.8 * tau, 1.2 * tau)
+    e = P.controller.delay_error_s
+    delays = (delay,) if delay == 0.0 else (max(0.0, delay - e), delay, min(0.95e-3, delay + e))
+    plants = [LinearPlant(m, s0, f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, t, dd)
+              for s0 in (sigma0, 2 * sigma0, sigma0 / 2) for t in taus for dd in delays]
+    plants += [LinearPlant(m, 0.0, f.sigma2_ns_per_m, kq, kh, t, dd) for t in taus for dd in delays]
+    gains = (d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kpf_v_per_n)
+    assert all(rho(pl, *gains, g) < 1.0 for pl in plants for g in (1.0, gm))
+    assert d.kpf_v_per_n > 0.0 and d.kp_v_per_m > 0.0 and d.ki_v_per_m_s > 0.0
+    # the search took the largest bandwidth on its grid: one grid step faster fails somewhere
+    # (or the design sits at the cap)
+    w_up = d.bandwidth_rad_per_s / 0.96
+    if w_up <= min(PID_BANDWIDTH_MAX_RAD_PER_S, 0.25 * d.velocity_rad_per_s):
+        kp, ki, kd, kpf = pid_pole_placement(m, f.sigma2_ns_per_m, kq, kh, w_up)
+        up = (kp, ki, max(0.0, kd), max(0.0, kpf))
+        assert any(rho(pl, *up, g) >= 1.0 for pl in plants for g in (1.0, gm))
+
+
+def test_pi_on_position_alone_cannot_damp_the_paper_axis():
+    # why the baseline feeds back the load pressure: with Kd = Kpf = 0 no PI on a wide grid
+    # is stable with the gain margin on the linearised paper axis (stuck and sliding; the
+    # linear model has no valve leakage, so the sliding mode is damped by sigma2 only) or,
+    # if one were, it would decay slower than 15 rad/s; the designed PID decays faster than
+    # 100 rad/s on the same models.
+    from ehs_hil.controller import design_pid
+    from ehs_hil.loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix
+
+    kq, kh = force_constants(P)
+    m, f = P.cylinder.mass_kg, P.friction
+    plants = [LinearPlant(m, f.sigma0_n_per_m, f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, 0.0, 0.0),
+              LinearPlant(m, 0.0, f.sigma2_ns_per_m, kq, kh, 0.0, 0.0)]
+
+    def slowest(c):
+        rates = []
+        for pl in plants:
+            if max(np.max(np.abs(np.linalg.eigvals(pid_loop_matrix(pl, c, g)))) for g in (1.0, 1.5)) >= 1.0:
+                return 0.0
+            lam = np.linalg.eigvals(pid_loop_matrix(pl, c))
+            lam = lam[np.abs(lam) > 1e-12].astype(complex)
+            rates.append(-np.max(np.log(lam).real) / 1e-3)
+        return min(rates)
+
+    best = max(slowest(LinearPID(1e-3, m, kp, kp * wi, 0.0, 0.0, 1500.0))
+               for kp in np.geomspace(0.3, 300.0, 25) for wi in (0.5, 1.0, 2.0, 5.0, 10.0, 20.0))
+    assert best < 15.0
+    d = design_pid(P, 1e-3)
+    assert slowest(LinearPID(1e-3, m, d.kp_v_per_m, d.ki_v_per_m_s, d.kd_v_s_per_m, d.kpf_v_per_n,
+                             d.velocity_rad_per_s)) > 100.0
+
+
+@pytest.mark.parametrize("amplitude", [1e-4, 1e-3, 1e-2])
+def test_prefilter_jerk_limit_keeps_the_steps_force_rate_within_the_valves(amplitude):
+    # feasible reference: m * jerk within reference_jerk_fraction * Kq * u_sat; a move the
+    # plain filter already keeps under the limit is untouched
+    dt, p, jmax = 1e-4, 350.0, 6000.0
+    lim, plain = Prefilter(p, dt, jerk_limit_m_per_s3=jmax), Prefilter(p, dt)
+    jl, jp = [], []
+    for _ in range(4000):
+        lim.update(amplitude)
+        plain.update(amplitude)
+        jl.append(abs(lim.jd))
+        jp.append(abs(plain.jd))
+    assert max(jl) <= jmax * 1.02
+    if max(jp) <= jmax:
+        assert max(jl) == max(jp)
+    else:
+        assert lim.pole_rad_per_s < p
+    assert lim.xd == pytest.approx(amplitude, rel=0.02) and max(abs(lim.xd), 0.0) <= amplitude * (1 + 1e-9)
+
+
+def test_heavy_axis_reference_is_limited_by_the_valve_authority_and_the_paper_axis_is_not():
+    from ehs_hil.loop_design import force_constants
+
+    heavy = P.replace(cylinder__mass_kg=154.0)
+    for params, limited in ((P, False), (heavy, True)):
+        ctl = make_controller("compensated", params, 1e-3)
+        for _ in range(3):
+            ctl.update(Measurement(0.0, *params.cylinder.rest_pressures_pa()), 1e-3)
+        kq = force_constants(params)[0]
+        jmax = params.controller.reference_jerk_fraction * kq * params.valve.saturation_v / params.cylinder.mass_kg
+        assert (ctl.prefilter.pole_rad_per_s < params.controller.prefilter_rad_per_s) == limited
+        if limited:
+            cj = 0.16818
+            assert ctl.prefilter.pole_rad_per_s == pytest.approx((jmax / (cj * 1e-3)) ** (1 / 3), abs=1.0)
+
+
+# --- change 11: the bristle observer follows the correction once the reference has stopped ---
+
+
+def _stiff(gain=None):
+    p = P.replace(friction__sigma0_n_per_m=1e8, friction__sigma1_ns_per_m=759.3 * math.sqrt(1e8 / 1.2e5),
+                  friction__coulomb_n=600.0, friction__static_n=900.0)
+    return p if gain is None else p.replace(controller__bristle_correction_gain=gain)
+
+
+def test_held_breakaway_feedforward_flips_when_the_axis_overshot_and_not_inside_the_band():
+    p = _stiff()
+    band = AdaptiveLuGreController(p, 1e-3)._vr_band
+    assert band == p.controller.bristle_correction_band_quanta * max(p.sensors.position_quantum_m, 1e-9) > 0.0
+    for e1, case in ((150e-6, "ahead"), (-150e-6, "behind"), (0.5 * band, "band"), (-0.5 * band, "band")):
+        ctl, off = AdaptiveLuGreController(p, 1e-3), AdaptiveLuGreController(_stiff(0.0), 1e-3)
+        for c in (ctl, off):
+            c.reset(0.0)
+            c.z0_hat = 0.99 * c.friction.z_bound()  # the breakaway force held after a forward move
+            c.adapt(1e-3, 0.0, 0.0, 1e-3)  # the move (|vd| > c k w) arms the correction
+            c.z0_hat = 0.99 * c.friction.z_bound()
+        z0 = ctl.z0_hat
+        for _ in range(50):  # reference at rest, the axis held at e1 (observers and adaptation)
+            for c in (ctl, off):
+                c.adapt(0.0, e1, c._k * e1, 1e-3)
+            assert abs(ctl.z0_hat) <= ctl._z_max
+        # and never while saturated
+        z_sat = ctl.z0_hat
+        ctl.adapt(0.0, -e1, -ctl._k * e1, 1e-3, saturated=True)
+        assert ctl.z0_hat == z_sat
+        # without the correction the desired-compensation observer stays frozen at rest
+        assert off.z0_hat == z0
+        if case == "ahead":  # past the target in the direction the force is held: it reverses
+            assert ctl.z0_hat < -0.5 * ctl.friction.z_bound()
+        elif case == "behind":  # keep pushing: at least the Coulomb level, same direction
+            assert ctl.z0_hat >= 0.95 * p.friction.coulomb_n / p.friction.sigma0_n_per_m
+        else:  # inside the band: the desired-compensation observer, frozen at rest, and the
+            # correction disarmed after 20 ms there: a later excursion leaves z0 alone
+            assert ctl.z0_hat == z0 and not ctl._vr_armed
+            for _ in range(20):
+                ctl.adapt(0.0, 150e-6, ctl._k * 150e-6, 1e-3)
+            assert ctl.z0_hat == z0
+
+
+def test_bristle_correction_leaves_the_moving_reference_alone():
+    # while |vd| > c k w the observer is the desired-compensation one: a step's transient
+    # is the same with and without the correction until the reference has nearly stopped
+    p = _stiff()
+    rest = p.cylinder.rest_pressures_pa()
+    a, b = AdaptiveLuGreController(p, 1e-3), AdaptiveLuGreController(_stiff(0.0), 1e-3)
+    ck_w = p.controller.bristle_correction_gain * a._k * a._vr_band
+    for k in range(40):
+        x = 0.5e-3 * (1.0 - math.exp(-k / 10.0))  # a made-up measured trajectory
+        oa, ob = a.update(Measurement(x, *rest), 1e-3), b.update(Measurement(x, *rest), 1e-3)
+        if abs(a.prefilter.vd) <= ck_w:
+            break
+        assert oa.command_v == ob.command_v and a.z0_hat == b.z0_hat
+    assert k > 10
+
+
+def test_pid_pressure_feedback_ignores_a_flip_of_one_pressure_reading():
+    # the wire's 125 Pa quantum: a one-count change of p1 must not move the command through
+    # Kpf (it dithered the paper's seal by 5 nm), a real force change must
+    p = P.replace(sensors__pressure_quantum_pa=125.0)
+    p1, p2 = p.cylinder.rest_pressures_pa()
+    outs = []
+    for dp in (0.0, 125.0, 2000.0):
+        pid = make_controller("pid", p, 1e-3)
+        pid.reset(0.0)
+        outs.append(pid.update(Measurement(0.0, p1 + dp, p2), 0.0).command_v)
+    assert outs[1] == outs[0]
+    assert outs[2] < outs[0] - 1e-3  # more force pushing forward: the feedback backs off

@@ -50,3 +50,34 @@ def test_one_cell_runs_and_reports_metrics_and_verdict():
     for c in cells:
         assert isinstance(c["stable"], bool) and isinstance(c["limit_cycle"], bool)
         assert "rms_tracking_error_m" in c and c["case"]["friction_sigma0_n_per_m"] == 1.2e5
+
+
+def test_random_plants_keep_a_physical_bristle_damping_ratio():
+    # sigma1 follows sigma0 and m (zeta 0.1-0.5), as the matrix's rows do; it used to stay at
+    # the paper's 759.3 N s/m, which left stiff seals a presliding mode with zeta ~ 0.006
+    from random_plants import RANGES, random_plant
+
+    lo, hi, _ = RANGES["bristle_damping_ratio"]
+    zetas = []
+    for i in range(40):
+        p = random_plant(5, i)
+        f, m = p.friction, p.cylinder.mass_kg
+        zetas.append(f.sigma1_ns_per_m / (2.0 * math.sqrt(f.sigma0_n_per_m * m)))
+    assert lo <= min(zetas) and max(zetas) <= hi and max(zetas) - min(zetas) > 0.2 * (hi - lo)
+    # drawn last: the other draws of a plant are those of the generator without it
+    assert list(RANGES)[-1] == "bristle_damping_ratio"
+
+
+def test_merged_matrices_take_each_controllers_cells_from_the_last_run_that_has_it():
+    def cell(ctl, stable):
+        return {"controller": ctl, "case": {"name": "nominal"}, "scenario": "step 1 mm", "stable": stable,
+                "limit_cycle": not stable}
+
+    old = {"controllers": ["a", "b"], "source": {"commit": "old"}, "cells": [cell("a", False), cell("b", True)]}
+    new = {"controllers": ["a"], "source": {"commit": "new"}, "cells": [cell("a", True)]}
+    doc = R.merge_matrices([old, new], ["old.json", "new.json"])
+    assert doc["controllers"] == ["a", "b"]
+    assert [(c["controller"], c["stable"]) for c in doc["cells"]] == [("a", True), ("b", True)]
+    assert doc["summary"]["a"]["stable"] == 1 and doc["summary"]["b"]["stable"] == 1
+    assert doc["merged_from"]["a"]["file"] == "new.json" and doc["merged_from"]["b"]["source"] == {"commit": "old"}
+    assert R.merge_matrices([old]) is old
