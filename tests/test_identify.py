@@ -295,6 +295,21 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
     assert live.read_text() == refit.read_text()
     load_params(live)  # `run --params` / `simulate --params` read it (accuracy: the in-process tests)
     assert "experiment 5 of 5" in proc.stderr  # progress, one line per experiment off a terminal
+    # `plot` and `report` take the identification log (its sidecar names it): the traces, the fits
+    from ehs_hil.cli.main import main as cli_main
+
+    png = tmp_path / "traces.png"
+    assert cli_main(["plot", str(log), "-o", str(png), "-q"]) == 0
+    assert png.stat().st_size > 10_000
+    rep = tmp_path / "rep"
+    assert cli_main(["report", str(log), "--out", str(rep), "-q"]) == 0
+    md = (rep / "report.md").read_text()
+    assert "| Coulomb friction Fc |" in md and "stribeck.png" in md and (rep / "stribeck.png").exists()
+    # two identification logs: one directory each; beside a run's result: refused (exit 2), nothing written
+    assert cli_main(["report", str(log), str(log), "--out", str(tmp_path / "rep2"), "-q"]) == 0
+    assert (tmp_path / "rep2" / "identify" / "report.md").exists()
+    assert cli_main(["report", str(log), str(tmp_path / "run.json"), "--out", str(tmp_path / "rep3"), "-q"]) == 2
+    assert not (tmp_path / "rep3").exists()
 
 
 def test_random_plant_files_round_trip_through_the_loader(tmp_path):

@@ -408,7 +408,17 @@ def _cmd(args: argparse.Namespace) -> int:
         if sim_opts:
             raise CliError(f"{', '.join(sim_opts)} only apply when report runs the simulations itself (no RESULT files)")
         from ..logdecode import LogError, is_log_file, result_from_log
+        from . import identify as _identify
 
+        ident = [p for p in args.results if is_log_file(p) and _identify.is_identify_log(p)]
+        if ident:  # `ehs-hil identify --log` logs: the fits' report, one directory each
+            if len(ident) != len(args.results):
+                raise CliError("an identification log cannot be compared with runs: report it on its own "
+                               f"({', '.join(ident)})")
+            for p in ident:
+                d = out_dir if len(ident) == 1 else out_dir / Path(p).stem
+                _identify.report_log(p, d, dbc=args.dbc, quiet=args.quiet)
+            return 0
         results = []
         for path in args.results:
             try:

@@ -151,3 +151,39 @@ def write_plots(rec: Recording, fit: IdentifyFit, params: SystemParams, out_dir:
     plt.close(fig)
     names.append("residuals.png")
     return names
+
+
+def plot_traces(rec: Recording, path: str | Path, title: str = "") -> str:
+    """The experiment traces of an identification run (`ehs-hil plot` of an identify log):
+    position, speed, valve command and hydraulic force against time, each experiment
+    shaded and named."""
+    plt = _plt()
+    T = rec.period_s
+    t = np.arange(rec.n) * T
+    x = rec.position_m
+    v = np.concatenate([[0.0], np.diff(x) / T])
+    k = max(1, int(round(0.01 / T)))  # 10 ms moving mean: the speed readable through stick-slip
+    v = np.convolve(v, np.ones(k) / k, mode="same")
+    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    exp_of_sample = np.array([rec.experiment_of_segment[s] for s in rec.segment]) if rec.n else np.zeros(0, int)
+    for ax, y, label in ((axes[0], x * 1e3, "position from start (mm)"), (axes[1], v * 1e3, "speed, 10 ms mean (mm/s)"),
+                         (axes[2], rec.command_v * 1e3, "valve command (mV)"),
+                         (axes[3], rec.p1_pa * 1e-5, "p1 (bar)")):
+        ax.plot(t, y, lw=0.6)
+        ax.set_ylabel(label, fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axes[3].plot(t, rec.p2_pa * 1e-5, lw=0.6, label="p2 (bar)")
+    axes[3].legend(fontsize=7, loc="upper right")
+    for e in sorted(set(exp_of_sample.tolist())):
+        idx = np.flatnonzero(exp_of_sample == e)
+        for ax in axes:
+            ax.axvspan(t[idx[0]], t[idx[-1]], color=("C1" if e % 2 else "C2"), alpha=0.08)
+        axes[0].text(t[idx[0]], 1.0, f" {e + 1}", transform=axes[0].get_xaxis_transform(), fontsize=8, va="top")
+    axes[3].set_xlabel("time (s)")
+    fig.suptitle(title or (f"identification run: {rec.n * T:.1f} s, stroke {x.min() * 1e3:+.1f} .. {x.max() * 1e3:+.1f} mm"
+                           + (f", ABORTED: {rec.aborted}" if rec.aborted else "")), fontsize=9)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
