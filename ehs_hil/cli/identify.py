@@ -22,6 +22,7 @@ from pathlib import Path
 
 from ..transport import add_bus_arguments
 from .main import CliError
+from .run import add_realtime_arguments
 
 
 def _limits(args: argparse.Namespace):
@@ -188,7 +189,7 @@ def _live(args, params, plan, lines) -> int:
     from ..recording import RecorderError
     from ..session import SessionLimits
     from ..transport import TransportError, bus_kwargs_from_args
-    from .run import execute_run
+    from .run import execute_run, set_realtime_priority
 
     n_exp = len(plan.experiments)
     bar = Progress(plan.n_samples, "identify", quiet=args.quiet)
@@ -203,17 +204,28 @@ def _live(args, params, plan, lines) -> int:
 
     if not args.quiet:
         print(lines[0], file=sys.stderr)
-    limits = SessionLimits(connect_timeout_s=args.connect_timeout_s)
+    for opt in ("sensor_timeout_cycles", "status_timeout_cycles"):
+        if getattr(args, opt) < 1:
+            raise CliError(f"--{opt.replace('_', '-')} must be >= 1, got {getattr(args, opt)}")
+    limits = SessionLimits(connect_timeout_s=args.connect_timeout_s, sensor_timeout_cycles=args.sensor_timeout_cycles,
+                           status_timeout_cycles=args.status_timeout_cycles)
     session = IdentifySession(params, plan, args.mode, Codec(args.dbc), limits, on_experiment=on_experiment,
                               on_progress=bar.update)
+    # real time as `run` does it: SCHED_FIFO and pinning before the loop, the same spin
+    warning = set_realtime_priority(args.rt_priority, args.cpu)
+    if warning:
+        print(f"ehs-hil identify: warning: {warning}", file=sys.stderr)
     try:
         with bar:
             saved = execute_run(session, params, bus_kwargs_from_args(args), log_path=args.log,
-                                params_file=args.params)
+                                params_file=args.params, spin_s=args.spin_us * 1e-6)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
-    del saved, n_exp
+    del n_exp
     rec = session.controller.recording()
+    stall = (saved.extra.get("host_stall") or {}) if session.fault is not None else {}
+    if stall.get("named_host_stall"):
+        print(f"ehs-hil identify: {stall['text']}", file=sys.stderr)
     if session.fault is not None or session.stop_signal is not None:
         what = session.fault.message if session.fault is not None else f"stopped by {session.stop_signal}"
         print(f"ehs-hil identify: {what}; the valve went to null and the drive to DISABLE; no parameter file "
@@ -264,6 +276,12 @@ def register(subparsers) -> None:
                         "presliding cycle): checks a setup end to end, too short to identify well")
     p.add_argument("--connect-timeout-s", type=float, default=5.0, metavar="S",
                    help="give up when no DriveStatus arrives within S seconds (default 5)")
+    p.add_argument("--sensor-timeout-cycles", type=int, default=3, metavar="N",
+                   help="real time: FAULT SENSOR_TIMEOUT after N periods without a valid sensor sample (default 3, "
+                        "as `run`)")
+    p.add_argument("--status-timeout-cycles", type=int, default=3, metavar="N",
+                   help="real time: FAULT STATUS_TIMEOUT after N DriveStatus cycles without one (default 3)")
+    add_realtime_arguments(p)
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc)")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=_cmd)

@@ -349,11 +349,13 @@ def stribeck_points(rec: Recording) -> list[StribeckPoint]:
         if idx.size < 20:
             continue
         last = idx[int(0.75 * idx.size):]
+        k = max(2, int(0.01 / T))
+        if last.size <= 2 * k:  # a segment cut short (the run aborted in it)
+            continue
         x = rec.position_m
         dur = (last[-1] - last[0]) * T
         v_mean = (x[last[-1]] - x[last[0]]) / dur
         # mean acceleration over the window from the speeds of its first and last 10 ms
-        k = max(2, int(0.01 / T))
         v0 = (x[last[0] + k] - x[last[0]]) / (k * T)
         v1 = (x[last[-1]] - x[last[-1] - k]) / (k * T)
         pts.append(StribeckPoint(float(v_mean), float(np.mean(fg[last])), float(np.std(fg[last])),
@@ -454,20 +456,16 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
             cand = solve(alt)
             if cand.cost < sol.cost:
                 sol = cand
-    th = sol.x
     # residuals are low-passed at FILTER_HZ of a block rate fs_block: independent samples
     # come at about 2 * FILTER_HZ
     eff = min(1.0, 2 * FILTER_HZ / fs_block)
-    ci = _ci(sol.jac, sol.fun, len(th), eff_ratio=eff)
+    ci = _ci(sol.jac, sol.fun, len(sol.x), eff_ratio=eff)
+    cov = _cov(sol.jac, sol.fun, len(sol.x), eff)
+    th = sol.x
     m, fc, dfs, vs, s2, ls0, s1, load = th
     s0 = 10.0**ls0
     s0_ci = s0 * (10.0 ** ci[5] - 1.0)
     # Fs = Fc + dFs: its CI from the covariance of (fc, dfs)
-    jac = np.asarray(sol.jac)
-    res = sol.fun
-    n = res.size
-    s2_res = float(np.sum(res**2)) / max(1, n - len(th)) / eff
-    cov = np.linalg.pinv(jac.T @ jac) * s2_res
     tr = np.array([[1, 0, 0, 0], [1, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
     cov4 = tr @ cov[1:5, 1:5] @ tr.T  # (Fc, Fs, vs, sigma2)
     fs_ci = Z95 * math.sqrt(max(cov4[1, 1], 0.0))
@@ -480,6 +478,12 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
         sigma0_n_per_m=Estimate(s0, s0_ci), sigma1_ns_per_m=Estimate(s1, ci[6]), load_n=Estimate(load, ci[7]),
         covariance=cov4, points=tuple(pts), rms_residual_n=float(np.sqrt(np.mean(filt[use] ** 2))),
         residual_n=filt, residual_t_s=t)
+
+
+def _cov(jac, res, p: int, eff: float) -> np.ndarray:
+    jac = np.asarray(jac, dtype=float)
+    s2_res = float(np.sum(res**2)) / max(1, res.size - p) / eff
+    return np.linalg.pinv(jac.T @ jac) * s2_res
 
 
 def _degenerate(th, lo) -> bool:
