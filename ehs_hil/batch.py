@@ -280,6 +280,11 @@ class BatchPaperController(_BatchBase):
         self._z_max = _col([c._z_max for c in scalar])
         self._neg_z_max = -self._z_max
         fr = [c.friction for c in scalar]
+        if any(f.k_neg != 1.0 for f in fr):  # not modelled here: refuse, never ignore
+            from .params import ParameterError
+
+            raise ParameterError("the batch controller models symmetric friction only "
+                                 "(friction.negative_direction_factor = 1)")
         self._fc = _col([f.fc for f in fr])
         self._dfs = _col([f.fs - f.fc for f in fr])
         self._fs0 = _col([f.sigma0 for f in fr])

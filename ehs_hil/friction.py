@@ -5,7 +5,8 @@ take and return plain floats (hot loops); `*_array` variants accept numpy arrays
 
     dz/dt = v - (|v| / g(v)) z
     Ff    = sigma0 z + sigma1 dz/dt + sigma2 v
-    sigma0 g(v) = Fc + (Fs - Fc) exp(-(v/vs)^2)
+    sigma0 g(v) = Fc + (Fs - Fc) exp(-(v/vs)^2)     (times k_neg for v < 0:
+                                                     friction.negative_direction_factor)
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from .params import FrictionParams
 class LuGre:
     """LuGre model with fixed parameters. Pure: state z is passed in, never stored."""
 
-    __slots__ = ("sigma0", "sigma1", "sigma2", "fc", "fs", "vs", "_inv_vs2")
+    __slots__ = ("sigma0", "sigma1", "sigma2", "fc", "fs", "vs", "k_neg", "_inv_vs2")
 
     def __init__(self, p: FrictionParams) -> None:
         self.sigma0 = p.sigma0_n_per_m
@@ -29,11 +30,13 @@ class LuGre:
         self.fc = p.coulomb_n
         self.fs = p.static_n
         self.vs = p.stribeck_velocity_m_per_s
+        self.k_neg = p.negative_direction_factor
         self._inv_vs2 = 1.0 / (self.vs * self.vs)
 
     def g(self, v: float) -> float:
         """g(v) in metres: the steady-state bristle deflection at velocity v."""
-        return (self.fc + (self.fs - self.fc) * math.exp(-v * v * self._inv_vs2)) / self.sigma0
+        g = (self.fc + (self.fs - self.fc) * math.exp(-v * v * self._inv_vs2)) / self.sigma0
+        return g * self.k_neg if v < 0.0 else g
 
     def rate(self, v: float) -> float:
         """|v| / g(v), 1/s: the bristle relaxation rate."""
@@ -52,8 +55,9 @@ class LuGre:
         return self.sigma0 * self.g(v) * s + self.sigma2 * v
 
     def z_bound(self) -> float:
-        """|z| <= Fs/sigma0 holds for all time when it holds initially."""
-        return self.fs / self.sigma0
+        """|z| <= Fs/sigma0 (times the larger direction factor) holds for all time when it
+        holds initially."""
+        return self.fs * max(1.0, self.k_neg) / self.sigma0
 
     def step_z(self, v: float, z: float, dt: float, injection: float = 0.0) -> float:
         """Exact update of dz/dt = v - r z + injection over dt with v, r held constant.
@@ -71,7 +75,8 @@ class LuGre:
 
     # --- vectorised ---
     def g_array(self, v: np.ndarray) -> np.ndarray:
-        return (self.fc + (self.fs - self.fc) * np.exp(-v * v * self._inv_vs2)) / self.sigma0
+        g = (self.fc + (self.fs - self.fc) * np.exp(-v * v * self._inv_vs2)) / self.sigma0
+        return np.where(v < 0.0, g * self.k_neg, g)
 
     def steady_state_force_array(self, v: np.ndarray) -> np.ndarray:
         v = np.asarray(v, dtype=float)

@@ -36,9 +36,14 @@ class FrictionParams:
     # cylinder of this size (docs/parameters.md); Fs > Fc gives the Stribeck dip.
     coulomb_n: float = 300.0
     static_n: float = 450.0
+    # Not in the paper: seals rarely rub the same both ways (rod side against cap side).
+    # In the negative direction (v < 0) the friction levels are this times Fc and Fs
+    # (g(v) scaled; vs and sigma2 are shared); 1 = symmetric, the paper's model.
+    # `ehs-hil identify` fits it (docs/identify.md).
+    negative_direction_factor: float = 1.0
 
     def _check(self) -> None:
-        _positive(self, "sigma0_n_per_m", "sigma1_ns_per_m", "stribeck_velocity_m_per_s")
+        _positive(self, "sigma0_n_per_m", "sigma1_ns_per_m", "stribeck_velocity_m_per_s", "negative_direction_factor")
         _non_negative(self, "sigma2_ns_per_m", "coulomb_n")
         if self.static_n < self.coulomb_n:
             raise ParameterError("friction.static_n must be >= friction.coulomb_n (Fs >= Fc)")

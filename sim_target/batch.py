@@ -100,6 +100,11 @@ class BatchPlant:
         cyl = [p.cylinder for p in params_list]
         val = [p.valve for p in params_list]
         fr = [p.friction for p in params_list]
+        if any(f.negative_direction_factor != 1.0 for f in fr):  # not modelled here: refuse, never ignore
+            from ehs_hil.params import ParameterError
+
+            raise ParameterError("the batch plant models symmetric friction only "
+                                 "(friction.negative_direction_factor = 1); use sim_target.plant.CylinderPlant")
         sen = [p.sensors for p in params_list]
         # Per-member constants, computed exactly as CylinderPlant.__init__ computes them.
         self._m_inv = _col([1.0 / c.mass_kg for c in cyl])

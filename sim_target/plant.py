@@ -108,7 +108,8 @@ class CylinderPlant:
         self._lam_dt_accurate = _RK4_ACCURATE_LAMBDA_DT * scale
         self._lam_p = self._beta / min(self._v10, self._v20) * self._cv * 1.25 * self._inv_sqrt_lam
         self._lam_fixed = fixed_rate_per_s(params)
-        self._relax_per_v = f.sigma0 / f.fc  # |v|/g(v) <= |v| sigma0/Fc
+        self._k_neg = f.k_neg  # per-direction friction levels (FrictionParams.negative_direction_factor)
+        self._relax_per_v = f.sigma0 / (f.fc * min(1.0, f.k_neg))  # |v|/g(v) <= |v| sigma0/(Fc min(1, k_neg))
         s = params.sensors
         self._qx, self._qp = s.position_quantum_m, s.pressure_quantum_pa
         self._nx, self._np = s.position_noise_std_m, s.pressure_noise_std_pa
@@ -170,6 +171,8 @@ class CylinderPlant:
         dp2 = beta / v2 * (-q2 + self._ah * v + leak)
         # LuGre friction (inlined friction.LuGre.force for speed; same formula).
         g = (self._fc + self._dfs * math.exp(-v * v * self._inv_vs2)) / self._s0
+        if v < 0.0:
+            g *= self._k_neg
         dz = v - abs(v) / g * z
         ff = self._s0 * z + self._s1 * dz + self._s2 * v
         fg = self._ap * p1 - self._ah * p2

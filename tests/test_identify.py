@@ -66,14 +66,41 @@ def test_vectorised_orifice_law_equals_the_shared_one():
     assert np.allclose(_rsqrt_vec(dp, 1e4), expect, rtol=1e-12)
 
 
-def test_lugre_blocks_reach_the_stribeck_curve_in_steady_sliding():
-    f = FrictionParams(sigma0_n_per_m=1e6, coulomb_n=200.0, static_n=300.0, stribeck_velocity_m_per_s=0.005)
+@pytest.mark.parametrize("k_neg", [1.0, 0.7])
+def test_lugre_blocks_reach_the_stribeck_curve_in_steady_sliding(k_neg):
+    f = FrictionParams(sigma0_n_per_m=1e6, coulomb_n=200.0, static_n=300.0, stribeck_velocity_m_per_s=0.005,
+                       negative_direction_factor=k_neg)
     lug = LuGre(f)
-    for v in (1e-4, 3e-3, 0.05, -0.02):
+    for v in (1e-4, 3e-3, 0.05, -0.02, -1e-4):
         n = int(20 * f.static_n / f.sigma0_n_per_m / abs(v) / 1e-3)  # 20 presliding lengths of travel
         out = lugre_blocks(np.full(n, v), 1e-3, f.sigma0_n_per_m, f.sigma1_ns_per_m, f.sigma2_ns_per_m,
-                           f.coulomb_n, f.static_n, f.stribeck_velocity_m_per_s)
+                           f.coulomb_n, f.static_n, f.stribeck_velocity_m_per_s, k_neg=k_neg)
         assert out[-1] == pytest.approx(lug.steady_state_force(v), rel=1e-7)
+        # the shared model's levels: k_neg times the positive direction's for v < 0
+        level = f.coulomb_n + (f.static_n - f.coulomb_n) * math.exp(-(v / f.stribeck_velocity_m_per_s) ** 2)
+        assert lug.steady_state_force(v) == pytest.approx(math.copysign(level * (k_neg if v < 0 else 1.0), v)
+                                                          + f.sigma2_ns_per_m * v, rel=1e-12)
+
+
+def test_the_plant_uses_the_per_direction_friction_levels():
+    """sim_target's plant (its inlined LuGre): the bristle state is at rest exactly at the
+    per-direction steady deflection k_neg g(v) for v < 0, and its friction force there is the
+    shared model's steady-state force."""
+    from sim_target.plant import CylinderPlant
+
+    p = EASY.replace(friction__negative_direction_factor=0.75)
+    plant = CylinderPlant(p)
+    lug = LuGre(p.friction)
+    p1, p2 = p.cylinder.rest_pressures_pa()
+    for v in (0.004, 0.05, -0.004, -0.05):
+        z_ss = math.copysign(lug.g(v), v)
+        d = plant._derivs(0.0, v, p1, p2, z_ss, 0.0, 0.0, 0.0)
+        assert abs(d[4]) < 1e-12 * abs(v)  # dz/dt = 0 at k_neg g(v) (v < 0)
+        plant.set_state(plant.state.__class__(0.0, v, p1, p2, z_ss, 0.0))
+        assert plant.friction_force_n() == pytest.approx(lug.steady_state_force(v), rel=1e-12)
+        if v < 0:  # and not at the symmetric deflection
+            assert abs(plant._derivs(0.0, v, p1, p2, z_ss / 0.75, 0.0, 0.0, 0.0)[4]) > 0.1 * abs(v)
+    assert lug.steady_state_force(-0.05) == pytest.approx(-0.75 * (p.friction.coulomb_n + (p.friction.static_n - p.friction.coulomb_n) * math.exp(-25)) - 0.05 * p.friction.sigma2_ns_per_m, rel=1e-9)
 
 
 def test_a_too_small_stroke_window_is_refused_before_anything_moves(monkeypatch, capsys):
@@ -220,10 +247,15 @@ def test_the_force_cap_aborts_on_that_sample():
 
 # --- the fits on a short run ---------------------------------------------------------------
 
+# the short in-process identification runs on the easy plant with friction 20 % lower in
+# the negative direction (seals that rub less one way); the bus test's plant is symmetric
+EASY_ASYM = EASY.replace(friction__negative_direction_factor=0.8)
+
+
 @pytest.fixture(scope="module")
 def short_fit():
     start = SystemParams()
-    rec = run_in_process(EASY, start, build_plan(SHORT))
+    rec = run_in_process(EASY_ASYM, start, build_plan(SHORT))
     return rec, fit_identification(rec, start, delay_s=0.0)
 
 
@@ -231,7 +263,12 @@ def test_short_identification_recovers_the_plant(short_fit):
     rec, fit = short_fit
     assert rec.aborted is None
     f, v = fit.friction, fit.valve
-    t = EASY
+    t = EASY_ASYM
+    # per direction: the factor, and the file carries it (identified, not the symmetric default)
+    assert f.negative_direction_factor.value == pytest.approx(0.8, rel=0.02)
+    assert abs(f.negative_direction_factor.value - 0.8) < max(4 * f.negative_direction_factor.ci95, 0.004)
+    assert "negative_direction_factor = 0.7" in params_toml(fit, SystemParams()) or \
+        "negative_direction_factor = 0.8" in params_toml(fit, SystemParams())
     assert f.coulomb_n.value == pytest.approx(t.friction.coulomb_n, rel=0.05)
     assert f.static_n.value == pytest.approx(t.friction.static_n, rel=0.05)
     assert v.flow_gain_m3_per_s_v.value == pytest.approx(t.valve.flow_gain_m3_per_s_v, rel=0.05)
@@ -266,7 +303,7 @@ def test_report_has_the_figures_and_the_table(short_fit, tmp_path):
     assert images == ["stribeck.png", "presliding.png", "valve_step.png", "residuals.png"]
     for name in images:
         assert (tmp_path / name).stat().st_size > 5000, name
-    md = report_markdown(fit, SystemParams(), build_plan(SHORT).describe(), images, truth=EASY)
+    md = report_markdown(fit, SystemParams(), build_plan(SHORT).describe(), images, truth=EASY_ASYM)
     assert "| Coulomb friction Fc |" in md and "![stribeck.png](stribeck.png)" in md and "true" in md
 
 
@@ -294,6 +331,8 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
     assert proc2.returncode == 0, proc2.stderr
     assert live.read_text() == refit.read_text()
     load_params(live)  # `run --params` / `simulate --params` read it (accuracy: the in-process tests)
+    # a symmetric plant: the file stays symmetric (no asymmetry beyond the fit's interval)
+    assert "negative_direction_factor = 1.0  # default: symmetric" in live.read_text()
     assert "experiment 5 of 5" in proc.stderr  # progress, one line per experiment off a terminal
     # `plot` and `report` take the identification log (its sidecar names it): the traces, the fits
     from ehs_hil.cli.main import main as cli_main

@@ -103,6 +103,7 @@ class FrictionFit:
     sigma0_n_per_m: Estimate
     sigma1_ns_per_m: Estimate
     load_n: Estimate
+    negative_direction_factor: Estimate  # friction levels for v < 0 over those for v > 0
     covariance: np.ndarray = field(repr=False)  # over (Fc, Fs, vs, sigma2)
     points: tuple[StribeckPoint, ...] = ()
     rms_residual_n: float = math.nan
@@ -303,9 +304,10 @@ def _ci(jac, res, p: int, eff_ratio: float = 1.0) -> np.ndarray:
 # --- 2. friction and mass --------------------------------------------------------------
 
 def lugre_blocks(v: np.ndarray, dt: float, sigma0: float, sigma1: float, sigma2: float, fc: float, fs: float,
-                 vs: float, z0: float = 0.0) -> np.ndarray:
+                 vs: float, z0: float = 0.0, k_neg: float = 1.0) -> np.ndarray:
     """Average LuGre friction over each interval for interval velocities v (held over dt
-    each): exact exponential update of the bristle state and its exact interval mean."""
+    each): exact exponential update of the bristle state and its exact interval mean.
+    `k_neg`: friction levels for v < 0 relative to v > 0 (FrictionParams.negative_direction_factor)."""
     out = []
     append = out.append
     z = z0
@@ -317,6 +319,8 @@ def lugre_blocks(v: np.ndarray, dt: float, sigma0: float, sigma1: float, sigma2:
     exp = math.exp
     for vj in v.tolist():
         g = fc_s + dfs_s * exp(-vj * vj * inv_vs2)
+        if vj < 0.0:
+            g *= k_neg
         rdt = (vj if vj >= 0.0 else -vj) * dt / g
         if rdt < 1e-12:
             z_new = z + vj * dt
@@ -332,9 +336,10 @@ def lugre_blocks(v: np.ndarray, dt: float, sigma0: float, sigma1: float, sigma2:
     return np.array(out)
 
 
-def stribeck_curve(v, fc, fs, vs, sigma2):
+def stribeck_curve(v, fc, fs, vs, sigma2, k_neg=1.0):
     v = np.asarray(v, dtype=float)
-    return np.sign(v) * (fc + (fs - fc) * np.exp(-(v / vs) ** 2)) + sigma2 * v
+    level = np.where(v < 0, k_neg, 1.0)
+    return np.sign(v) * level * (fc + (fs - fc) * np.exp(-(v / vs) ** 2)) + sigma2 * v
 
 
 def stribeck_points(rec: Recording) -> list[StribeckPoint]:
@@ -401,8 +406,8 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
     fc0, fs0, vs0, s20 = _steady_guess(pts, params)
 
     def resid_raw(th):
-        m, fc, dfs, vs, s2, ls0, s1, load = th
-        ff = lugre_blocks(vb, dt, 10.0**ls0, s1, s2, fc, fc + dfs, vs)
+        m, fc, dfs, vs, s2, ls0, s1, load, kn = th
+        ff = lugre_blocks(vb, dt, 10.0**ls0, s1, s2, fc, fc + dfs, vs, k_neg=kn)
         return fb - m * ab - load - ff
 
     steady: list[StribeckPoint] = []  # chosen after the sigma0 grid below
@@ -411,9 +416,9 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
         r = signal.filtfilt(bb, ba, resid_raw(th))[use]
         if not steady:
             return r
-        m, fc, dfs, vs, s2, _, _, load = th
+        m, fc, dfs, vs, s2, _, _, load, kn = th
         v = np.array([p.velocity_m_per_s for p in steady])
-        model = stribeck_curve(v, fc, fc + dfs, vs, s2) + m * np.array([p.accel_m_per_s2 for p in steady]) + load
+        model = stribeck_curve(v, fc, fc + dfs, vs, s2, kn) + m * np.array([p.accel_m_per_s2 for p in steady]) + load
         meas = np.array([p.force_n for p in steady])
         # each point stands for the independent samples of its window (2 FILTER_HZ per second)
         w = STEADY_WEIGHT * np.sqrt(np.array([p.samples for p in steady]) * 2 * FILTER_HZ * rec.period_s)
@@ -421,7 +426,7 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
 
     m0 = params.cylinder.mass_kg
     s10 = params.friction.sigma1_ns_per_m
-    base = [m0, fc0, max(fs0 - fc0, 1.0), vs0, s20, 5.0, s10, 0.0]
+    base = [m0, fc0, max(fs0 - fc0, 1.0), vs0, s20, 5.0, s10, 0.0, _direction_guess(pts)]
     best_s0, best_cost = 5.0, math.inf
     for ls0 in np.arange(4.0, 9.01, 0.5):
         th = list(base)
@@ -435,10 +440,10 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
     # the grid's best (softer = longer presliding: the safe side)
     g_long = 3.0 * fs0 / 10.0**best_s0
     steady.extend(p for p in pts if p.travel_before_m >= STEADY_TRAVEL_G * g_long)
-    lo = [1.0, 1.0, 0.0, 1e-4, 0.0, 3.0, 0.0, -1e5]
-    hi = [1e4, 1e5, 1e5, 0.5, 1e5, 10.0, 1e6, 1e5]
+    lo = [1.0, 1.0, 0.0, 1e-4, 0.0, 3.0, 0.0, -1e5, 0.2]
+    hi = [1e4, 1e5, 1e5, 0.5, 1e5, 10.0, 1e6, 1e5, 5.0]
     base = [min(max(b, l + 1e-9 * (abs(l) + 1)), h - 1e-9 * (abs(h) + 1)) for b, l, h in zip(base, lo, hi)]
-    x_scale = [m0, fc0, max(fs0 - fc0, 10.0), vs0, max(s20, 10.0), 0.3, s10, 10.0]
+    x_scale = [m0, fc0, max(fs0 - fc0, 10.0), vs0, max(s20, 10.0), 0.3, s10, 10.0, 0.05]
 
     def solve(start):
         start = [min(max(b, l + 1e-9 * (abs(l) + 1)), h - 1e-9 * (abs(h) + 1)) for b, l, h in zip(start, lo, hi)]
@@ -462,7 +467,7 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
     ci = _ci(sol.jac, sol.fun, len(sol.x), eff_ratio=eff)
     cov = _cov(sol.jac, sol.fun, len(sol.x), eff)
     th = sol.x
-    m, fc, dfs, vs, s2, ls0, s1, load = th
+    m, fc, dfs, vs, s2, ls0, s1, load, kn = th
     s0 = 10.0**ls0
     s0_ci = s0 * (10.0 ** ci[5] - 1.0)
     # Fs = Fc + dFs: its CI from the covariance of (fc, dfs)
@@ -476,7 +481,7 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
         mass_kg=Estimate(m, ci[0]), coulomb_n=Estimate(fc, ci[1]), static_n=Estimate(fc + dfs, fs_ci),
         stribeck_velocity_m_per_s=Estimate(vs, ci[3]), sigma2_ns_per_m=Estimate(s2, ci[4]),
         sigma0_n_per_m=Estimate(s0, s0_ci), sigma1_ns_per_m=Estimate(s1, ci[6]), load_n=Estimate(load, ci[7]),
-        covariance=cov4, points=tuple(pts), rms_residual_n=float(np.sqrt(np.mean(filt[use] ** 2))),
+        negative_direction_factor=Estimate(kn, ci[8]), covariance=cov4, points=tuple(pts), rms_residual_n=float(np.sqrt(np.mean(filt[use] ** 2))),
         residual_n=filt, residual_t_s=t)
 
 
@@ -487,8 +492,23 @@ def _cov(jac, res, p: int, eff: float) -> np.ndarray:
 
 
 def _degenerate(th, lo) -> bool:
-    _, fc, dfs, vs, s2, _, _, _ = th
+    _, fc, dfs, vs, s2, _, _, _, _ = th
     return vs <= 1.5 * lo[3] or s2 <= 1e-6 or dfs <= 1e-6 * fc
+
+
+def _direction_guess(pts: list[StribeckPoint]) -> float:
+    """Start for the direction factor: the ratio of the mean sliding force magnitudes of the
+    negative and the positive constant-speed windows at the upper half of the grid's speeds
+    (1 when there are too few)."""
+    sp = sorted({abs(round(p.velocity_m_per_s, 6)) for p in pts})
+    if len(sp) < 4:
+        return 1.0
+    cut = sp[len(sp) // 2]
+    pos = [p.force_n for p in pts if p.velocity_m_per_s >= cut]
+    neg = [-p.force_n for p in pts if p.velocity_m_per_s <= -cut]
+    if not pos or not neg or np.mean(pos) <= 0 or np.mean(neg) <= 0:
+        return 1.0
+    return float(min(max(np.mean(neg) / np.mean(pos), 0.5), 2.0))
 
 
 def _steady_guess(pts: list[StribeckPoint], params: SystemParams) -> tuple[float, float, float, float]:

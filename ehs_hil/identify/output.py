@@ -17,6 +17,7 @@ from ..params import SystemParams, params_from_dict
 from .fit import Estimate, IdentifyFit
 
 MAX_REL_CI = 0.5
+ASYMMETRY_MIN = 0.01  # a direction factor within 1 % of 1 is written as symmetric
 SECTIONS = ("cylinder", "friction", "valve", "sensors", "controller")
 
 
@@ -78,6 +79,17 @@ def identified_params(fit: IdentifyFit, start: SystemParams) -> tuple[SystemPara
     put("friction", "sigma2_ns_per_m", f.sigma2_ns_per_m, "N s/m")
     put("friction", "sigma0_n_per_m", f.sigma0_n_per_m, "N/m")
     put("friction", "sigma1_ns_per_m", f.sigma1_ns_per_m, "N s/m")
+    # per direction: written only when the data show an asymmetry (the 95 % interval
+    # excludes 1 and the factor differs from 1 by more than ASYMMETRY_MIN); else symmetric
+    kn = f.negative_direction_factor
+    text = f"{kn.value:.4f} +- {kn.ci95:.4f} (95 %)"
+    if _trusted(kn) and abs(kn.value - 1.0) > max(kn.ci95, ASYMMETRY_MIN):
+        values["friction"]["negative_direction_factor"] = float(kn.value)
+        notes[("friction", "negative_direction_factor")] = (f"identified: {text}, friction levels for v < 0 over "
+                                                             "v > 0 (Fc and Fs per direction)")
+    else:
+        notes[("friction", "negative_direction_factor")] = (f"default: symmetric (the fit gave {text}: no asymmetry "
+                                                             f"beyond its interval or {ASYMMETRY_MIN:.0%})")
     ka = start.valve.ka_a_per_v
     gain = v.flow_gain_m3_per_s_v
     ksv = Estimate(gain.value / ka, gain.ci95 / ka)
@@ -139,6 +151,8 @@ def report_markdown(fit: IdentifyFit, start: SystemParams, plan_lines: list[str]
         ("viscous sigma2", f.sigma2_ns_per_m, 1, "N s/m", ("friction", "sigma2_ns_per_m")),
         ("bristle stiffness sigma0", f.sigma0_n_per_m, 1, "N/m", ("friction", "sigma0_n_per_m")),
         ("bristle damping sigma1", f.sigma1_ns_per_m, 1, "N s/m", ("friction", "sigma1_ns_per_m")),
+        ("friction direction factor (v<0 / v>0)", f.negative_direction_factor, 1, "-",
+         ("friction", "negative_direction_factor")),
         ("flow gain Ksv*Ka", v.flow_gain_m3_per_s_v, 1, "m^3/(s V)", ("valve", "ksv_m3_per_s_a")),
         ("flow gain, + direction", v.flow_gain_pos, 1, "m^3/(s V)", None),
         ("flow gain, - direction", v.flow_gain_neg, 1, "m^3/(s V)", None),
@@ -157,7 +171,9 @@ def report_markdown(fit: IdentifyFit, start: SystemParams, plan_lines: list[str]
     tv = _truth_values(truth) if truth else {}
     for name, est, scale, unit, key in rows:
         note = "" if key is None else notes.get(key, "")
-        where = "-" if key is None else ("identified" if note.startswith("identified") else "default (not trusted)")
+        where = "-" if key is None else ("identified" if note.startswith("identified") else
+                                         "default (symmetric)" if note.startswith("default: symmetric") else
+                                         "default (not trusted)")
         if name == "transport delay" and v.delay_fixed:
             out.append(f"| {name} | 0 | fixed: lock step | {unit} | - |" + (" - | - |" if truth else ""))
             continue
@@ -177,6 +193,7 @@ def _truth_values(p: SystemParams) -> dict[str, float]:
         "mass": p.cylinder.mass_kg, "Coulomb friction Fc": p.friction.coulomb_n, "static friction Fs": p.friction.static_n,
         "Stribeck velocity vs": p.friction.stribeck_velocity_m_per_s, "viscous sigma2": p.friction.sigma2_ns_per_m,
         "bristle stiffness sigma0": p.friction.sigma0_n_per_m, "bristle damping sigma1": p.friction.sigma1_ns_per_m,
+        "friction direction factor (v<0 / v>0)": p.friction.negative_direction_factor,
         "flow gain Ksv*Ka": p.valve.flow_gain_m3_per_s_v, "flow gain, + direction": p.valve.flow_gain_m3_per_s_v,
         "flow gain, - direction": p.valve.flow_gain_m3_per_s_v, "spool time constant": p.valve.spool_time_constant_s,
         "bulk modulus": p.cylinder.bulk_modulus_pa,

@@ -25,13 +25,14 @@ def stribeck_band(fit: IdentifyFit, v: np.ndarray) -> tuple[np.ndarray, np.ndarr
     """Curve and 95 % half width (delta method over the covariance of Fc, Fs, vs, sigma2)."""
     f = fit.friction
     th = np.array([f.coulomb_n.value, f.static_n.value, f.stribeck_velocity_m_per_s.value, f.sigma2_ns_per_m.value])
-    y = stribeck_curve(v, *th)
+    kn = f.negative_direction_factor.value
+    y = stribeck_curve(v, *th, kn)
     jac = np.empty((v.size, 4))
     for i in range(4):
         h = 1e-6 * max(abs(th[i]), 1e-6)
         t2 = th.copy()
         t2[i] += h
-        jac[:, i] = (stribeck_curve(v, *t2) - y) / h
+        jac[:, i] = (stribeck_curve(v, *t2, kn) - y) / h
     var = np.einsum("ij,jk,ik->i", jac, f.covariance, jac)
     return y, 1.96 * np.sqrt(np.clip(var, 0, None))
 
@@ -48,7 +49,8 @@ def write_plots(rec: Recording, fit: IdentifyFit, params: SystemParams, out_dir:
     # the fitted LuGre model along the measured motion (bristle state carried through)
     v_all = np.diff(rec.position_m) / T
     ff_model = np.r_[lugre_blocks(v_all, T, f.sigma0_n_per_m.value, f.sigma1_ns_per_m.value, f.sigma2_ns_per_m.value,
-                                  f.coulomb_n.value, f.static_n.value, f.stribeck_velocity_m_per_s.value), np.nan]
+                                  f.coulomb_n.value, f.static_n.value, f.stribeck_velocity_m_per_s.value,
+                                  k_neg=f.negative_direction_factor.value), np.nan]
 
     # 1. Stribeck
     fig, ax = plt.subplots(figsize=(7, 4.5))
