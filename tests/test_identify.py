@@ -45,6 +45,17 @@ EASY = SystemParams().replace(friction__sigma0_n_per_m=2e6, friction__coulomb_n=
                               valve__ksv_m3_per_s_a=0.02625 * 1.2)
 
 
+
+
+def load_params_text(text: str) -> SystemParams:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "p.toml"
+        path.write_text(text)
+        return load_params(path)
+
+
 # --- pure pieces -------------------------------------------------------------------------
 
 def test_spool_average_is_the_identity_without_lag_and_a_first_order_step_with_it():
@@ -248,8 +259,9 @@ def test_the_force_cap_aborts_on_that_sample():
 # --- the fits on a short run ---------------------------------------------------------------
 
 # the short in-process identification runs on the easy plant with friction 20 % lower in
-# the negative direction (seals that rub less one way); the bus test's plant is symmetric
-EASY_ASYM = EASY.replace(friction__negative_direction_factor=0.8)
+# the negative direction (seals that rub less one way) and an internal leakage (about
+# 8 mm/s of piston speed at the rest pressures); the bus test's plant has neither
+EASY_ASYM = EASY.replace(friction__negative_direction_factor=0.8, cylinder__internal_leakage_m3_per_s_pa=5e-13)
 
 
 @pytest.fixture(scope="module")
@@ -267,8 +279,11 @@ def test_short_identification_recovers_the_plant(short_fit):
     # per direction: the factor, and the file carries it (identified, not the symmetric default)
     assert f.negative_direction_factor.value == pytest.approx(0.8, rel=0.02)
     assert abs(f.negative_direction_factor.value - 0.8) < max(4 * f.negative_direction_factor.ci95, 0.004)
-    assert "negative_direction_factor = 0.7" in params_toml(fit, SystemParams()) or \
-        "negative_direction_factor = 0.8" in params_toml(fit, SystemParams())
+    text = params_toml(fit, SystemParams())
+    assert "negative_direction_factor = 0.7" in text or "negative_direction_factor = 0.8" in text
+    # the leakage, a key of the file: identified and written
+    assert v.leakage_m3_per_s_pa.value == pytest.approx(5e-13, rel=0.05)
+    assert load_params_text(text).cylinder.internal_leakage_m3_per_s_pa == pytest.approx(5e-13, rel=0.05)
     assert f.coulomb_n.value == pytest.approx(t.friction.coulomb_n, rel=0.05)
     assert f.static_n.value == pytest.approx(t.friction.static_n, rel=0.05)
     assert v.flow_gain_m3_per_s_v.value == pytest.approx(t.valve.flow_gain_m3_per_s_v, rel=0.05)
@@ -331,8 +346,9 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
     assert proc2.returncode == 0, proc2.stderr
     assert live.read_text() == refit.read_text()
     load_params(live)  # `run --params` / `simulate --params` read it (accuracy: the in-process tests)
-    # a symmetric plant: the file stays symmetric (no asymmetry beyond the fit's interval)
+    # a symmetric plant without leakage: the file stays symmetric and leak-free (defaults)
     assert "negative_direction_factor = 1.0  # default: symmetric" in live.read_text()
+    assert "internal_leakage_m3_per_s_pa = 0.0  # default: not identified" in live.read_text()
     assert "experiment 5 of 5" in proc.stderr  # progress, one line per experiment off a terminal
     # `plot` and `report` take the identification log (its sidecar names it): the traces, the fits
     from ehs_hil.cli.main import main as cli_main

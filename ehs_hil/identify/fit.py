@@ -51,6 +51,7 @@ STEADY_TRAVEL_G = 20.0
 STEADY_WEIGHT = 1.0
 BLOCK = 1
 VALVE_WINDOW = 50
+LEAK_SCALE = 1e-12  # the leakage unknown is Ci / LEAK_SCALE (m^3/(s Pa)): order 1
 FILTER_HZ = 25.0
 Z95 = 1.96
 LOSS = "soft_l1"
@@ -77,6 +78,7 @@ class ValveFit:
     spool_time_constant_s: Estimate
     transport_delay_s: Estimate
     null_offset_v: Estimate
+    leakage_m3_per_s_pa: Estimate  # internal (cross-piston) leakage coefficient Ci
     rms_residual_m3: float
     samples: int
     delay_fixed: bool = False  # lock step: the delay is 0 by construction, not fitted
@@ -206,23 +208,27 @@ def fit_valve(rec: Recording, params: SystemParams, delay_s: float | None = None
     W = VALVE_WINDOW
     rhs_w, col_w = terms(W)
     rhs_1, col_1 = terms(1)
+    # internal leakage Ci (p1 - p2) leaves chamber 1 for chamber 2 (the plant's law), in both rows
+    dpl = (m1 - m2) * T * LEAK_SCALE
+    leak_w = np.concatenate([win(dpl, W), win(dpl, W)]) / scale
+    leak_1 = np.concatenate([dpl, dpl]) / scale
 
     def linear(nl):
-        # for given (tau, d, u0) the rest is linear: inv_beta * col + rhs = cp*qp + cn*qn
+        # for given (tau, d, u0) the rest is linear: inv_beta * col + rhs = cp*qp + cn*qn - ci*leak
         qp, qn = columns(*nl, W)
-        A = np.column_stack([-col_w, qp, qn])
+        A = np.column_stack([-col_w, qp, qn, -leak_w])
         coef, *_ = np.linalg.lstsq(A, rhs_w, rcond=None)
         return coef
 
     def model(th, W=W):
-        inv_beta, cp, cn, tau, d, u0 = th
+        inv_beta, cp, cn, tau, d, u0, ci_leak = th
         qp, qn = columns(tau, d, u0, W)
-        rhs, col = (rhs_w, col_w) if W != 1 else (rhs_1, col_1)
-        return col * inv_beta + rhs - cp * qp - cn * qn
+        rhs, col, lk = (rhs_w, col_w, leak_w) if W != 1 else (rhs_1, col_1, leak_1)
+        return col * inv_beta + rhs - cp * qp - cn * qn + ci_leak * lk
 
     def projected(nl):
         coef = linear(nl)
-        return model([coef[0], coef[1], coef[2], *nl])
+        return model([coef[0], coef[1], coef[2], *nl, coef[3]])
 
     # coarse grid first (the cost has local minima in tau and d), then a local refinement
     delays = (0.0, 0.5 * T, T, 2 * T) if delay_s is None else (float(delay_s),)
@@ -238,7 +244,7 @@ def fit_valve(rec: Recording, params: SystemParams, delay_s: float | None = None
     coef = linear(best.x)
 
     def per_period(nl):
-        return model([coef[0], coef[1], coef[2], *nl], 1)
+        return model([coef[0], coef[1], coef[2], *nl, coef[3]], 1)
 
     tau1, d1, u01 = best.x
     lag = tau1 + d1
@@ -252,13 +258,13 @@ def fit_valve(rec: Recording, params: SystemParams, delay_s: float | None = None
                    key=lambda r: r.cost)
     else:
         fine = best  # the delay is known: the windowed fit alone
-    th = np.array([coef[0], coef[1], coef[2], *fine.x])
+    th = np.array([coef[0], coef[1], coef[2], *fine.x, coef[3]])
     res = model(th)
-    jac = _num_jac(model, th, [1e-3 * abs(coef[0]) + 1e-12, 1e-4, 1e-4, 1e-6, 1e-6, 1e-5])
+    jac = _num_jac(model, th, [1e-3 * abs(coef[0]) + 1e-12, 1e-4, 1e-4, 1e-6, 1e-6, 1e-5, 1e-3])
     ci = _ci(jac, res, len(th), eff_ratio=1.0 / W)
     if delay_s is None:  # tau, d, u0 from the per-period problem (differenced noise: N_eff = N/2)
-        ci[3:] = _ci(fine.jac, fine.fun, 3, eff_ratio=0.5)
-    inv_beta, cp, cn, tau, d, u0 = th
+        ci[3:6] = _ci(fine.jac, fine.fun, 3, eff_ratio=0.5)
+    inv_beta, cp, cn, tau, d, u0, ci_leak = th
     half = math.sqrt(0.5 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa))
     gain_scale = c_nom * half
     g_pos, g_neg = cp * gain_scale, cn * gain_scale
@@ -272,7 +278,8 @@ def fit_valve(rec: Recording, params: SystemParams, delay_s: float | None = None
         flow_gain_neg=Estimate(g_neg, ci[2] * gain_scale), bulk_modulus_pa=Estimate(beta, beta_ci),
         spool_time_constant_s=Estimate(tau, ci[3]),
         transport_delay_s=Estimate(d, math.nan if delay_s is not None else ci[4]),
-        null_offset_v=Estimate(u0, ci[5]), rms_residual_m3=float(np.sqrt(np.mean(res**2))) * scale,
+        null_offset_v=Estimate(u0, ci[5]), leakage_m3_per_s_pa=Estimate(ci_leak * LEAK_SCALE, ci[6] * LEAK_SCALE),
+        rms_residual_m3=float(np.sqrt(np.mean(res**2))) * scale,
         samples=int(n), delay_fixed=delay_s is not None)
 
 

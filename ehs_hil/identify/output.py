@@ -73,6 +73,12 @@ def identified_params(fit: IdentifyFit, start: SystemParams) -> tuple[SystemPara
 
     put("cylinder", "mass_kg", f.mass_kg, "kg")
     put("cylinder", "bulk_modulus_pa", v.bulk_modulus_pa, "MPa", 1e-6, " with the nominal chamber volumes")
+    leak = v.leakage_m3_per_s_pa
+    if leak.value > 0:
+        put("cylinder", "internal_leakage_m3_per_s_pa", leak, "m^3/(s Pa)")
+    else:  # a leak is >= 0: a negative fit is noise (or a null offset the model lacks)
+        notes[("cylinder", "internal_leakage_m3_per_s_pa")] = (f"default: not identified (the fit gave "
+                                                                f"{_g(leak.value)} +- {_g(leak.ci95)} m^3/(s Pa))")
     put("friction", "coulomb_n", f.coulomb_n, "N")
     put("friction", "static_n", f.static_n, "N")
     put("friction", "stribeck_velocity_m_per_s", f.stribeck_velocity_m_per_s, "mm/s", 1e3)
@@ -159,6 +165,7 @@ def report_markdown(fit: IdentifyFit, start: SystemParams, plan_lines: list[str]
         ("spool time constant", v.spool_time_constant_s, 1e3, "ms", ("valve", "spool_time_constant_s")),
         ("transport delay", v.transport_delay_s, 1e3, "ms", None),
         ("null offset", v.null_offset_v, 1e3, "mV", None),
+        ("internal leakage Ci", v.leakage_m3_per_s_pa, 1, "m^3/(s Pa)", ("cylinder", "internal_leakage_m3_per_s_pa")),
         ("bulk modulus", v.bulk_modulus_pa, 1e-6, "MPa", ("cylinder", "bulk_modulus_pa")),
         ("external load", f.load_n, 1, "N", None),
     ]
@@ -196,5 +203,5 @@ def _truth_values(p: SystemParams) -> dict[str, float]:
         "friction direction factor (v<0 / v>0)": p.friction.negative_direction_factor,
         "flow gain Ksv*Ka": p.valve.flow_gain_m3_per_s_v, "flow gain, + direction": p.valve.flow_gain_m3_per_s_v,
         "flow gain, - direction": p.valve.flow_gain_m3_per_s_v, "spool time constant": p.valve.spool_time_constant_s,
-        "bulk modulus": p.cylinder.bulk_modulus_pa,
+        "bulk modulus": p.cylinder.bulk_modulus_pa, "internal leakage Ci": p.cylinder.internal_leakage_m3_per_s_pa,
     }
