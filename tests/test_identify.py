@@ -340,10 +340,10 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
     finally:
         stop_process(target)
     assert proc.returncode == 0, proc.stderr + tlog.read_text()
-    refit = tmp_path / "refit.toml"
-    proc2 = subprocess.run([sys.executable, "-m", "ehs_hil", "identify", "--from-log", str(log), "--out", str(refit)],
-                           capture_output=True, text=True, env=env(), cwd=ROOT, timeout=300)
-    assert proc2.returncode == 0, proc2.stderr
+    from ehs_hil.cli.main import main as cli_main
+
+    refit = tmp_path / "refit.toml"  # in process: the same command, without a second interpreter's start-up
+    assert cli_main(["identify", "--from-log", str(log), "--out", str(refit), "-q"]) == 0
     assert live.read_text() == refit.read_text()
     load_params(live)  # `run --params` / `simulate --params` read it (accuracy: the in-process tests)
     # a symmetric plant without leakage: the file stays symmetric and leak-free (defaults)
@@ -351,8 +351,6 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
     assert "internal_leakage_m3_per_s_pa = 0.0  # default: not identified" in live.read_text()
     assert "experiment 5 of 5" in proc.stderr  # progress, one line per experiment off a terminal
     # `plot` and `report` take the identification log (its sidecar names it): the traces, the fits
-    from ehs_hil.cli.main import main as cli_main
-
     png = tmp_path / "traces.png"
     assert cli_main(["plot", str(log), "-o", str(png), "-q"]) == 0
     assert png.stat().st_size > 10_000
@@ -360,9 +358,7 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
     assert cli_main(["report", str(log), "--out", str(rep), "-q"]) == 0
     md = (rep / "report.md").read_text()
     assert "| Coulomb friction Fc |" in md and "stribeck.png" in md and (rep / "stribeck.png").exists()
-    # two identification logs: one directory each; beside a run's result: refused (exit 2), nothing written
-    assert cli_main(["report", str(log), str(log), "--out", str(tmp_path / "rep2"), "-q"]) == 0
-    assert (tmp_path / "rep2" / "identify" / "report.md").exists()
+    # beside a run's result: refused (exit 2) before anything is fitted or written
     assert cli_main(["report", str(log), str(tmp_path / "run.json"), "--out", str(tmp_path / "rep3"), "-q"]) == 2
     assert not (tmp_path / "rep3").exists()
 

@@ -142,6 +142,14 @@ def identify_one(i: int, seed: int, closed_loop: bool = True) -> dict:
         row["params"][name] = {"fitted": float(est), "true": float(true), "error": float(err), "ok": bool(ok)}
         ok_all &= ok
     row["fit_ok"] = bool(ok_all)
+    # what went into the file (a fit the output does not trust keeps its default) and the
+    # parameters the random plants do not vary (symmetric friction, no leakage: must stay so)
+    row["sigma2_ci95"] = float(f.sigma2_ns_per_m.ci95)
+    row["sigma2_in_file"] = notes[("friction", "sigma2_ns_per_m")].startswith("identified")
+    row["negative_direction_factor"] = [float(f.negative_direction_factor.value), float(f.negative_direction_factor.ci95)]
+    row["direction_factor_in_file"] = notes[("friction", "negative_direction_factor")].startswith("identified")
+    row["leakage_m3_per_s_pa"] = [float(v.leakage_m3_per_s_pa.value), float(v.leakage_m3_per_s_pa.ci95)]
+    row["leakage_in_file"] = ident.cylinder.internal_leakage_m3_per_s_pa
     if closed_loop:
         cl = closed_loop_step(ident, truth)
         settle_limit = 0.08 if truth.valve.spool_time_constant_s > 2.5e-3 else 0.04
@@ -163,6 +171,10 @@ def _one(work: tuple[int, int, bool]) -> dict:
 def markdown(rows: list[dict], seed: int) -> str:
     def pct(p):
         return f"{100 * p['error']:+.1f} %" + ("" if p["ok"] else " **x**")
+
+    def s2(r):
+        text = pct(r["params"]["sigma2_ns_per_m"])
+        return text if r.get("sigma2_in_file", True) else text + " (default kept)"
 
     def spool(p):
         return f"{p['true'] * 1e3:.2f} / {p['fitted'] * 1e3:.2f}" + ("" if p["ok"] else " **x**")
@@ -189,7 +201,7 @@ def markdown(rows: list[dict], seed: int) -> str:
         cl_text = step_text(cl) + " | " + step_text(None if cl is None else cl.get("matched"))
         out.append(f"| {r['plant']} | {'1 nm' if r['encoder_m'] < 1e-7 else '1 um'} | {pct(p['coulomb_n'])} | "
                    f"{pct(p['static_n'])} | {pct(p['flow_gain'])} | {pct(p['stribeck_velocity_m_per_s'])} | "
-                   f"{pct(p['sigma2_ns_per_m'])} | {spool(p['spool_time_constant_s'])} | {pct(p['mass_kg'])} | "
+                   f"{s2(r)} | {spool(p['spool_time_constant_s'])} | {pct(p['mass_kg'])} | "
                    f"{fac(p['sigma0_n_per_m'])} | {r['axis_time_s']:.1f} s | {lo * 1e3:+.1f} .. {hi * 1e3:+.1f} | "
                    f"{cl_text} |")
     n = len(rows)
@@ -197,6 +209,15 @@ def markdown(rows: list[dict], seed: int) -> str:
     cl_ok = sum(bool(r.get("closed_loop", {}).get("ok")) for r in rows)
     ref_ok = sum(bool(r.get("closed_loop", {}).get("matched", {}).get("ok")) for r in rows)
     per = {name: sum(r["params"][name]["ok"] for r in rows) for name in TOLERANCES}
+    s2_bad = [r for r in rows if not r["params"]["sigma2_ns_per_m"]["ok"]]
+    s2_flagged = sum(1 for r in s2_bad if not r.get("sigma2_in_file", True))
+    asym = sum(1 for r in rows if r.get("direction_factor_in_file"))
+    leaky = sum(1 for r in rows if r.get("leakage_in_file"))
+    kmax = max((abs(r["negative_direction_factor"][0] - 1) for r in rows if "negative_direction_factor" in r), default=0)
+    out += ["", f"sigma2 misses: {len(s2_bad)}, of which {s2_flagged} not written to the file (its interval too "
+            f"wide: the default kept, marked so) and {len(s2_bad) - s2_flagged} written wrong. On these symmetric, "
+            f"leak-free plants the direction factor went into the file on {asym} (largest |k - 1| fitted "
+            f"{100 * kmax:.2f} %) and a leakage on {leaky}."]
     out += ["", f"{fit_ok} of {n} plants have every fitted parameter within its tolerance (per parameter: "
             + ", ".join(f"{k} {v}/{n}" for k, v in per.items()) + f"); the compensated step meets its bounds on "
             f"{cl_ok} of {n} with the identified file and on {ref_ok} of {n} with the true file (set {seed}; "
