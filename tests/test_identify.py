@@ -308,18 +308,15 @@ def test_the_file_is_read_by_the_loader_and_marks_every_key(short_fit, tmp_path)
     assert "# identified" in text and "# default" in text
 
 
-def test_report_has_the_figures_and_the_table(short_fit, tmp_path):
-    pytest.importorskip("matplotlib")
+def test_report_has_the_table_with_the_truth(short_fit):
+    """The report's text (its figures: the bus test's `ehs-hil report` of the log)."""
     from ehs_hil.identify.output import report_markdown
-    from ehs_hil.identify.plots import write_plots
 
     rec, fit = short_fit
-    images = write_plots(rec, fit, SystemParams(), tmp_path)
-    assert images == ["stribeck.png", "presliding.png", "valve_step.png", "residuals.png"]
-    for name in images:
-        assert (tmp_path / name).stat().st_size > 5000, name
-    md = report_markdown(fit, SystemParams(), build_plan(SHORT).describe(), images, truth=EASY_ASYM)
+    md = report_markdown(fit, SystemParams(), build_plan(SHORT).describe(), ["stribeck.png"], truth=EASY_ASYM)
     assert "| Coulomb friction Fc |" in md and "![stribeck.png](stribeck.png)" in md and "true" in md
+    row = next(line for line in md.splitlines() if line.startswith("| friction direction factor"))
+    assert "| identified |" in row and "0.8" in row
 
 
 # --- over the bus, lock step; --from-log gives the same file -----------------------------
@@ -357,7 +354,9 @@ def test_identify_over_the_bus_and_from_log_give_the_same_file(tmp_path):
     rep = tmp_path / "rep"
     assert cli_main(["report", str(log), "--out", str(rep), "-q"]) == 0
     md = (rep / "report.md").read_text()
-    assert "| Coulomb friction Fc |" in md and "stribeck.png" in md and (rep / "stribeck.png").exists()
+    assert "| Coulomb friction Fc |" in md
+    for name in ("stribeck.png", "presliding.png", "valve_step.png", "residuals.png"):
+        assert f"![{name}]({name})" in md and (rep / name).stat().st_size > 5000, name
     # beside a run's result: refused (exit 2) before anything is fitted or written
     assert cli_main(["report", str(log), str(tmp_path / "run.json"), "--out", str(tmp_path / "rep3"), "-q"]) == 2
     assert not (tmp_path / "rep3").exists()
