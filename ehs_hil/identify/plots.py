@@ -170,11 +170,11 @@ def plot_traces(rec: Recording, path: str | Path, title: str = "") -> str:
     exp_of_sample = np.array([rec.experiment_of_segment[s] for s in rec.segment]) if rec.n else np.zeros(0, int)
     for ax, y, label in ((axes[0], x * 1e3, "position from start (mm)"), (axes[1], v * 1e3, "speed, 10 ms mean (mm/s)"),
                          (axes[2], rec.command_v * 1e3, "valve command (mV)"),
-                         (axes[3], rec.p1_pa * 1e-5, "p1 (bar)")):
-        ax.plot(t, y, lw=0.6)
+                         (axes[3], rec.p1_pa * 1e-5, "chamber pressures (bar)")):
+        ax.plot(t, y, lw=0.6, label="p1" if ax is axes[3] else None)
         ax.set_ylabel(label, fontsize=8)
         ax.grid(True, alpha=0.3)
-    axes[3].plot(t, rec.p2_pa * 1e-5, lw=0.6, label="p2 (bar)")
+    axes[3].plot(t, rec.p2_pa * 1e-5, lw=0.6, label="p2")
     axes[3].legend(fontsize=7, loc="upper right")
     for e in sorted(set(exp_of_sample.tolist())):
         idx = np.flatnonzero(exp_of_sample == e)
