@@ -22,7 +22,7 @@ from pathlib import Path
 
 from ..transport import add_bus_arguments
 from .main import CliError
-from .run import add_realtime_arguments
+from .run import add_realtime_arguments, set_realtime_priority
 
 
 def _limits(args: argparse.Namespace):
@@ -84,29 +84,58 @@ def _finish(rec, params, plan_lines: list[str], args: argparse.Namespace, source
     return 0
 
 
-def is_identify_log(path: str | Path) -> bool:
-    """True when the log's sidecar names an identification run (`ehs-hil identify --log`)."""
-    from ..logdecode import LogError, read_sidecar
-
-    try:
-        side = read_sidecar(path)
-    except LogError:
-        return False
-    sc = (side or {}).get("scenario")
-    return isinstance(sc, dict) and sc.get("name") == "identify" and isinstance(sc.get("identify"), dict)
-
-
-def recording_from_log(path: str | Path, dbc: str | None = None, warn: bool = True):
-    """(recording, start params, plan, mode) of a recorded identification log: its frames
-    fed to a fresh session in log order (the samples the live run recorded). CliError on
-    a log without the identification sidecar."""
+def _from_log(args: argparse.Namespace) -> int:
     from ..identify.session import IdentifySession, feed_log, plan_from_sidecar
     from ..logdecode import read_sidecar
     from ..protocol import Codec
     from ..replay import ReplayError, _limits_from
     from .replay import read_log_frames
 
-    frames = read_log_frames(str(path))
+    frames = read_log_frames(args.from_log)
+    side = read_sidecar(args.from_log)
+    if side is None:
+        raise CliError(f"{args.from_log}: no sidecar ({args.from_log}.json): the plan of the run is unknown")
+    try:
+        plan, params, mode = plan_from_sidecar(side)
+    except ReplayError as exc:
+        raise CliError(f"{args.from_log}: {exc}") from None
+    session = IdentifySession(params, plan, mode, Codec(args.dbc), _limits_from(side.get("limits")))
+    start = side.get("rx_frames_before_start")
+    feed_log(frames, session, start if isinstance(start, int) else None)
+    rec = session.controller.recording()
+    if rec.aborted or session.fault is not None:
+        what = rec.aborted or session.fault.message
+        print(f"ehs-hil identify: the recorded run did not complete ({what}): fitting the samples it has",
+              file=sys.stderr)
+    return _finish(rec, params, plan.describe(), args, source=Path(args.from_log).name, mode=mode)
+
+
+def _side(side, key: str):
+    """A sidecar field, from its JSON document (dict) or a typed sidecar record."""
+    return side.get(key) if isinstance(side, dict) else getattr(side, key, None)
+
+
+def is_identify_log(path: str | Path) -> bool:
+    """True when the log's sidecar names an identification run (`ehs-hil identify --log`)."""
+    from ..logdecode import LogError, read_sidecar
+
+    try:
+        side = read_sidecar(path)
+    except (LogError, OSError):
+        return False
+    sc = _side(side, "scenario") if side is not None else None
+    return isinstance(sc, dict) and sc.get("name") == "identify" and isinstance(sc.get("identify"), dict)
+
+
+def recording_from_log(path: str | Path, dbc: str | None = None):
+    """(recording, start params, plan) of a recorded identification log, its frames fed to
+    a fresh session in log order (what `--from-log` fits; here for `plot` and `report`)."""
+    from ..identify.session import IdentifySession, feed_log, plan_from_sidecar
+    from ..logdecode import read_sidecar
+    from ..protocol import Codec
+    from ..replay import ReplayError, _limits_from
+    from .replay import read_log_frames
+
     side = read_sidecar(path)
     if side is None:
         raise CliError(f"{path}: no sidecar ({path}.json): the plan of the run is unknown")
@@ -114,22 +143,17 @@ def recording_from_log(path: str | Path, dbc: str | None = None, warn: bool = Tr
         plan, params, mode = plan_from_sidecar(side)
     except ReplayError as exc:
         raise CliError(f"{path}: {exc}") from None
-    session = IdentifySession(params, plan, mode, Codec(dbc), _limits_from(side.get("limits")))
-    start = side.get("rx_frames_before_start")
-    feed_log(frames, session, start if isinstance(start, int) else None)
-    rec = session.controller.recording()
-    if warn and (rec.aborted or session.fault is not None):
-        what = rec.aborted or session.fault.message
-        print(f"ehs-hil identify: the recorded run did not complete ({what}): fitting the samples it has",
-              file=sys.stderr)
-    return rec, params, plan, mode
+    session = IdentifySession(params, plan, mode, Codec(dbc), _limits_from(_side(side, "limits")))
+    start = _side(side, "rx_frames_before_start")
+    feed_log(read_log_frames(str(path)), session, start if isinstance(start, int) else None)
+    return session.controller.recording(), params, plan
 
 
 def plot_log(path: str | Path, out_png: str | Path | None = None, dbc: str | None = None) -> str:
     """`ehs-hil plot` of an identification log: the experiment traces (one PNG)."""
     from ..identify.plots import plot_traces
 
-    rec, _, _, _ = recording_from_log(path, dbc, warn=False)
+    rec, _, _ = recording_from_log(path, dbc)
     if rec.n < 2:
         raise CliError(f"{path}: the identification log has no samples of the plan")
     out = Path(out_png) if out_png else Path(path).with_suffix(".png")
@@ -139,16 +163,10 @@ def plot_log(path: str | Path, out_png: str | Path | None = None, dbc: str | Non
 
 def report_log(path: str | Path, out_dir: str | Path, dbc: str | None = None, quiet: bool = False) -> int:
     """`ehs-hil report` of an identification log: the fits' report (report.md and figures
-    in out_dir), as `ehs-hil identify --from-log LOG --report DIR`; no parameter file."""
-    args = argparse.Namespace(out=None, report=str(out_dir), quiet=quiet)
-    rec, params, plan, mode = recording_from_log(path, dbc)
+    in out_dir) as `ehs-hil identify --from-log LOG --report DIR` writes it; no parameter file."""
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    return _finish(rec, params, plan.describe(), args, source=Path(path).name, mode=mode)
-
-
-def _from_log(args: argparse.Namespace) -> int:
-    rec, params, plan, mode = recording_from_log(args.from_log, args.dbc)
-    return _finish(rec, params, plan.describe(), args, source=Path(args.from_log).name, mode=mode)
+    args = argparse.Namespace(from_log=str(path), dbc=dbc, out=None, report=str(out_dir), quiet=quiet)
+    return _from_log(args)
 
 
 def _cmd(args: argparse.Namespace) -> int:
@@ -189,7 +207,7 @@ def _live(args, params, plan, lines) -> int:
     from ..recording import RecorderError
     from ..session import SessionLimits
     from ..transport import TransportError, bus_kwargs_from_args
-    from .run import execute_run, set_realtime_priority
+    from .run import execute_run
 
     n_exp = len(plan.experiments)
     bar = Progress(plan.n_samples, "identify", quiet=args.quiet)

@@ -402,16 +402,11 @@ def _cmd(args: argparse.Namespace) -> int:
             import matplotlib  # noqa: F401
         except ImportError:
             raise CliError("plots need matplotlib: pip install ehs-hil[plot] (or pass --no-plots)") from None
-    if args.results:
-        sim_opts = [o for o, given in (("--params", args.params), ("--realistic-sensors", args.realistic_sensors),
-                                       ("--period-s", args.period_s is not None)) if given]
-        if sim_opts:
-            raise CliError(f"{', '.join(sim_opts)} only apply when report runs the simulations itself (no RESULT files)")
-        from ..logdecode import LogError, is_log_file, result_from_log
+    if args.results:  # `ehs-hil identify --log` logs: the fits' report, one directory each
         from . import identify as _identify
 
-        ident = [p for p in args.results if is_log_file(p) and _identify.is_identify_log(p)]
-        if ident:  # `ehs-hil identify --log` logs: the fits' report, one directory each
+        ident = [p for p in args.results if _identify.is_identify_log(p)]
+        if ident:
             if len(ident) != len(args.results):
                 raise CliError("an identification log cannot be compared with runs: report it on its own "
                                f"({', '.join(ident)})")
@@ -419,6 +414,13 @@ def _cmd(args: argparse.Namespace) -> int:
                 d = out_dir if len(ident) == 1 else out_dir / Path(p).stem
                 _identify.report_log(p, d, dbc=args.dbc, quiet=args.quiet)
             return 0
+    if args.results:
+        sim_opts = [o for o, given in (("--params", args.params), ("--realistic-sensors", args.realistic_sensors),
+                                       ("--period-s", args.period_s is not None)) if given]
+        if sim_opts:
+            raise CliError(f"{', '.join(sim_opts)} only apply when report runs the simulations itself (no RESULT files)")
+        from ..logdecode import LogError, is_log_file, result_from_log
+
         results = []
         for path in args.results:
             try:
