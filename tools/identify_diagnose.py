@@ -1,0 +1,150 @@
+#!/usr/bin/env python3
+"""Diagnostics behind docs/identify.md "sigma2" and "Real time": one JSON line per plant.
+
+    python3 tools/identify_diagnose.py --plants 20 --seed 1            # speeds, model residuals
+    python3 tools/identify_diagnose.py --only 12 15 --speed-feedback 3  # the loop's speed feedback x3
+    python3 tools/identify_diagnose.py --only 4 --timing                # the sequencer's CPU time per sample
+
+For each random plant of tools/random_plants.py it plays the default plan in process (as
+tools/identify_table.py does) and reports, without fitting:
+- the constant-speed segments at the top speed: 10 ms mean speeds after the first quarter
+  (min and max magnitude, mm/s) and std/mean of the top-decade segments' last quarter;
+- (Fs - Fc) / sqrt(k_h m), the speed scale of compliant stick-slip (k_h from the volumes);
+- the friction model's residual with the TRUE parameters (rms, N, low-passed as the fit
+  does), as fit.py computes it and with the relaxation's |v| debiased for the position
+  noise (sqrt(v^2 - sigma_v^2), sigma_v from the first hold), and with sigma2 x 0.7.
+--timing: thread CPU time of ExperimentSequencer.update per sample (p50, p99, p99.9, max, us).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+from scipy import signal  # noqa: E402
+
+from random_plants import random_plant  # noqa: E402
+
+import ehs_hil.identify.fit as F  # noqa: E402
+import ehs_hil.identify.sequencer as S  # noqa: E402
+from ehs_hil.identify.inprocess import run_in_process  # noqa: E402
+from ehs_hil.identify.plan import build_plan  # noqa: E402
+from ehs_hil.params import SystemParams  # noqa: E402
+
+
+def lugre_debiased(v, dt, sigma0, sigma1, sigma2, fc, fs, vs, sigma_v):
+    """fit.lugre_blocks with the relaxation rate on sqrt(max(v^2 - sigma_v^2, 0))."""
+    out, z = [], 0.0
+    inv_vs2, dfs_s, fc_s, s1dt, sv2 = 1 / (vs * vs), (fs - fc) / sigma0, fc / sigma0, sigma1 / dt, sigma_v**2
+    for vj in v.tolist():
+        g = fc_s + dfs_s * math.exp(-vj * vj * inv_vs2)
+        a2 = vj * vj - sv2
+        av = math.sqrt(a2) if a2 > 0 else 0.0
+        rdt = av * dt / g
+        if rdt < 1e-12:
+            z_new, z_avg = z + vj * dt, z + 0.5 * vj * dt
+        else:
+            zss = vj * g / av
+            e = math.exp(-rdt) if rdt < 700 else 0.0
+            d = z - zss
+            z_new, z_avg = zss + d * e, zss + d * (1 - e) / rdt
+        out.append(sigma0 * z_avg + s1dt * (z_new - z) + sigma2 * vj)
+        z = z_new
+    return np.array(out)
+
+
+def diagnose(i: int, seed: int) -> dict:
+    truth = random_plant(seed, i)
+    plan = build_plan()
+    rec = run_in_process(truth, SystemParams(), plan)
+    x, T = rec.position_m, rec.period_s
+    vmax = max(abs(s.value) for s in rec.segments if s.kind == "ramp")
+    top, cv = [], []
+    for si, s in enumerate(rec.segments):
+        if s.kind != "ramp" or abs(s.value) < 0.2 * vmax:
+            continue
+        idx = np.flatnonzero(rec.segment == si)
+        v = np.diff(x[idx[int(0.25 * idx.size):]]) / T
+        v10 = np.add.reduceat(v, np.arange(0, v.size, 10)) / 10
+        if abs(s.value) > 0.9 * vmax:
+            top.append([float(np.min(np.abs(v10)) * 1e3), float(np.max(np.abs(v10)) * 1e3)])
+        last = np.diff(x[idx[int(0.75 * idx.size):]]) / T
+        l10 = np.add.reduceat(last, np.arange(0, last.size, 10)) / 10
+        cv.append(float(l10.std() / abs(last.mean())))
+    c, f = truth.cylinder, truth.friction
+    kh = c.bulk_modulus_pa * (c.area_cap_m2**2 / c.chamber1_dead_volume_m3 + c.area_rod_m2**2 / c.chamber2_dead_volume_m3)
+    vb, fb, ab, _, dt = F._blocks(rec, SystemParams())
+    bb, ba = signal.butter(2, F.FILTER_HZ / (0.5 / dt))
+    sigma_v = float(np.std(vb[50:290]))  # the first hold: the piston at rest
+
+    def rms(ff):
+        r = signal.filtfilt(bb, ba, fb - c.mass_kg * ab - ff)[300:]
+        return float(np.sqrt(np.mean(r**2)))
+
+    args = (f.sigma0_n_per_m, f.sigma1_ns_per_m)
+    shape = (f.coulomb_n, f.static_n, f.stribeck_velocity_m_per_s)
+    res = {
+        "as_fitted": rms(F.lugre_blocks(vb, dt, *args, f.sigma2_ns_per_m, *shape)),
+        "as_fitted_sigma2x0.7": rms(F.lugre_blocks(vb, dt, *args, 0.7 * f.sigma2_ns_per_m, *shape)),
+        "debiased": rms(lugre_debiased(vb, dt, *args, f.sigma2_ns_per_m, *shape, sigma_v)),
+        "debiased_sigma2x0.7": rms(lugre_debiased(vb, dt, *args, 0.7 * f.sigma2_ns_per_m, *shape, sigma_v)),
+    }
+    return {"plant": i, "seed": seed, "aborted": rec.aborted, "speed_feedback": S.LOOP_KV,
+            "top_speed_10ms_min_max_mm_per_s": top, "top_decade_std_over_mean": cv,
+            "stick_slip_speed_m_per_s": (f.static_n - f.coulomb_n) / math.sqrt(kh * c.mass_kg),
+            "hydraulic_hz": math.sqrt(kh / c.mass_kg) / (2 * math.pi), "sigma_v_m_per_s": sigma_v,
+            "true_param_residual_rms_n": res}
+
+
+def timing(i: int, seed: int) -> dict:
+    from ehs_hil.controller import Measurement
+    from ehs_hil.identify.inprocess import WIRE_POSITION_M, WIRE_PRESSURE_PA, WIRE_SUPPLY_PA, _q
+    from sim_target.plant import CylinderPlant
+
+    truth = random_plant(seed, i)
+    plant, plan = CylinderPlant(truth), build_plan()
+    seq = S.ExperimentSequencer(SystemParams(), plan)
+    dts, first = [], True
+    for _ in range(seq.n_samples):
+        s = plant.sample()
+        m = Measurement(_q(s.position_m, WIRE_POSITION_M), _q(s.p1_pa, WIRE_PRESSURE_PA), _q(s.p2_pa, WIRE_PRESSURE_PA),
+                        _q(s.ps_pa, WIRE_SUPPLY_PA))
+        if first:
+            seq.reset(m.position_m)
+            first = False
+        t = time.thread_time()
+        out = seq.update(m, m.position_m)
+        dts.append(time.thread_time() - t)
+        plant.step(out.command_v, plan.period_s)
+    d = np.array(dts) * 1e6
+    return {"plant": i, "seed": seed, "samples": int(d.size), "update_cpu_us": {
+        "p50": float(np.percentile(d, 50)), "p99": float(np.percentile(d, 99)),
+        "p99.9": float(np.percentile(d, 99.9)), "max": float(d.max())}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plants", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--only", type=int, nargs="*", help="only these plant indices")
+    ap.add_argument("--speed-feedback", type=float, default=None,
+                    help="the sequencer's speed feedback gain (LOOP_KV, default 1) for this run")
+    ap.add_argument("--timing", action="store_true", help="the sequencer's CPU time per sample instead")
+    args = ap.parse_args(argv)
+    if args.speed_feedback is not None:
+        S.LOOP_KV = args.speed_feedback  # a diagnostic knob: the module constant, for this process only
+    for i in (args.only if args.only else range(args.plants)):
+        print(json.dumps(timing(i, args.seed) if args.timing else diagnose(i, args.seed)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
