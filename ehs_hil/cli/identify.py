@@ -22,6 +22,7 @@ from pathlib import Path
 
 from ..transport import add_bus_arguments
 from .main import CliError
+from .run import add_realtime_arguments, set_realtime_priority
 
 
 def _limits(args: argparse.Namespace):
@@ -109,6 +110,65 @@ def _from_log(args: argparse.Namespace) -> int:
     return _finish(rec, params, plan.describe(), args, source=Path(args.from_log).name, mode=mode)
 
 
+def _side(side, key: str):
+    """A sidecar field, from its JSON document (dict) or a typed sidecar record."""
+    return side.get(key) if isinstance(side, dict) else getattr(side, key, None)
+
+
+def is_identify_log(path: str | Path) -> bool:
+    """True when the log's sidecar names an identification run (`ehs-hil identify --log`)."""
+    from ..logdecode import LogError, read_sidecar
+
+    try:
+        side = read_sidecar(path)
+    except (LogError, OSError):
+        return False
+    sc = _side(side, "scenario") if side is not None else None
+    return isinstance(sc, dict) and sc.get("name") == "identify" and isinstance(sc.get("identify"), dict)
+
+
+def recording_from_log(path: str | Path, dbc: str | None = None):
+    """(recording, start params, plan) of a recorded identification log, its frames fed to
+    a fresh session in log order (what `--from-log` fits; here for `plot` and `report`)."""
+    from ..identify.session import IdentifySession, feed_log, plan_from_sidecar
+    from ..logdecode import read_sidecar
+    from ..protocol import Codec
+    from ..replay import ReplayError, _limits_from
+    from .replay import read_log_frames
+
+    side = read_sidecar(path)
+    if side is None:
+        raise CliError(f"{path}: no sidecar ({path}.json): the plan of the run is unknown")
+    try:
+        plan, params, mode = plan_from_sidecar(side)
+    except ReplayError as exc:
+        raise CliError(f"{path}: {exc}") from None
+    session = IdentifySession(params, plan, mode, Codec(dbc), _limits_from(_side(side, "limits")))
+    start = _side(side, "rx_frames_before_start")
+    feed_log(read_log_frames(str(path)), session, start if isinstance(start, int) else None)
+    return session.controller.recording(), params, plan
+
+
+def plot_log(path: str | Path, out_png: str | Path | None = None, dbc: str | None = None) -> str:
+    """`ehs-hil plot` of an identification log: the experiment traces (one PNG)."""
+    from ..identify.plots import plot_traces
+
+    rec, _, _ = recording_from_log(path, dbc)
+    if rec.n < 2:
+        raise CliError(f"{path}: the identification log has no samples of the plan")
+    out = Path(out_png) if out_png else Path(path).with_suffix(".png")
+    return plot_traces(rec, out, title=f"{Path(path).name}: identification run, {rec.n * rec.period_s:.1f} s"
+                       + (f", ABORTED: {rec.aborted}" if rec.aborted else ""))
+
+
+def report_log(path: str | Path, out_dir: str | Path, dbc: str | None = None, quiet: bool = False) -> int:
+    """`ehs-hil report` of an identification log: the fits' report (report.md and figures
+    in out_dir) as `ehs-hil identify --from-log LOG --report DIR` writes it; no parameter file."""
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    args = argparse.Namespace(from_log=str(path), dbc=dbc, out=None, report=str(out_dir), quiet=quiet)
+    return _from_log(args)
+
+
 def _cmd(args: argparse.Namespace) -> int:
     from ..identify.plan import PlanError, build_plan
     from ..params import load_params
@@ -162,17 +222,28 @@ def _live(args, params, plan, lines) -> int:
 
     if not args.quiet:
         print(lines[0], file=sys.stderr)
-    limits = SessionLimits(connect_timeout_s=args.connect_timeout_s)
+    for opt in ("sensor_timeout_cycles", "status_timeout_cycles"):
+        if getattr(args, opt) < 1:
+            raise CliError(f"--{opt.replace('_', '-')} must be >= 1, got {getattr(args, opt)}")
+    limits = SessionLimits(connect_timeout_s=args.connect_timeout_s, sensor_timeout_cycles=args.sensor_timeout_cycles,
+                           status_timeout_cycles=args.status_timeout_cycles)
     session = IdentifySession(params, plan, args.mode, Codec(args.dbc), limits, on_experiment=on_experiment,
                               on_progress=bar.update)
+    # real time as `run` does it: SCHED_FIFO and pinning before the loop, the same spin
+    warning = set_realtime_priority(args.rt_priority, args.cpu)
+    if warning:
+        print(f"ehs-hil identify: warning: {warning}", file=sys.stderr)
     try:
         with bar:
             saved = execute_run(session, params, bus_kwargs_from_args(args), log_path=args.log,
-                                params_file=args.params)
+                                params_file=args.params, spin_s=args.spin_us * 1e-6)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
-    del saved, n_exp
+    del n_exp
     rec = session.controller.recording()
+    stall = (saved.extra.get("host_stall") or {}) if session.fault is not None else {}
+    if stall.get("named_host_stall"):
+        print(f"ehs-hil identify: {stall['text']}", file=sys.stderr)
     if session.fault is not None or session.stop_signal is not None:
         what = session.fault.message if session.fault is not None else f"stopped by {session.stop_signal}"
         print(f"ehs-hil identify: {what}; the valve went to null and the drive to DISABLE; no parameter file "
@@ -223,6 +294,12 @@ def register(subparsers) -> None:
                         "presliding cycle): checks a setup end to end, too short to identify well")
     p.add_argument("--connect-timeout-s", type=float, default=5.0, metavar="S",
                    help="give up when no DriveStatus arrives within S seconds (default 5)")
+    p.add_argument("--sensor-timeout-cycles", type=int, default=3, metavar="N",
+                   help="real time: FAULT SENSOR_TIMEOUT after N periods without a valid sensor sample (default 3, "
+                        "as `run`)")
+    p.add_argument("--status-timeout-cycles", type=int, default=3, metavar="N",
+                   help="real time: FAULT STATUS_TIMEOUT after N DriveStatus cycles without one (default 3)")
+    add_realtime_arguments(p)
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default dbc/ehs_hil.dbc)")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=_cmd)

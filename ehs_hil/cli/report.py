@@ -402,6 +402,18 @@ def _cmd(args: argparse.Namespace) -> int:
             import matplotlib  # noqa: F401
         except ImportError:
             raise CliError("plots need matplotlib: pip install ehs-hil[plot] (or pass --no-plots)") from None
+    if args.results:  # `ehs-hil identify --log` logs: the fits' report, one directory each
+        from . import identify as _identify
+
+        ident = [p for p in args.results if _identify.is_identify_log(p)]
+        if ident:
+            if len(ident) != len(args.results):
+                raise CliError("an identification log cannot be compared with runs: report it on its own "
+                               f"({', '.join(ident)})")
+            for p in ident:
+                d = out_dir if len(ident) == 1 else out_dir / Path(p).stem
+                _identify.report_log(p, d, dbc=args.dbc, quiet=args.quiet)
+            return 0
     if args.results:
         sim_opts = [o for o, given in (("--params", args.params), ("--realistic-sensors", args.realistic_sensors),
                                        ("--period-s", args.period_s is not None)) if given]

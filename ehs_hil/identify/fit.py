@@ -51,6 +51,7 @@ STEADY_TRAVEL_G = 20.0
 STEADY_WEIGHT = 1.0
 BLOCK = 1
 VALVE_WINDOW = 50
+LEAK_SCALE = 1e-12  # the leakage unknown is Ci / LEAK_SCALE (m^3/(s Pa)): order 1
 FILTER_HZ = 25.0
 Z95 = 1.96
 LOSS = "soft_l1"
@@ -77,6 +78,7 @@ class ValveFit:
     spool_time_constant_s: Estimate
     transport_delay_s: Estimate
     null_offset_v: Estimate
+    leakage_m3_per_s_pa: Estimate  # internal (cross-piston) leakage coefficient Ci
     rms_residual_m3: float
     samples: int
     delay_fixed: bool = False  # lock step: the delay is 0 by construction, not fitted
@@ -103,6 +105,7 @@ class FrictionFit:
     sigma0_n_per_m: Estimate
     sigma1_ns_per_m: Estimate
     load_n: Estimate
+    negative_direction_factor: Estimate  # friction levels for v < 0 over those for v > 0
     covariance: np.ndarray = field(repr=False)  # over (Fc, Fs, vs, sigma2)
     points: tuple[StribeckPoint, ...] = ()
     rms_residual_n: float = math.nan
@@ -205,23 +208,27 @@ def fit_valve(rec: Recording, params: SystemParams, delay_s: float | None = None
     W = VALVE_WINDOW
     rhs_w, col_w = terms(W)
     rhs_1, col_1 = terms(1)
+    # internal leakage Ci (p1 - p2) leaves chamber 1 for chamber 2 (the plant's law), in both rows
+    dpl = (m1 - m2) * T * LEAK_SCALE
+    leak_w = np.concatenate([win(dpl, W), win(dpl, W)]) / scale
+    leak_1 = np.concatenate([dpl, dpl]) / scale
 
     def linear(nl):
-        # for given (tau, d, u0) the rest is linear: inv_beta * col + rhs = cp*qp + cn*qn
+        # for given (tau, d, u0) the rest is linear: inv_beta * col + rhs = cp*qp + cn*qn - ci*leak
         qp, qn = columns(*nl, W)
-        A = np.column_stack([-col_w, qp, qn])
+        A = np.column_stack([-col_w, qp, qn, -leak_w])
         coef, *_ = np.linalg.lstsq(A, rhs_w, rcond=None)
         return coef
 
     def model(th, W=W):
-        inv_beta, cp, cn, tau, d, u0 = th
+        inv_beta, cp, cn, tau, d, u0, ci_leak = th
         qp, qn = columns(tau, d, u0, W)
-        rhs, col = (rhs_w, col_w) if W != 1 else (rhs_1, col_1)
-        return col * inv_beta + rhs - cp * qp - cn * qn
+        rhs, col, lk = (rhs_w, col_w, leak_w) if W != 1 else (rhs_1, col_1, leak_1)
+        return col * inv_beta + rhs - cp * qp - cn * qn + ci_leak * lk
 
     def projected(nl):
         coef = linear(nl)
-        return model([coef[0], coef[1], coef[2], *nl])
+        return model([coef[0], coef[1], coef[2], *nl, coef[3]])
 
     # coarse grid first (the cost has local minima in tau and d), then a local refinement
     delays = (0.0, 0.5 * T, T, 2 * T) if delay_s is None else (float(delay_s),)
@@ -237,7 +244,7 @@ def fit_valve(rec: Recording, params: SystemParams, delay_s: float | None = None
     coef = linear(best.x)
 
     def per_period(nl):
-        return model([coef[0], coef[1], coef[2], *nl], 1)
+        return model([coef[0], coef[1], coef[2], *nl, coef[3]], 1)
 
     tau1, d1, u01 = best.x
     lag = tau1 + d1
@@ -251,13 +258,13 @@ def fit_valve(rec: Recording, params: SystemParams, delay_s: float | None = None
                    key=lambda r: r.cost)
     else:
         fine = best  # the delay is known: the windowed fit alone
-    th = np.array([coef[0], coef[1], coef[2], *fine.x])
+    th = np.array([coef[0], coef[1], coef[2], *fine.x, coef[3]])
     res = model(th)
-    jac = _num_jac(model, th, [1e-3 * abs(coef[0]) + 1e-12, 1e-4, 1e-4, 1e-6, 1e-6, 1e-5])
+    jac = _num_jac(model, th, [1e-3 * abs(coef[0]) + 1e-12, 1e-4, 1e-4, 1e-6, 1e-6, 1e-5, 1e-3])
     ci = _ci(jac, res, len(th), eff_ratio=1.0 / W)
     if delay_s is None:  # tau, d, u0 from the per-period problem (differenced noise: N_eff = N/2)
-        ci[3:] = _ci(fine.jac, fine.fun, 3, eff_ratio=0.5)
-    inv_beta, cp, cn, tau, d, u0 = th
+        ci[3:6] = _ci(fine.jac, fine.fun, 3, eff_ratio=0.5)
+    inv_beta, cp, cn, tau, d, u0, ci_leak = th
     half = math.sqrt(0.5 * (cyl.supply_pressure_pa - cyl.tank_pressure_pa))
     gain_scale = c_nom * half
     g_pos, g_neg = cp * gain_scale, cn * gain_scale
@@ -271,7 +278,8 @@ def fit_valve(rec: Recording, params: SystemParams, delay_s: float | None = None
         flow_gain_neg=Estimate(g_neg, ci[2] * gain_scale), bulk_modulus_pa=Estimate(beta, beta_ci),
         spool_time_constant_s=Estimate(tau, ci[3]),
         transport_delay_s=Estimate(d, math.nan if delay_s is not None else ci[4]),
-        null_offset_v=Estimate(u0, ci[5]), rms_residual_m3=float(np.sqrt(np.mean(res**2))) * scale,
+        null_offset_v=Estimate(u0, ci[5]), leakage_m3_per_s_pa=Estimate(ci_leak * LEAK_SCALE, ci[6] * LEAK_SCALE),
+        rms_residual_m3=float(np.sqrt(np.mean(res**2))) * scale,
         samples=int(n), delay_fixed=delay_s is not None)
 
 
@@ -303,9 +311,10 @@ def _ci(jac, res, p: int, eff_ratio: float = 1.0) -> np.ndarray:
 # --- 2. friction and mass --------------------------------------------------------------
 
 def lugre_blocks(v: np.ndarray, dt: float, sigma0: float, sigma1: float, sigma2: float, fc: float, fs: float,
-                 vs: float, z0: float = 0.0) -> np.ndarray:
+                 vs: float, z0: float = 0.0, k_neg: float = 1.0) -> np.ndarray:
     """Average LuGre friction over each interval for interval velocities v (held over dt
-    each): exact exponential update of the bristle state and its exact interval mean."""
+    each): exact exponential update of the bristle state and its exact interval mean.
+    `k_neg`: friction levels for v < 0 relative to v > 0 (FrictionParams.negative_direction_factor)."""
     out = []
     append = out.append
     z = z0
@@ -317,6 +326,8 @@ def lugre_blocks(v: np.ndarray, dt: float, sigma0: float, sigma1: float, sigma2:
     exp = math.exp
     for vj in v.tolist():
         g = fc_s + dfs_s * exp(-vj * vj * inv_vs2)
+        if vj < 0.0:
+            g *= k_neg
         rdt = (vj if vj >= 0.0 else -vj) * dt / g
         if rdt < 1e-12:
             z_new = z + vj * dt
@@ -332,9 +343,10 @@ def lugre_blocks(v: np.ndarray, dt: float, sigma0: float, sigma1: float, sigma2:
     return np.array(out)
 
 
-def stribeck_curve(v, fc, fs, vs, sigma2):
+def stribeck_curve(v, fc, fs, vs, sigma2, k_neg=1.0):
     v = np.asarray(v, dtype=float)
-    return np.sign(v) * (fc + (fs - fc) * np.exp(-(v / vs) ** 2)) + sigma2 * v
+    level = np.where(v < 0, k_neg, 1.0)
+    return np.sign(v) * level * (fc + (fs - fc) * np.exp(-(v / vs) ** 2)) + sigma2 * v
 
 
 def stribeck_points(rec: Recording) -> list[StribeckPoint]:
@@ -349,11 +361,13 @@ def stribeck_points(rec: Recording) -> list[StribeckPoint]:
         if idx.size < 20:
             continue
         last = idx[int(0.75 * idx.size):]
+        k = max(2, int(0.01 / T))
+        if last.size <= 2 * k:  # a segment cut short (the run aborted in it)
+            continue
         x = rec.position_m
         dur = (last[-1] - last[0]) * T
         v_mean = (x[last[-1]] - x[last[0]]) / dur
         # mean acceleration over the window from the speeds of its first and last 10 ms
-        k = max(2, int(0.01 / T))
         v0 = (x[last[0] + k] - x[last[0]]) / (k * T)
         v1 = (x[last[-1]] - x[last[-1] - k]) / (k * T)
         pts.append(StribeckPoint(float(v_mean), float(np.mean(fg[last])), float(np.std(fg[last])),
@@ -399,8 +413,8 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
     fc0, fs0, vs0, s20 = _steady_guess(pts, params)
 
     def resid_raw(th):
-        m, fc, dfs, vs, s2, ls0, s1, load = th
-        ff = lugre_blocks(vb, dt, 10.0**ls0, s1, s2, fc, fc + dfs, vs)
+        m, fc, dfs, vs, s2, ls0, s1, load, kn = th
+        ff = lugre_blocks(vb, dt, 10.0**ls0, s1, s2, fc, fc + dfs, vs, k_neg=kn)
         return fb - m * ab - load - ff
 
     steady: list[StribeckPoint] = []  # chosen after the sigma0 grid below
@@ -409,9 +423,9 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
         r = signal.filtfilt(bb, ba, resid_raw(th))[use]
         if not steady:
             return r
-        m, fc, dfs, vs, s2, _, _, load = th
+        m, fc, dfs, vs, s2, _, _, load, kn = th
         v = np.array([p.velocity_m_per_s for p in steady])
-        model = stribeck_curve(v, fc, fc + dfs, vs, s2) + m * np.array([p.accel_m_per_s2 for p in steady]) + load
+        model = stribeck_curve(v, fc, fc + dfs, vs, s2, kn) + m * np.array([p.accel_m_per_s2 for p in steady]) + load
         meas = np.array([p.force_n for p in steady])
         # each point stands for the independent samples of its window (2 FILTER_HZ per second)
         w = STEADY_WEIGHT * np.sqrt(np.array([p.samples for p in steady]) * 2 * FILTER_HZ * rec.period_s)
@@ -419,7 +433,7 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
 
     m0 = params.cylinder.mass_kg
     s10 = params.friction.sigma1_ns_per_m
-    base = [m0, fc0, max(fs0 - fc0, 1.0), vs0, s20, 5.0, s10, 0.0]
+    base = [m0, fc0, max(fs0 - fc0, 1.0), vs0, s20, 5.0, s10, 0.0, _direction_guess(pts)]
     best_s0, best_cost = 5.0, math.inf
     for ls0 in np.arange(4.0, 9.01, 0.5):
         th = list(base)
@@ -433,10 +447,10 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
     # the grid's best (softer = longer presliding: the safe side)
     g_long = 3.0 * fs0 / 10.0**best_s0
     steady.extend(p for p in pts if p.travel_before_m >= STEADY_TRAVEL_G * g_long)
-    lo = [1.0, 1.0, 0.0, 1e-4, 0.0, 3.0, 0.0, -1e5]
-    hi = [1e4, 1e5, 1e5, 0.5, 1e5, 10.0, 1e6, 1e5]
+    lo = [1.0, 1.0, 0.0, 1e-4, 0.0, 3.0, 0.0, -1e5, 0.2]
+    hi = [1e4, 1e5, 1e5, 0.5, 1e5, 10.0, 1e6, 1e5, 5.0]
     base = [min(max(b, l + 1e-9 * (abs(l) + 1)), h - 1e-9 * (abs(h) + 1)) for b, l, h in zip(base, lo, hi)]
-    x_scale = [m0, fc0, max(fs0 - fc0, 10.0), vs0, max(s20, 10.0), 0.3, s10, 10.0]
+    x_scale = [m0, fc0, max(fs0 - fc0, 10.0), vs0, max(s20, 10.0), 0.3, s10, 10.0, 0.05]
 
     def solve(start):
         start = [min(max(b, l + 1e-9 * (abs(l) + 1)), h - 1e-9 * (abs(h) + 1)) for b, l, h in zip(start, lo, hi)]
@@ -454,20 +468,16 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
             cand = solve(alt)
             if cand.cost < sol.cost:
                 sol = cand
-    th = sol.x
     # residuals are low-passed at FILTER_HZ of a block rate fs_block: independent samples
     # come at about 2 * FILTER_HZ
     eff = min(1.0, 2 * FILTER_HZ / fs_block)
-    ci = _ci(sol.jac, sol.fun, len(th), eff_ratio=eff)
-    m, fc, dfs, vs, s2, ls0, s1, load = th
+    ci = _ci(sol.jac, sol.fun, len(sol.x), eff_ratio=eff)
+    cov = _cov(sol.jac, sol.fun, len(sol.x), eff)
+    th = sol.x
+    m, fc, dfs, vs, s2, ls0, s1, load, kn = th
     s0 = 10.0**ls0
     s0_ci = s0 * (10.0 ** ci[5] - 1.0)
     # Fs = Fc + dFs: its CI from the covariance of (fc, dfs)
-    jac = np.asarray(sol.jac)
-    res = sol.fun
-    n = res.size
-    s2_res = float(np.sum(res**2)) / max(1, n - len(th)) / eff
-    cov = np.linalg.pinv(jac.T @ jac) * s2_res
     tr = np.array([[1, 0, 0, 0], [1, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
     cov4 = tr @ cov[1:5, 1:5] @ tr.T  # (Fc, Fs, vs, sigma2)
     fs_ci = Z95 * math.sqrt(max(cov4[1, 1], 0.0))
@@ -478,13 +488,34 @@ def fit_friction(rec: Recording, params: SystemParams) -> FrictionFit:
         mass_kg=Estimate(m, ci[0]), coulomb_n=Estimate(fc, ci[1]), static_n=Estimate(fc + dfs, fs_ci),
         stribeck_velocity_m_per_s=Estimate(vs, ci[3]), sigma2_ns_per_m=Estimate(s2, ci[4]),
         sigma0_n_per_m=Estimate(s0, s0_ci), sigma1_ns_per_m=Estimate(s1, ci[6]), load_n=Estimate(load, ci[7]),
-        covariance=cov4, points=tuple(pts), rms_residual_n=float(np.sqrt(np.mean(filt[use] ** 2))),
+        negative_direction_factor=Estimate(kn, ci[8]), covariance=cov4, points=tuple(pts), rms_residual_n=float(np.sqrt(np.mean(filt[use] ** 2))),
         residual_n=filt, residual_t_s=t)
 
 
+def _cov(jac, res, p: int, eff: float) -> np.ndarray:
+    jac = np.asarray(jac, dtype=float)
+    s2_res = float(np.sum(res**2)) / max(1, res.size - p) / eff
+    return np.linalg.pinv(jac.T @ jac) * s2_res
+
+
 def _degenerate(th, lo) -> bool:
-    _, fc, dfs, vs, s2, _, _, _ = th
+    _, fc, dfs, vs, s2, _, _, _, _ = th
     return vs <= 1.5 * lo[3] or s2 <= 1e-6 or dfs <= 1e-6 * fc
+
+
+def _direction_guess(pts: list[StribeckPoint]) -> float:
+    """Start for the direction factor: the ratio of the mean sliding force magnitudes of the
+    negative and the positive constant-speed windows at the upper half of the grid's speeds
+    (1 when there are too few)."""
+    sp = sorted({abs(round(p.velocity_m_per_s, 6)) for p in pts})
+    if len(sp) < 4:
+        return 1.0
+    cut = sp[len(sp) // 2]
+    pos = [p.force_n for p in pts if p.velocity_m_per_s >= cut]
+    neg = [-p.force_n for p in pts if p.velocity_m_per_s <= -cut]
+    if not pos or not neg or np.mean(pos) <= 0 or np.mean(neg) <= 0:
+        return 1.0
+    return float(min(max(np.mean(neg) / np.mean(pos), 0.5), 2.0))
 
 
 def _steady_guess(pts: list[StribeckPoint], params: SystemParams) -> tuple[float, float, float, float]:
