@@ -34,6 +34,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .hydraulics import regularised_sqrt_array
 from .controller import Measurement, PaperAdaptiveLuGreController, controller_names, make_controller
 from .metrics import scenario_metrics
 from .params import SystemParams
@@ -83,28 +84,6 @@ def _scalar_controllers(factory, params_list: Sequence[SystemParams]) -> list:
         if c is None:
             c = cache[p] = factory(p)
         out.append(c)
-    return out
-
-
-_min_reduce = np.minimum.reduce
-
-
-def regularised_sqrt_array(dp: np.ndarray, dp_lam, inv_sqrt_lam, dp_lam_max: float | None = None) -> np.ndarray:
-    """ehs_hil.hydraulics.regularised_sqrt elementwise (same branches, same rounding).
-
-    sign(dp) sqrt|dp| outside the laminar band (copysign of sqrt|dp| is exactly the scalar
-    `-sqrt(-dp)` for dp <= -dp_lam), the cubic inside it; `dp_lam`, `inv_sqrt_lam`
-    broadcast against dp. With `dp_lam_max` (the largest dp_lam) given, the common case of
-    every drop above every laminar band costs one reduction and one sqrt.
-    """
-    if dp_lam_max is not None and _min_reduce(dp, axis=None) >= dp_lam_max:
-        return np.sqrt(dp)
-    adp = np.abs(dp)
-    out = np.copysign(np.sqrt(adp), dp)
-    lam = adp < dp_lam
-    if lam.any():
-        r = dp / dp_lam
-        out = np.where(lam, dp * inv_sqrt_lam * (1.25 - 0.25 * r * r), out)
     return out
 
 

@@ -40,7 +40,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ehs_hil.batch import regularised_sqrt_array
+from ehs_hil.hydraulics import regularised_sqrt_array
 from ehs_hil.params import SystemParams
 from sim_target.plant import _RK4_ACCURATE_LAMBDA_DT, _RK4_SAFE_LAMBDA_DT, DEFAULT_INTERNAL_DT_S, PlantDiverged, fixed_rate_per_s
 

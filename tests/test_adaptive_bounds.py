@@ -23,7 +23,7 @@ from ehs_hil.controller import AdaptiveLuGreController, Measurement, PIDControll
 from ehs_hil.params import SensorParams, SystemParams
 from ehs_hil.protocol import SessionAnswer, Codec, DriveState, DriveStatus, E2ESession, PositionFeedback, PressureFeedback
 from ehs_hil.session import ControllerSession, Phase
-from sim_target.faultlab import run_lab
+from hil_testkit.faultlab import run_lab
 
 CODEC = Codec()
 T = 1e-3

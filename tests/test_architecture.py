@@ -38,8 +38,6 @@ KNOWN: dict[tuple[str, str], str] = {
     ("ehs_hil.batch", "sim_target.plant"): "layout: the plant moves to ehs_hil.physics",
     ("ehs_hil.simulation", "sim_target.plant"): "layout: the plant moves to ehs_hil.physics",
     ("ehs_hil.identify.inprocess", "sim_target.plant"): "layout: the plant moves to ehs_hil.physics",
-    ("ehs_hil.fuzz", "sim_target.node"): "layout: the fuzzer moves to hil_testkit",
-    ("sim_target.faultlab", "ehs_hil.session"): "layout: the fault lab moves to hil_testkit",
 }
 # import edges that close a cycle today, removed by branch `layout` (one package ehs_hil.control)
 KNOWN_CYCLE_EDGES = {("ehs_hil.control_registry", "ehs_hil.controller")}

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from ehs_hil import scenarios
-from ehs_hil.batch import make_batch_controller, regularised_sqrt_array, simulate_batch
+from ehs_hil.batch import make_batch_controller, simulate_batch
+from ehs_hil.hydraulics import regularised_sqrt_array
 from ehs_hil.controller import Measurement, make_controller
 from ehs_hil.hydraulics import regularised_sqrt
 from ehs_hil.params import SystemParams

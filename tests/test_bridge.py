@@ -48,7 +48,8 @@ from ehs_hil.protocol import (  # noqa: E402
 )
 from ehs_hil.session import ControllerSession, Phase, SessionLimits  # noqa: E402
 from ehs_hil.simulation import simulate  # noqa: E402
-from ehs_hil.transport import BusObserver, TransportError, open_bus, resolve_bus_config  # noqa: E402
+from hil_testkit.observer import BusObserver  # noqa: E402
+from ehs_hil.transport import TransportError, open_bus, resolve_bus_config  # noqa: E402
 from ehs_hil.protocol.e2e import e2e_crc  # noqa: E402
 from sim_target.node import DriveNode  # noqa: E402
 from sim_target.plant import CylinderPlant  # noqa: E402
@@ -205,7 +206,7 @@ def compare_with_simulate(session: ControllerSession, scenario, kind: str) -> No
 
 
 def Observer(**bus_kwargs) -> BusObserver:
-    """A third node on the bus (ehs_hil.transport.BusObserver) with the tests' codec."""
+    """A third node on the bus (hil_testkit.observer.BusObserver) with the tests' codec."""
     return BusObserver(CODEC, **bus_kwargs)
 
 

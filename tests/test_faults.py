@@ -1,6 +1,6 @@
 """Faults on purpose: the fault injector itself, then every row of docs/faults.md.
 
-Rows are checked on the pure closed loop of sim_target/faultlab.py (DriveNode and
+Rows are checked on the pure closed loop of hil_testkit/faultlab.py (DriveNode and
 ControllerSession in real time on simulated time, frames through FaultInjector with a
 100 us transport delay per hop): deterministic, whatever the machine's load. The
 process-level rows (killed controller, killed drive, SIGINT, a flood on udp_multicast) run
@@ -43,7 +43,7 @@ from ehs_hil.protocol import (  # noqa: E402
 )
 from ehs_hil.protocol.e2e import e2e_crc  # noqa: E402
 from ehs_hil.session import Phase  # noqa: E402
-from sim_target.faultlab import run_lab  # noqa: E402
+from hil_testkit.faultlab import run_lab  # noqa: E402
 from sim_target.node import DriveNode  # noqa: E402
 
 from test_bridge import ROOT, Observer, env, start_run, start_target, stop_process, unique_group  # noqa: E402

@@ -1,7 +1,7 @@
 """Fuzzing every receive path: codec, E2E check, ControllerSession.on_frame,
 DriveNode.on_frame, the log decoder.
 
-Default suite: a few seconds (ehs_hil.fuzz's fast path at 60k frames, hypothesis on short
+Default suite: a few seconds (hil_testkit.fuzz's fast path at 60k frames, hypothesis on short
 frame sequences, 60 mutated log files). On demand: `python3 -m pytest -m fuzz` (one
 million frames and 500 log files) or `python3 tools/fuzz.py`. The oracle is independent of
 ehs_hil's E2E code (a bitwise CRC and the receiver rules written from docs/protocol.md);
@@ -16,8 +16,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ehs_hil import fuzz
-from ehs_hil.fuzz import ReferenceReceiver, fuzz_all, fuzz_codec, fuzz_logs, fuzz_nodes, reference_crc8
+from hil_testkit import fuzz
+from hil_testkit.fuzz import ReferenceReceiver, fuzz_all, fuzz_codec, fuzz_logs, fuzz_nodes, reference_crc8
 from ehs_hil.params import SystemParams
 from ehs_hil.protocol import Codec, E2EChecker, E2ESession
 from ehs_hil.protocol.e2e import e2e_crc

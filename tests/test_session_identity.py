@@ -257,7 +257,7 @@ def test_run_with_a_doubled_position_scale_exits_2_with_one_line(tmp_path):
 
 
 def test_lab_a_stale_session_command_is_counted_not_applied():
-    from sim_target.faultlab import run_lab
+    from hil_testkit.faultlab import run_lab
 
     run = run_lab(foreign_command_s=0.15)
     # the drive's COMMAND_TIMEOUT after the run ended is the controller leaving, not this frame
@@ -267,7 +267,7 @@ def test_lab_a_stale_session_command_is_counted_not_applied():
 
 
 def test_lab_protocol_mismatch_is_refused_at_the_handshake(tmp_path):
-    from sim_target.faultlab import run_lab
+    from hil_testkit.faultlab import run_lab
 
     doubled = Codec(_dbc_variant(tmp_path, "doubled.dbc", _doubled_position_scale))
     run = run_lab(controller_codec=doubled)

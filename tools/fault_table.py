@@ -5,7 +5,7 @@
     python3 tools/fault_table.py --no-process      # only the deterministic rows (about 3 s)
     python3 tools/fault_table.py --json out/faults.json --print
 
-Deterministic rows run on sim_target/faultlab.py: the real DriveNode and ControllerSession
+Deterministic rows run on hil_testkit/faultlab.py: the real DriveNode and ControllerSession
 in real time on simulated time (1 kHz, 100 us per hop, so a command reaches the drive 200
 us after its sample), frames through ehs_hil.faults.FaultInjector; faults start at
 t = 0.15 s of a 0.3 s step run. Times are from the first frame the fault touched (onset)
@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.protocol import DriveState, FaultCode  # noqa: E402
-from sim_target.faultlab import run_lab  # noqa: E402
+from hil_testkit.faultlab import run_lab  # noqa: E402
 
 T = 1e-3
 ONSET = 0.15
@@ -283,7 +283,7 @@ def _stop(proc, sig=signal.SIGTERM):
 
 
 def _Observer(group: str):
-    from ehs_hil.transport import BusObserver
+    from hil_testkit.observer import BusObserver
 
     return BusObserver(channel=group)
 

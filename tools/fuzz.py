@@ -6,7 +6,7 @@
     python3 tools/fuzz.py --logs 200              # also 200 mutated log files through the decoder
 
 Frames go straight into the pure cores (Codec.decode with and without a checker,
-ControllerSession.on_frame, DriveNode.on_frame; ehs_hil/fuzz.py says how they are made and
+ControllerSession.on_frame, DriveNode.on_frame; hil_testkit/fuzz.py says how they are made and
 checked). A finding is an exception escaping a receive path, or a frame that fails the
 independent oracle (bitwise CRC-8, the receiver rules of docs/protocol.md) being accepted
 or acted on. `pytest -m fuzz` runs the same at one million frames.
@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", metavar="OUT", help="also write the report here")
     args = ap.parse_args(argv)
     logging.disable(logging.WARNING)  # the drive logs every fault it enters
-    from ehs_hil.fuzz import fuzz_all, fuzz_logs
+    from hil_testkit.fuzz import fuzz_all, fuzz_logs
 
     t0 = time.perf_counter()
     report = fuzz_all(args.frames, args.seed, codec_share=args.codec_share)

@@ -2,7 +2,7 @@
 between them, on simulated time: deterministic fault scenarios for the tests and
 tools/fault_table.py.
 
-    from sim_target.faultlab import run_lab
+    from hil_testkit.faultlab import run_lab
     run = run_lab(["silence:dir=to_drive,after_s=0.15"])
     run.drive_fault            # (t_s, FaultCode) of the drive's first FAULT, or None
     run.controller_fault       # the session's SessionFault (run.controller_fault_s: when)
@@ -37,7 +37,7 @@ from ehs_hil.params import SystemParams
 from ehs_hil.protocol import Codec, DriveState, FaultCode
 from ehs_hil.session import ControllerSession, Phase, SessionLimits
 
-from .node import DriveNode
+from sim_target.node import DriveNode
 
 __all__ = ["LabRun", "run_lab", "DEFAULT_SCENARIO", "STEPS_PER_PERIOD"]
 

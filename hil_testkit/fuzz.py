@@ -1,6 +1,6 @@
 """Fuzz every receive path with random and mutated frames, against an independent oracle.
 
-    from ehs_hil.fuzz import fuzz_all
+    from hil_testkit.fuzz import fuzz_all
     report = fuzz_all(frames=1_000_000, seed=1)     # tools/fuzz.py prints it as JSON
     assert report["invalid_acted_on"] == 0 and report["exceptions"] == 0
 
@@ -181,7 +181,7 @@ class _Stats:
 
 def fuzz_codec(frames: int, seed: int = 0, codec=None) -> dict[str, Any]:
     """Codec.decode (with a checker per ID, and without) on random and mutated frames."""
-    from .protocol import Codec, E2EChecker
+    from ehs_hil.protocol import Codec, E2EChecker
 
     codec = codec or Codec()
     rng = random.Random(seed)
@@ -226,9 +226,7 @@ def fuzz_codec(frames: int, seed: int = 0, codec=None) -> dict[str, Any]:
 
 
 def _sample_records():
-    from .protocol import (ControllerDiagAdaptation, ControllerDiagObserver, ControllerDiagTiming,
-                           ControllerDiagTracking, DriveCommand, DriveState, DriveStatus, PositionFeedback,
-                           PressureFeedback)
+    from ehs_hil.protocol import ControllerDiagAdaptation, ControllerDiagObserver, ControllerDiagTiming, ControllerDiagTracking, DriveCommand, DriveState, DriveStatus, PositionFeedback, PressureFeedback
 
     return [DriveCommand(7, 0.5), DriveCommand(0, 0.0), DriveCommand(3, -1.0), PositionFeedback(1e-3, 5),
             PressureFeedback(1e7, 8e6, 2.1e7), DriveStatus(0x25, 0, DriveState.ACTIVE, 0.1, 0),
@@ -243,10 +241,10 @@ class _Pair:
     def __init__(self, rng: random.Random, codec, st_ctl: _Stats, st_drv: _Stats, period_s: float = 1e-3) -> None:
         from sim_target.node import DriveNode
 
-        from . import scenarios
-        from .params import SystemParams
-        from .protocol import DRIVE_SENDS
-        from .session import ControllerSession
+        from ehs_hil import scenarios
+        from ehs_hil.params import SystemParams
+        from ehs_hil.protocol import DRIVE_SENDS
+        from ehs_hil.session import ControllerSession
 
         self.rng = rng
         self.codec = codec
@@ -381,7 +379,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
 
     `frames` counts the frames delivered to both nodes together (about 3.5 to the
     controller for each one to the drive, as on the bus)."""
-    from .protocol import Codec
+    from ehs_hil.protocol import Codec
 
     codec = codec or Codec()
     rng = random.Random(seed)
@@ -436,7 +434,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
 
 def fuzz_all(frames: int = 1_000_000, seed: int = 0, codec_share: float = 0.3) -> dict[str, Any]:
     """`frames` in total: `codec_share` through the codec, the rest through the two nodes."""
-    from .protocol import Codec
+    from ehs_hil.protocol import Codec
 
     codec = Codec()
     t0 = time.perf_counter()
@@ -472,9 +470,7 @@ def _log_messages(rng: random.Random, codec, n_cycles: int = 120) -> list:
     """Frames of a short run (every message, both directions), 5 % of them mutated."""
     import can
 
-    from .protocol import (ControllerDiagAdaptation, ControllerDiagObserver, ControllerDiagTiming,
-                           ControllerDiagTracking, DriveCommand, DriveState, DriveStatus, E2ESession,
-                           PositionFeedback, PressureFeedback)
+    from ehs_hil.protocol import ControllerDiagAdaptation, ControllerDiagObserver, ControllerDiagTiming, ControllerDiagTracking, DriveCommand, DriveState, DriveStatus, E2ESession, PositionFeedback, PressureFeedback
 
     ctl, drv = E2ESession.controller(codec), E2ESession.drive(codec)
     ids = [codec.frame_id(n) for n in codec.message_names]
@@ -561,8 +557,8 @@ def fuzz_logs(files: int, seed: int = 0, codec=None, formats=LOG_FORMATS) -> dic
 
     import can
 
-    from .logdecode import LogError, decode_log
-    from .protocol import Codec
+    from ehs_hil.logdecode import LogError, decode_log
+    from ehs_hil.protocol import Codec
 
     codec = codec or Codec()
     rng = random.Random(seed)
