@@ -76,9 +76,9 @@ from typing import Any
 
 import numpy as np
 
-from .controller import Measurement, make_controller
+from .control.controller import Measurement, make_controller
 from .metrics import scenario_metrics
-from .params import SystemParams
+from .physics.params import SystemParams
 from .protocol import (
     Codec,
     Command,

@@ -11,12 +11,13 @@ import math
 import random
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
-from .controller import Measurement, make_controller
+from .control.controller import Measurement, make_controller
 from .metrics import scenario_metrics
-from .params import SystemParams
+from .physics.params import SystemParams
 from .quality import assess
 from .scenarios import Scenario
 
@@ -142,7 +143,7 @@ def simulate(
     """
     # Local import keeps the dependency direction: ehs_hil's core never imports sim_target;
     # only this composition module does.
-    from sim_target.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
+    from ehs_hil.physics.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
 
     params = params or SystemParams()
     pp = plant_params or params
@@ -221,3 +222,122 @@ def simulate(
         ramp_rate_m_per_s=scenario.ramp_rate_m_per_s if scenario.name == "ramp" else 0.0,
     )
     return SimulationResult(scenario, controller, period_s, cols, metrics, quality.to_dict())
+
+
+def simulate_batch(
+    scenario: Scenario,
+    controller_kind: str,
+    params_list: Sequence[SystemParams],
+    plant_params_list: Sequence[SystemParams] | None = None,
+    period_s: float = DEFAULT_PERIOD_S,
+    internal_dt_s: float | None = None,
+    substeps: str = "max",
+    noise_seed: int | None = None,
+    trace_fields: Sequence[str] | None = None,
+    with_metrics: bool = True,
+    command_delay_s: float = 0.0,
+) -> dict:
+    """Closed loop for N members at once: the loop of `ehs_hil.simulation.simulate` over arrays.
+
+    `params_list` configures the controllers, `plant_params_list` (default: the same) the
+    plants, member by member. `trace_fields` chooses the recorded columns (default: all of
+    TRACE_FIELDS; a long ramp with many members needs 8*N*steps bytes per column, so pass
+    a few for big sweeps). `command_delay_s` as in `simulate` (previous command held that
+    long into each period). Returns a dict:
+
+        n_members, controller, period_s, scenario (describe()), steps,
+        time_s (steps,), start_position_m (N,), max_substeps (most RK4 sub-steps in a call),
+        trace {field: (N, steps)}, metrics [dict per member], metrics_table {key: (N,)}
+    """
+    from .control.batch import make_batch_controller
+    from .physics.batch_plant import BatchPlant
+    from .physics.plant import DEFAULT_INTERNAL_DT_S
+
+    if not 0.0 <= command_delay_s < period_s:
+        raise ValueError(f"command_delay_s must be in [0, period_s), got {command_delay_s!r}")
+
+    params_list = list(params_list)
+    plant_params_list = params_list if plant_params_list is None else list(plant_params_list)
+    if len(plant_params_list) != len(params_list):
+        raise ValueError("params_list and plant_params_list must have the same length")
+    fields = tuple(TRACE_FIELDS) if trace_fields is None else tuple(trace_fields)
+    unknown = [f for f in fields if f not in TRACE_FIELDS]
+    if unknown:
+        raise ValueError(f"unknown trace fields {unknown}: choose from {', '.join(TRACE_FIELDS)}")
+    plant = BatchPlant(
+        plant_params_list,
+        internal_dt_s=internal_dt_s or DEFAULT_INTERNAL_DT_S,
+        substeps=substeps,
+        noise_seed=noise_seed,
+    )
+    ctl = make_batch_controller(controller_kind, params_list, period_s)
+    nm = plant.n
+    n = int(round(scenario.duration_s / period_s)) + 1
+    record = set(fields) | {"setpoint_m", "position_m", "command_v"}
+    bufs = {name: np.empty((n, nm)) for name in TRACE_FIELDS if name in record and name != "time_s"}
+    start = plant.position_m
+    ctl.reset(plant.sample().position_m)
+    max_sub = 0
+    previous_command = np.zeros(nm)
+    need_truth = record & {"position_m", "velocity_m_per_s", "p1_pa", "p2_pa", "z_m"}
+    for k in range(n):
+        t = k * period_s
+        s = plant.sample()
+        r = start + scenario.setpoint(t)
+        out = ctl.update(s.position_m, s.p1_pa, s.p2_pa, r, s.ps_pa)
+        st = plant.state_rows if need_truth else None
+        for name, buf in bufs.items():
+            if name == "setpoint_m":
+                buf[k] = r
+            elif name == "position_m":
+                buf[k] = st[0]
+            elif name == "measured_position_m":
+                buf[k] = s.position_m
+            elif name == "velocity_m_per_s":
+                buf[k] = st[1]
+            elif name == "p1_pa":
+                buf[k] = st[2]
+            elif name == "p2_pa":
+                buf[k] = st[3]
+            elif name == "z_m":
+                buf[k] = st[4]
+            elif name == "hydraulic_force_n":
+                buf[k] = plant.hydraulic_force_n()
+            elif name == "friction_force_n":
+                buf[k] = plant.friction_force_n()
+            else:
+                buf[k] = getattr(out, name)
+        if command_delay_s > 0.0:
+            plant.step(previous_command, command_delay_s)
+            max_sub = max(max_sub, plant.last_substeps)
+            plant.step(out.command_v, period_s - command_delay_s)
+        else:
+            plant.step(out.command_v, period_s)
+        previous_command = out.command_v
+        max_sub = max(max_sub, plant.last_substeps)
+    time_s = np.arange(n) * period_s
+    trace = {name: np.ascontiguousarray(bufs[name].T) for name in fields if name != "time_s"}
+    if "time_s" in fields:
+        trace["time_s"] = np.broadcast_to(time_s, (nm, n))
+    result = {
+        "n_members": nm,
+        "controller": controller_kind,
+        "period_s": period_s,
+        "scenario": scenario.describe(),
+        "steps": n,
+        "time_s": time_s,
+        "start_position_m": start,
+        "max_substeps": max_sub,
+        "trace": trace,
+    }
+    if with_metrics:
+        pos = bufs["position_m"].T
+        ref = bufs["setpoint_m"].T
+        cmd = bufs["command_v"].T
+        metrics = [
+            scenario_metrics(scenario, time_s, pos[i] - start[i], ref[i] - start[i], cmd[i]) for i in range(nm)
+        ]
+        keys = list(metrics[0]) if metrics else []
+        result["metrics"] = metrics
+        result["metrics_table"] = {key: np.array([m[key] for m in metrics], dtype=float) for key in keys}
+    return result

@@ -33,7 +33,7 @@ from typing import Any, Iterable
 
 from ehs_hil import scenarios
 from ehs_hil.faults import FaultInjector, FaultSpec
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.protocol import Codec, DriveState, FaultCode
 from ehs_hil.session import ControllerSession, Phase, SessionLimits
 

@@ -242,7 +242,7 @@ class _Pair:
         from sim_target.node import DriveNode
 
         from ehs_hil import scenarios
-        from ehs_hil.params import SystemParams
+        from ehs_hil.physics.params import SystemParams
         from ehs_hil.protocol import DRIVE_SENDS
         from ehs_hil.session import ControllerSession
 
@@ -557,7 +557,7 @@ def fuzz_logs(files: int, seed: int = 0, codec=None, formats=LOG_FORMATS) -> dic
 
     import can
 
-    from ehs_hil.logdecode import LogError, decode_log
+    from ehs_hil.logs.decode import LogError, decode_log
     from ehs_hil.protocol import Codec
 
     codec = codec or Codec()

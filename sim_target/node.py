@@ -75,7 +75,7 @@ import sys
 import time
 from typing import Any
 
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.protocol import (
     SESSION_NONE,
     Codec,
@@ -96,7 +96,7 @@ from ehs_hil.protocol import (
 from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
 
 from .drive import DriveStateMachine
-from .plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
+from ehs_hil.physics.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
 
 __all__ = ["MODES", "DEFAULT_COMMAND_TIMEOUT_S", "DEFAULT_COMMAND_TIMEOUT_CYCLES", "DriveNode", "run_target"]
 
@@ -454,9 +454,9 @@ def run_target(args: Any) -> int:
     """`ehs-hil target`: the virtual drive until SIGINT/SIGTERM or --duration-s."""
     import can
 
-    from ehs_hil.params import load_params
+    from ehs_hil.physics.params import load_params
     from ehs_hil.protocol import DRIVE_RECEIVES
-    from ehs_hil.recording import FrameRecorder, sidecar_base
+    from ehs_hil.logs.recording import FrameRecorder, sidecar_base
     from ehs_hil.transport import bus_kwargs_from_args, log_channel, open_bus, receive_filters
 
     params = load_params(args.params)

@@ -19,8 +19,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ehs_hil import scenarios
-from ehs_hil.controller import AdaptiveLuGreController, Measurement, PIDController
-from ehs_hil.params import SensorParams, SystemParams
+from ehs_hil.control.controller import AdaptiveLuGreController, Measurement, PIDController
+from ehs_hil.physics.params import SensorParams, SystemParams
 from ehs_hil.protocol import SessionAnswer, Codec, DriveState, DriveStatus, E2ESession, PositionFeedback, PressureFeedback
 from ehs_hil.session import ControllerSession, Phase
 from hil_testkit.faultlab import run_lab

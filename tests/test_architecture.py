@@ -33,14 +33,7 @@ SHELL = ("ehs_hil.cli", "ehs_hil.__main__")
 KNOWN: dict[tuple[str, str], str] = {
     ("sim_target.node", "ehs_hil.cli.run"): "set_realtime_priority lives in the CLI; branch `seam` moves it to ehs_hil.bridge",
     ("sim_target.node", "ehs_hil.session"): "StreamStats lives in the controller session; branch `seam` moves it to ehs_hil.bridge",
-    # branch `layout` removes these in its next commits
-    ("ehs_hil.batch", "sim_target.batch"): "layout: the batch plant moves to ehs_hil.physics",
-    ("ehs_hil.batch", "sim_target.plant"): "layout: the plant moves to ehs_hil.physics",
-    ("ehs_hil.simulation", "sim_target.plant"): "layout: the plant moves to ehs_hil.physics",
-    ("ehs_hil.identify.inprocess", "sim_target.plant"): "layout: the plant moves to ehs_hil.physics",
 }
-# import edges that close a cycle today, removed by branch `layout` (one package ehs_hil.control)
-KNOWN_CYCLE_EDGES = {("ehs_hil.control_registry", "ehs_hil.controller")}
 
 
 def _module_name(path: Path) -> str:
@@ -178,7 +171,7 @@ def test_no_forbidden_import_direction():
 
 
 def test_no_import_cycle_between_units():
-    edges = EDGES - set(KNOWN) - KNOWN_CYCLE_EDGES
+    edges = EDGES - set(KNOWN)
     assert _cycles(edges) == []
 
 

@@ -1,7 +1,7 @@
 """Batch mode (numpy, N members at once) pinned to the scalar reference.
 
-ehs_hil.batch and sim_target.batch restate the scalar core over arrays; these tests hold
-them to `ehs_hil.simulation.simulate` / `sim_target.plant.CylinderPlant` member by member.
+ehs_hil.control.batch and ehs_hil.physics.batch_plant restate the scalar core over arrays; these tests hold
+them to `ehs_hil.simulation.simulate` / `ehs_hil.physics.plant.CylinderPlant` member by member.
 
 Tolerances. The batch code keeps the scalar evaluation order, so the only differences come
 from numpy's SIMD `exp` against `math.exp` (one ulp in about 6 % of arguments); measured
@@ -19,14 +19,15 @@ import numpy as np
 import pytest
 
 from ehs_hil import scenarios
-from ehs_hil.batch import make_batch_controller, simulate_batch
-from ehs_hil.hydraulics import regularised_sqrt_array
-from ehs_hil.controller import Measurement, make_controller
-from ehs_hil.hydraulics import regularised_sqrt
-from ehs_hil.params import SystemParams
+from ehs_hil.control.batch import make_batch_controller
+from ehs_hil.simulation import simulate_batch
+from ehs_hil.physics.hydraulics import regularised_sqrt_array
+from ehs_hil.control.controller import Measurement, make_controller
+from ehs_hil.physics.hydraulics import regularised_sqrt
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.simulation import TRACE_FIELDS, simulate
-from sim_target.batch import BatchPlant
-from sim_target.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant
+from ehs_hil.physics.batch_plant import BatchPlant
+from ehs_hil.physics.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant
 
 P = SystemParams()
 N0 = math.ceil(1e-3 / DEFAULT_INTERNAL_DT_S - 1e-9)  # base sub-step count per 1 ms period
@@ -347,8 +348,8 @@ def test_batch_plant_follows_the_stiff_friction_substep_rule_member_by_member():
 
 
 def test_batch_plant_raises_on_a_non_finite_member():
-    from sim_target.batch import BatchPlantState
-    from sim_target.plant import PlantDiverged
+    from ehs_hil.physics.batch_plant import BatchPlantState
+    from ehs_hil.physics.plant import PlantDiverged
 
     bp = BatchPlant([P, P])
     st = bp.state

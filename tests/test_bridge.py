@@ -32,8 +32,8 @@ can = pytest.importorskip("can")
 
 from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.cli.run import run_session  # noqa: E402
-from ehs_hil.controller import Measurement, make_controller  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.control.controller import Measurement, make_controller  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
 from ehs_hil.protocol import (  # noqa: E402
     DRIVE_SENDS,
     Codec,
@@ -52,7 +52,7 @@ from hil_testkit.observer import BusObserver  # noqa: E402
 from ehs_hil.transport import TransportError, open_bus, resolve_bus_config  # noqa: E402
 from ehs_hil.protocol.e2e import e2e_crc  # noqa: E402
 from sim_target.node import DriveNode  # noqa: E402
-from sim_target.plant import CylinderPlant  # noqa: E402
+from ehs_hil.physics.plant import CylinderPlant  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CODEC = Codec()
@@ -541,7 +541,7 @@ def test_sigint_on_run_sends_null_and_disable_and_exits_130(tmp_path_factory):
     assert nulls, after[:5]
     assert observer.of("DriveStatus")[-1][1].drive_state is DriveState.DISABLED
     assert "stopped by SIGINT: null command and DISABLE sent (drive confirmed DISABLED)" in err
-    from ehs_hil.results import read_result
+    from ehs_hil.report.results import read_result
 
     res = read_result(tmp_path / "run.json")
     assert res.kind == "run" and res.extra["status"] == "stopped" and res.extra["exit_status"] == 130
@@ -639,7 +639,7 @@ def test_a_plant_that_turns_nan_faults_the_drive_and_the_run_stops_safe(monkeypa
     """The simulated plant raising PlantDiverged mid-run (NaN/inf inside) must not kill the
     drive nor send garbage: the drive goes to FAULT INTERNAL with the valve at null and stops
     its sensor frames; the controller stops with a fault, never 'completed'."""
-    from sim_target.plant import CylinderPlant, PlantDiverged
+    from ehs_hil.physics.plant import CylinderPlant, PlantDiverged
 
     steps = {"n": 0}
     real_step = CylinderPlant.step

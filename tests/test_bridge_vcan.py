@@ -18,7 +18,7 @@ import struct
 import pytest
 
 from ehs_hil import scenarios
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.session import SessionLimits
 from ehs_hil.transport import open_bus, receive_filters
 

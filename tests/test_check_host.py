@@ -166,7 +166,7 @@ class _StallingBus:
 def test_run_session_records_its_own_gaps_in_real_time():
     from ehs_hil import scenarios
     from ehs_hil.cli.run import run_session
-    from ehs_hil.params import SystemParams
+    from ehs_hil.physics.params import SystemParams
     from ehs_hil.protocol import Codec
     from ehs_hil.session import ControllerSession, SessionLimits
 
@@ -331,9 +331,9 @@ def test_a_sensor_timeout_in_a_host_stall_is_named_in_the_result(monkeypatch, tm
     import ehs_hil.transport as transport
     from ehs_hil import scenarios
     from ehs_hil.cli.run import execute_run
-    from ehs_hil.params import SystemParams
+    from ehs_hil.physics.params import SystemParams
     from ehs_hil.protocol import Codec
-    from ehs_hil.results import read_result
+    from ehs_hil.report.results import read_result
     from ehs_hil.session import ControllerSession, SessionLimits
 
     bus = _StallingDriveBus(stall_after_s=0.1, stall_s=0.025)
@@ -359,7 +359,7 @@ def test_without_a_stall_the_same_run_completes(monkeypatch, tmp_path):
     import ehs_hil.transport as transport
     from ehs_hil import scenarios
     from ehs_hil.cli.run import execute_run
-    from ehs_hil.params import SystemParams
+    from ehs_hil.physics.params import SystemParams
     from ehs_hil.protocol import Codec
     from ehs_hil.session import ControllerSession, SessionLimits
 

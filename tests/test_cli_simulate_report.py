@@ -10,14 +10,7 @@ import pytest
 
 from ehs_hil.cli.main import main
 from ehs_hil.cli.report import build_report, render_text
-from ehs_hil.results import (
-    SCHEMA,
-    Result,
-    ResultError,
-    read_result,
-    trace_path_for,
-    write_result,
-)
+from ehs_hil.report.results import SCHEMA, Result, ResultError, read_result, trace_path_for, write_result
 from ehs_hil.simulation import TRACE_FIELDS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -240,7 +233,7 @@ def test_build_report_does_not_care_where_results_came_from(tmp_path):
 
 def test_plots_are_png(tmp_path):
     pytest.importorskip("matplotlib")
-    from ehs_hil.plotting import plot_paper_figures, plot_run
+    from ehs_hil.report.plotting import plot_paper_figures, plot_run
 
     s = read_result(_simulate(tmp_path, "step", "compensated", STEP_S))
     r = read_result(_simulate(tmp_path, "ramp", "uncompensated", RAMP_S))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ehs_hil import scenarios
-from ehs_hil.params import SensorParams, SystemParams
+from ehs_hil.physics.params import SensorParams, SystemParams
 from ehs_hil.simulation import simulate
 
 IDEAL = SystemParams()
@@ -79,7 +79,7 @@ def test_runs_are_deterministic_even_with_noise():
 
 
 def test_halving_the_internal_step_changes_step_metrics_by_under_one_percent():
-    from sim_target.plant import DEFAULT_INTERNAL_DT_S
+    from ehs_hil.physics.plant import DEFAULT_INTERNAL_DT_S
 
     a = simulate(scenarios.step(), "compensated", IDEAL, internal_dt_s=DEFAULT_INTERNAL_DT_S).metrics
     b = simulate(scenarios.step(), "compensated", IDEAL, internal_dt_s=DEFAULT_INTERNAL_DT_S / 2).metrics

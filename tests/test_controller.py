@@ -5,16 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from ehs_hil.controller import (
-    AdaptiveLuGreController,
-    Measurement,
-    PaperAdaptiveLuGreController,
-    make_controller,
-)
-from ehs_hil.filters import Prefilter, VelocityObserver, zoh
-from ehs_hil.friction import LuGre
-from ehs_hil.params import FrictionParams, SystemParams
-from sim_target.plant import CylinderPlant
+from ehs_hil.control.controller import AdaptiveLuGreController, Measurement, PaperAdaptiveLuGreController, make_controller
+from ehs_hil.control.filters import Prefilter, VelocityObserver, zoh
+from ehs_hil.physics.friction import LuGre
+from ehs_hil.physics.params import FrictionParams, SystemParams
+from ehs_hil.physics.plant import CylinderPlant
 
 P = SystemParams()
 
@@ -220,7 +215,7 @@ def test_nan_measurement_gives_a_null_not_nan_command():
 def test_valve_timing_model_gives_the_asked_average_opening(tau, delay):
     # The command chosen through _ValveTiming, put through the plant's own spool lag and
     # the transport delay, gives the average opening asked for over each period.
-    from ehs_hil.controller import _ValveTiming
+    from ehs_hil.control.controller import _ValveTiming
 
     T = 1e-3
     vt = _ValveTiming(tau, delay, T)
@@ -274,13 +269,7 @@ def test_fourth_order_prefilter_has_continuous_jerk():
 
 # --- the robust law's changes (docs/controller.md), one property each ----------------------
 
-from ehs_hil.controller import (  # noqa: E402
-    StaticFrictionController,
-    UncompensatedController,
-    SpoolLead as _SpoolLead,
-    design_cascade,
-    force_loop_phase_deg,
-)
+from ehs_hil.control.controller import StaticFrictionController, UncompensatedController, SpoolLead as _SpoolLead, design_cascade, force_loop_phase_deg
 
 
 @pytest.mark.parametrize("tau, delay", [(0.0, 0.0), (1e-3, 0.0), (2.5e-3, 0.0), (5e-3, 0.0), (0.0, 5e-4), (2.5e-3, 9e-4)])
@@ -301,7 +290,7 @@ def test_inner_force_loop_has_the_designed_phase_margin_on_the_linearised_model(
 
 @pytest.mark.parametrize("sigma0", [1.2e5, 1e7, 1e8])
 def test_designed_outer_gain_is_stable_on_the_linearised_sampled_loop_and_the_next_step_is_not_always(sigma0):
-    from ehs_hil.loop_design import LinearController, LinearPlant, force_constants, spectral_radius
+    from ehs_hil.control.loop_design import LinearController, LinearPlant, force_constants, spectral_radius
 
     p = P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5))
     d = design_cascade(p, 1e-3)
@@ -405,7 +394,7 @@ def test_velocity_observer_is_sized_for_the_encoder():
 
 
 def test_registry_lists_every_controller_with_a_description_and_builds_each():
-    from ehs_hil.control_registry import controller_names, describe_controllers
+    from ehs_hil.control.registry import controller_names, describe_controllers
 
     names = controller_names()
     assert set(("compensated", "uncompensated", "static_ff", "pid", "paper")) <= set(names)

@@ -29,7 +29,7 @@ import pytest
 can = pytest.importorskip("can")
 
 from ehs_hil.faults import FaultError, FaultInjector, FaultSpec, FaultyBus, parse_fault, parse_faults  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
 from ehs_hil.protocol import (  # noqa: E402
     Codec,
     Command,

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ehs_hil.friction import LuGre
-from ehs_hil.params import FrictionParams
+from ehs_hil.physics.friction import LuGre
+from ehs_hil.physics.params import FrictionParams
 
 P = FrictionParams()
 F = LuGre(P)

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from hil_testkit import fuzz
 from hil_testkit.fuzz import ReferenceReceiver, fuzz_all, fuzz_codec, fuzz_logs, fuzz_nodes, reference_crc8
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.protocol import Codec, E2EChecker, E2ESession
 from ehs_hil.protocol.e2e import e2e_crc
 from ehs_hil.scenarios import step

@@ -14,16 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ehs_hil.controller import Measurement
-from ehs_hil.friction import LuGre
-from ehs_hil.hydraulics import regularised_sqrt
+from ehs_hil.control.controller import Measurement
+from ehs_hil.physics.friction import LuGre
+from ehs_hil.physics.hydraulics import regularised_sqrt
 from ehs_hil.identify.fit import _rsqrt_vec, fit_identification, lugre_blocks, spool_average
 from ehs_hil.identify.inprocess import run_in_process
 from ehs_hil.identify.output import params_toml
 from ehs_hil.identify.plan import QUICK, IdentifyLimits, PlanError, build_plan
 from ehs_hil.identify.sequencer import ExperimentSequencer
 from ehs_hil.identify.session import IdentifySession
-from ehs_hil.params import FrictionParams, SystemParams, load_params
+from ehs_hil.physics.params import FrictionParams, SystemParams, load_params
 from ehs_hil.protocol import Codec, Command, DriveState, FaultCode, control_word
 from sim_target.node import DriveNode
 

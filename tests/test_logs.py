@@ -18,18 +18,7 @@ import pytest
 
 from ehs_hil import scenarios
 from ehs_hil.cli.main import main
-from ehs_hil.logdecode import (
-    LogError,
-    decode_frames,
-    decode_log,
-    frame_rows,
-    is_log_file,
-    message_rows,
-    resampled_rows,
-    result_from_log,
-    sidecar_path,
-    trace_from_log,
-)
+from ehs_hil.logs.decode import LogError, decode_frames, decode_log, frame_rows, is_log_file, message_rows, resampled_rows, result_from_log, sidecar_path, trace_from_log
 from ehs_hil.protocol import (
     Codec,
     DriveCommand,

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from ehs_hil.cli.main import main
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.scenarios import ScenarioError, by_name, from_csv
 
 
@@ -124,7 +124,7 @@ def test_a_bad_csv_is_one_line_and_exit_2_in_simulate_and_run(tmp_path, capsys, 
 # -- item 5: one period bound, one wording; bounded simulate work -----------------------------
 
 def test_the_period_check_accepts_its_own_bounds_only():
-    from ehs_hil.params import MAX_PERIOD_S, MIN_PERIOD_S, check_period_s
+    from ehs_hil.physics.params import MAX_PERIOD_S, MIN_PERIOD_S, check_period_s
 
     assert check_period_s(MIN_PERIOD_S) == MIN_PERIOD_S and check_period_s(MAX_PERIOD_S) == MAX_PERIOD_S
     for bad in (0.0, -1e-3, 1e-9, 1e-7, MIN_PERIOD_S * 0.99, MAX_PERIOD_S * 1.01, float("nan"), float("inf")):

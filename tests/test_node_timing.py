@@ -2,10 +2,10 @@
 
 import pytest
 
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.protocol import Codec, Command, DriveCommand, DriveState, E2ESession, control_word
 from sim_target.node import DriveNode
-from sim_target.plant import CylinderPlant
+from ehs_hil.physics.plant import CylinderPlant
 
 T = 1e-3
 

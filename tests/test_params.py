@@ -2,7 +2,7 @@
 
 import pytest
 
-from ehs_hil.params import ParameterError, SystemParams, load_params, params_from_dict
+from ehs_hil.physics.params import ParameterError, SystemParams, load_params, params_from_dict
 
 
 def test_defaults_are_the_papers_set():

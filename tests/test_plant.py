@@ -4,9 +4,9 @@ import math
 
 import pytest
 
-from ehs_hil.params import SystemParams
-from ehs_hil.hydraulics import regularised_sqrt
-from sim_target.plant import CylinderPlant
+from ehs_hil.physics.params import SystemParams
+from ehs_hil.physics.hydraulics import regularised_sqrt
+from ehs_hil.physics.plant import CylinderPlant
 
 P = SystemParams()
 
@@ -156,7 +156,7 @@ def test_spool_lag_delays_the_flow():
 def test_shipped_realistic_sensor_file_matches_the_code():
     from pathlib import Path
 
-    from ehs_hil.params import SensorParams, load_params
+    from ehs_hil.physics.params import SensorParams, load_params
 
     path = Path(__file__).resolve().parents[1] / "params" / "realistic-sensors.toml"
     assert load_params(path).sensors == SensorParams.realistic()
@@ -191,7 +191,7 @@ def _stiff(sigma0=1e8, fc=600.0, fs=900.0):
 
 
 def test_substeps_follow_the_bristle_mode_and_the_lugre_relaxation():
-    from sim_target.plant import _RK4_ACCURATE_LAMBDA_DT, PlantState
+    from ehs_hil.physics.plant import _RK4_ACCURATE_LAMBDA_DT, PlantState
 
     stiff = _stiff()
     plant = CylinderPlant(stiff)
@@ -212,7 +212,7 @@ def test_substeps_follow_the_bristle_mode_and_the_lugre_relaxation():
 
 
 def _p_loop(params, internal_dt_s, scenario, kp=7.0):
-    """A plain proportional position loop written here (independent of ehs_hil.controller),
+    """A plain proportional position loop written here (independent of ehs_hil.control.controller),
     1 kHz, on the plant alone: stiction, stick-slip and the hydraulic resonance included."""
     from ehs_hil.metrics import scenario_metrics
 
@@ -244,7 +244,7 @@ def _assert_within_1_percent(a: dict, b: dict) -> None:
 def test_halving_the_step_changes_metrics_under_1_percent_at_sigma0_1e8(which, loop):
     from ehs_hil import scenarios
     from ehs_hil.simulation import simulate
-    from sim_target.plant import DEFAULT_INTERNAL_DT_S
+    from ehs_hil.physics.plant import DEFAULT_INTERNAL_DT_S
 
     sc = {"step 1 mm": scenarios.step(1e-3, 0.3), "step 10 mm": scenarios.step(1e-2, 0.3),
           "ramp 1 mm/s": scenarios.ramp(1e-3, 0.5)}[which]
@@ -278,7 +278,7 @@ def test_stiff_seal_bang_bang_stays_finite_and_converges():
 
 
 def test_a_non_finite_state_raises_and_leaves_the_state_as_it_was():
-    from sim_target.plant import PlantDiverged, PlantState
+    from ehs_hil.physics.plant import PlantDiverged, PlantState
 
     plant = CylinderPlant(P)
     s = plant.state

@@ -11,7 +11,7 @@ import pytest
 
 from ehs_hil import scenarios
 from ehs_hil.metrics import scenario_metrics, stick_slip_events
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.quality import LIMIT_CYCLE_COMMAND_RMS_V, assess
 from ehs_hil.scenarios import Scenario
 from ehs_hil.simulation import DelayLine, SimulationError, simulate
@@ -273,9 +273,9 @@ def test_cli_nan_stops_with_exit_1_and_no_result(tmp_path, capsys, monkeypatch):
     with its line)."""
     import dataclasses
 
-    from ehs_hil import control_registry
+    from ehs_hil.control import registry as control_registry
     from ehs_hil.cli.main import main
-    from ehs_hil.controller import make_controller
+    from ehs_hil.control.controller import make_controller
 
     class TurnsNaN:
         def __init__(self, params, period_s):
@@ -312,7 +312,7 @@ def test_run_over_the_bus_reports_quality_and_exits_3(tmp_path):
     # bounded well inside the soft limits.
     from test_bridge import start_run, start_target, stop_process, unique_group
 
-    from ehs_hil.results import read_result
+    from ehs_hil.report.results import read_result
 
     heavy = tmp_path / "slow_valve.toml"
     heavy.write_text("[valve]\nspool_time_constant_s = 0.0005\n")

@@ -31,8 +31,8 @@ import pytest
 can = pytest.importorskip("can")
 
 from ehs_hil.cli.main import main  # noqa: E402
-from ehs_hil.logdecode import decode_log, result_from_log  # noqa: E402
-from ehs_hil.results import read_result  # noqa: E402
+from ehs_hil.logs.decode import decode_log, result_from_log  # noqa: E402
+from ehs_hil.report.results import read_result  # noqa: E402
 from ehs_hil.transport import open_bus  # noqa: E402
 from test_bridge import CODEC, ID, ROOT, env, start_run, start_target, stop_process, unique_group  # noqa: E402
 from test_logs import assert_cantools_decode_matches  # noqa: E402
@@ -443,7 +443,7 @@ def _frames(n: int):
 
 
 def test_recorder_errors_are_one_line(tmp_path):
-    from ehs_hil.recording import FrameRecorder, RecorderError
+    from ehs_hil.logs.recording import FrameRecorder, RecorderError
 
     cases = [(tmp_path / "x.xyz", {}, "use .log, .asc, .blf"), (tmp_path / "x.trc", {"max_bytes": 1000}, "cannot rotate"),
              (tmp_path / "x.log", {"max_bytes": -1}, "must be >= 0")]
@@ -461,7 +461,7 @@ def test_recorder_errors_are_one_line(tmp_path):
 def test_recorder_writes_every_frame_and_completes_the_sidecar(tmp_path, ext):
     if ext == "mf4":
         pytest.importorskip("asammdf")
-    from ehs_hil.recording import FrameRecorder
+    from ehs_hil.logs.recording import FrameRecorder
 
     path = tmp_path / f"x.{ext}"
     rec = FrameRecorder(path, sidecar={"role": "controller", "mode": "lockstep"})

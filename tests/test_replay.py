@@ -15,8 +15,8 @@ can = pytest.importorskip("can")
 
 from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.cli.main import main  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
-from ehs_hil.replay import ReplayError, ReplaySetup, ReplayStop, frames_from_messages, replay, setup_from_sidecar  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
+from ehs_hil.logs.replay import ReplayError, ReplaySetup, ReplayStop, frames_from_messages, replay, setup_from_sidecar  # noqa: E402
 from test_bridge import CODEC, ID, start_run, start_target, stop_process, unique_group  # noqa: E402
 from test_logs import lockstep_run  # noqa: E402
 
@@ -217,7 +217,7 @@ def test_to_bus_plays_the_recorded_frames_with_their_timing(recorded, tmp_path):
         observer.shutdown()
     out, err = proc.communicate(10)
     assert proc.returncode == 0, err
-    from ehs_hil.replay import INPUT_MESSAGES
+    from ehs_hil.logs.replay import INPUT_MESSAGES
 
     inputs = {ID[n] for n in INPUT_MESSAGES}  # what the controller receives, the session answer included
     ref = [m for m in can.LogReader(str(log)) if m.arbitration_id in inputs]

@@ -19,10 +19,10 @@ from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.cli.main import main  # noqa: E402
 from ehs_hil.cli.report import build_report, build_table, render_text  # noqa: E402
 from ehs_hil.cli.simulate import run_one  # noqa: E402
-from ehs_hil.paper import PAPER_CLAIMS  # noqa: E402
-from ehs_hil.params import SensorParams, SystemParams  # noqa: E402
-from ehs_hil.plotting import paper_figure, run_figure  # noqa: E402
-from ehs_hil.results import metric_unit, save_result, sensor_label  # noqa: E402
+from ehs_hil.report.paper import PAPER_CLAIMS  # noqa: E402
+from ehs_hil.physics.params import SensorParams, SystemParams  # noqa: E402
+from ehs_hil.report.plotting import paper_figure, run_figure  # noqa: E402
+from ehs_hil.report.results import metric_unit, save_result, sensor_label  # noqa: E402
 
 T = 1e-3
 STEP_S, RAMP_S = 0.5, 2.0
@@ -158,7 +158,7 @@ def _timing_fig(tmp_path, mode, lockstep_frames):
     from test_logs import write_log
 
     from ehs_hil.cli.plot import timing_figure
-    from ehs_hil.logdecode import decode_log, result_from_log, sidecar_path
+    from ehs_hil.logs.decode import decode_log, result_from_log, sidecar_path
 
     sess, frames = lockstep_frames
     log = write_log(tmp_path / f"{mode}.blf", frames)

@@ -18,7 +18,7 @@ pytest.importorskip("can")
 from test_bridge import ROOT, env, pump, start_target, stop_process, unique_group  # noqa: E402
 
 from ehs_hil import scenarios  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
 from ehs_hil.protocol import (  # noqa: E402
     Codec,
     DriveCommand,

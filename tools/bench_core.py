@@ -44,12 +44,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from ehs_hil import scenarios  # noqa: E402
-from ehs_hil.batch import make_batch_controller, simulate_batch  # noqa: E402
-from ehs_hil.controller import Measurement, controller_names, make_controller  # noqa: E402
+from ehs_hil.control.batch import make_batch_controller  # noqa: E402
+from ehs_hil.simulation import simulate_batch  # noqa: E402
+from ehs_hil.control.controller import Measurement, controller_names, make_controller  # noqa: E402
 from ehs_hil.metrics import json_safe  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
 from ehs_hil.simulation import DEFAULT_PERIOD_S, simulate  # noqa: E402
-from sim_target.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant  # noqa: E402
+from ehs_hil.physics.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant  # noqa: E402
 
 PERIOD = DEFAULT_PERIOD_S
 STEP_KEYS = ("rise_time_s", "overshoot_pct", "settling_time_s", "steady_state_error_m", "rms_tracking_error_m")
@@ -277,7 +278,7 @@ def main(argv=None) -> int:
     result["internal_step_convergence"] = bench_convergence(ramp_s=3.0 if q else 10.0)
     sizes = (1, 16, 64, 256) if q else (1, 16, 64, 256, 1024)
     factor = plant["closed_loop_simulate"]["median"]
-    # compensated runs as a loop of scalar controllers in batch (ehs_hil/batch.py); the paper
+    # compensated runs as a loop of scalar controllers in batch (ehs_hil/control/batch.py); the paper
     # law has the numpy restatement
     result["batch"] = bench_batch(sizes, repeats=1 if q else 3, scalar_factor=factor, controller="compensated")
     result["batch_numpy_paper"] = bench_batch(sizes, repeats=1 if q else 3, scalar_factor=factor, controller="paper")

@@ -11,7 +11,7 @@ values) and written with `can.Logger` in each format. Then, per format, the medi
 --repeats of:
 
   read_s     iterating `can.LogReader` alone (python-can's parser, the floor)
-  decode_s   `ehs_hil.logdecode.decode_log` (read + decode every signal + E2E check)
+  decode_s   `ehs_hil.logs.decode.decode_log` (read + decode every signal + E2E check)
   trace_s    `trace_from_log` on the decoded log (the run rebuilt for report/plot)
 
 with frames per second and the multiple of real time (log duration / decode_s).
@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import can  # noqa: E402
 
-from ehs_hil.logdecode import decode_log, trace_from_log  # noqa: E402
+from ehs_hil.logs.decode import decode_log, trace_from_log  # noqa: E402
 from ehs_hil.protocol import (  # noqa: E402
     Codec,
     ControllerDiagAdaptation,

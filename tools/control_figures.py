@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 
 from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.metrics import json_safe  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
 from ehs_hil.simulation import simulate  # noqa: E402
 
 P = SystemParams()

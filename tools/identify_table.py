@@ -29,13 +29,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from random_plants import random_plant  # noqa: E402
 
-from ehs_hil.controller import Measurement, make_controller  # noqa: E402
+from ehs_hil.control.controller import Measurement, make_controller  # noqa: E402
 from ehs_hil.identify.fit import fit_identification  # noqa: E402
 from ehs_hil.identify.inprocess import run_in_process  # noqa: E402
 from ehs_hil.identify.output import identified_params  # noqa: E402
 from ehs_hil.identify.plan import build_plan  # noqa: E402
 from ehs_hil.metrics import scenario_metrics  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
 from ehs_hil.progress import Progress  # noqa: E402
 from ehs_hil.scenarios import step  # noqa: E402
 
@@ -44,7 +44,7 @@ def make_plant(params: SystemParams):
     """The plant; where this tree's plant does not yet sub-step for the LuGre relaxation
     (|v| sigma0 / Fc, stiff at sigma0 = 1e8 N/m and speed), a subclass that does: the rule
     of the adaptive-sub-step plant (same limit, lambda*dt <= 0.5)."""
-    import sim_target.plant as P
+    import ehs_hil.physics.plant as P
 
     if hasattr(P, "fixed_rate_per_s"):  # the plant already follows the fastest mode
         return P.CylinderPlant(params)

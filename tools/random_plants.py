@@ -24,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ehs_hil.identify.output import toml_text  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
 
 RANGES = {
     "sigma0_n_per_m": (1e5, 1e8, "log"),

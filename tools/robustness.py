@@ -17,8 +17,8 @@ controller's model is the plant's own parameter set unless the case says otherwi
                  {0.5, 1} ms modelled with {-0.25, 0, +0.25} ms error, and with +-0.2 ms
                  seeded jitter (modelled at the mean); encoder {0.1 um, 1 um}; external
                  load +-500 N; controller friction off: Fc, Fs +30 %, sigma0 x2, sigma0 / 2
-  controllers    every name of the controller registry (ehs_hil.control_registry), else
-                 ehs_hil.controller.CONTROLLER_KINDS
+  controllers    every name of the controller registry (ehs_hil.control.registry), else
+                 ehs_hil.control.controller.CONTROLLER_KINDS
 
 A modelled delay the controller cannot take (its model needs delay < period) is clamped
 to just below the period and the cell says so (`case.modelled_delay_used_s`).
@@ -49,7 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.metrics import json_safe  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
 from ehs_hil.progress import Progress  # noqa: E402
 
 PERIOD_S = 1e-3
@@ -70,11 +70,11 @@ SCENARIOS = {
 
 def controller_names() -> tuple[str, ...]:
     try:
-        from ehs_hil.control_registry import controller_names as names
+        from ehs_hil.control.registry import controller_names as names
 
         return tuple(names())
     except ImportError:
-        from ehs_hil.controller import CONTROLLER_KINDS
+        from ehs_hil.control.controller import CONTROLLER_KINDS
 
         return tuple(CONTROLLER_KINDS)
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Grid search of the PID baseline's gains on the 1 mm step (batch mode), JSON out.
 
-The PID baseline in ehs_hil/params.py comes from this search: the shortest 2 % settling
+The PID baseline in ehs_hil/physics/params.py comes from this search: the shortest 2 % settling
 time (ties: lower overshoot) with the sensors the wire carries.
 
     python3 tools/tune_pid.py [--top 10]
@@ -20,9 +20,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ehs_hil import scenarios  # noqa: E402
-from ehs_hil.batch import simulate_batch  # noqa: E402
+from ehs_hil.simulation import simulate_batch  # noqa: E402
 from ehs_hil.metrics import json_safe  # noqa: E402
-from ehs_hil.params import SensorParams, SystemParams  # noqa: E402
+from ehs_hil.physics.params import SensorParams, SystemParams  # noqa: E402
 
 KP_V_PER_M = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
 KI_V_PER_M_S = (0.0, 1.0, 2.0, 5.0, 10.0, 20.0)

@@ -116,7 +116,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..hostcheck import worst
 
     period = args.period_s
-    from ..params import check_period_s
+    from ..physics.params import check_period_s
 
     check_period_s(period)  # the bound and the words of every command
     if not (math.isfinite(args.seconds) and 0 < args.seconds <= 3600):

@@ -96,7 +96,7 @@ class _Target:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from ..params import load_params
+    from ..physics.params import load_params
     from ..protocol import Codec
     from ..scenarios import by_name
     from ..session import ControllerSession, SessionLimits
@@ -106,7 +106,7 @@ def _cmd(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} exists and is not a directory")
-    from ..params import check_period_s
+    from ..physics.params import check_period_s
 
     check_period_s(args.period_s)
     if args.sensor_timeout_cycles < 1:

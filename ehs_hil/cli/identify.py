@@ -85,9 +85,9 @@ def _finish(rec, params, plan_lines: list[str], args: argparse.Namespace, source
 
 def _from_log(args: argparse.Namespace) -> int:
     from ..identify.session import IdentifySession, feed_log, plan_from_sidecar
-    from ..logdecode import read_sidecar
+    from ..logs.decode import read_sidecar
     from ..protocol import Codec
-    from ..replay import ReplayError, _limits_from
+    from ..logs.replay import ReplayError, _limits_from
     from .replay import read_log_frames
 
     frames = read_log_frames(args.from_log)
@@ -111,13 +111,13 @@ def _from_log(args: argparse.Namespace) -> int:
 
 def _cmd(args: argparse.Namespace) -> int:
     from ..identify.plan import PlanError, build_plan
-    from ..params import load_params
+    from ..physics.params import load_params
 
     if args.from_log:
         if not args.out and not args.report:
             raise CliError("--from-log needs --out PARAMS.toml and/or --report DIR")
         return _from_log(args)
-    from ..params import check_period_s
+    from ..physics.params import check_period_s
 
     check_period_s(args.period_s)  # the bound and the words of every command
     if args.period_s > 0.01:  # identification's own, tighter limit
@@ -144,7 +144,7 @@ def _live(args, params, plan, lines) -> int:
     from ..identify.session import IdentifySession
     from ..progress import Progress
     from ..protocol import Codec
-    from ..recording import RecorderError
+    from ..logs.recording import RecorderError
     from ..session import SessionLimits
     from ..transport import TransportError, bus_kwargs_from_args
     from .run import execute_run

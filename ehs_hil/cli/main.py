@@ -25,7 +25,7 @@ class CliError(Exception):
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from ..params import ParameterError
+    from ..physics.params import ParameterError
     from ..scenarios import ScenarioError
 
     errors: list[type[BaseException]] = [CliError, ParameterError, ScenarioError, FileNotFoundError, IsADirectoryError, PermissionError]

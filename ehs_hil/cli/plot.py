@@ -3,7 +3,7 @@
     ehs-hil plot run.blf                       # run.png and run.timing.png next to the log
     ehs-hil plot run.log -o out/step.png --scenario step --controller compensated
 
-Two PNGs. OUT.png is `ehs_hil.plotting.plot_run` on the run rebuilt from the log
+Two PNGs. OUT.png is `ehs_hil.report.plotting.plot_run` on the run rebuilt from the log
 (position against reference and setpoint, tracking error, valve command, chamber
 pressures, friction estimate, observer states, adapted parameters), the same figure
 `simulate` and `report` draw. OUT.timing.png is the timing panel: the controller's loop
@@ -18,7 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ..logdecode import DecodedLog, LogError, decode_log, result_from_log
+from ..logs.decode import DecodedLog, LogError, decode_log, result_from_log
 from .main import CliError
 from .replay import EXIT_INCOMPLETE
 
@@ -71,7 +71,7 @@ def timing_figure(decoded: DecodedLog, result=None, period_s: float | None = Non
     deadlines, whatever ControllerDiagTiming counts."""
     import numpy as np
 
-    from ..plotting import legend_outside
+    from ..report.plotting import legend_outside
 
     lockstep = run_mode(decoded, result) == "lockstep"
     fig = _figure(13.0, 7.0)
@@ -153,7 +153,7 @@ def plot_log(log_path: str | Path, out_png: str | Path | None = None, *, dbc=Non
 def plot_log_result(log_path: str | Path, out_png: str | Path | None = None, *, dbc=None, scenario=None,
                     controller: str | None = None, period_s: float | None = None):
     """(run PNG, timing PNG, the Result rebuilt from the log: its extra["completeness"])."""
-    from ..plotting import plot_run
+    from ..report.plotting import plot_run
 
     log_path = Path(log_path)
     if out_png is None:

@@ -8,7 +8,7 @@ compared frame by frame with the recorded ones (a regression check).
 The session comes from the sidecar `<log>.json` (scenario, controller, period, mode,
 parameters, supervision limits, where the run started and stopped), each part
 overridable; `--params FILE` is applied over the sidecar's parameters. The pure work is
-`ehs_hil.replay`. Exit status: 0 when every deterministic output (DriveCommand,
+`ehs_hil.logs.replay`. Exit status: 0 when every deterministic output (DriveCommand,
 ControllerDiagTracking / Observer / Adaptation) is byte-identical, 1 when they diverge
 (the first divergence and the size of the difference are printed), 2 with one line for
 a missing, unreadable or cut log, a log without a sidecar and without the options that
@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..control_registry import controller_names
+from ..control.registry import controller_names
 from ..transport import add_bus_arguments
 from .main import CliError
 
@@ -41,8 +41,8 @@ def read_log_frames_checked(path: str | Path) -> tuple[list, str | None]:
     (`logdecode.file_end_problem`: cut, never closed), None when nothing."""
     import can
 
-    from ..logdecode import LOG_SUFFIXES, _log_suffix, file_end_problem, is_log_file
-    from ..replay import LogFrame
+    from ..logs.decode import LOG_SUFFIXES, _log_suffix, file_end_problem, is_log_file
+    from ..logs.replay import LogFrame
 
     path = Path(path)
     if not path.exists():
@@ -108,9 +108,9 @@ def _delay_hook(setup):
 def run_replay(log_path: str | Path, *, params_file=None, controller=None, scenario=None, mode=None,
                period_s=None) -> dict[str, Any]:
     """Read the log and its sidecar, replay, return the report (CliError for bad input)."""
-    from ..logdecode import LogError, read_sidecar
-    from ..params import ParameterError, load_params
-    from ..replay import ReplayError, replay, setup_from_sidecar
+    from ..logs.decode import LogError, read_sidecar
+    from ..physics.params import ParameterError, load_params
+    from ..logs.replay import ReplayError, replay, setup_from_sidecar
 
     log_path = Path(log_path)
     frames, file_problem = read_log_frames_checked(log_path)
@@ -144,7 +144,7 @@ def play_to_bus(log_path, bus_kwargs: dict, which: str = "all", timestamps: bool
     import can
 
     from ..protocol import Codec
-    from ..replay import INPUT_MESSAGES, OUTPUT_MESSAGES
+    from ..logs.replay import INPUT_MESSAGES, OUTPUT_MESSAGES
     from ..transport import TransportError, open_bus
 
     codec = Codec()
@@ -253,7 +253,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.controller is not None and args.controller not in controller_names():
         raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(controller_names())}")
     if args.period_s is not None:
-        from ..params import check_period_s
+        from ..physics.params import check_period_s
 
         check_period_s(args.period_s)
     if args.json and Path(args.json).is_dir():

@@ -18,9 +18,8 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from ..metrics import json_safe
-from ..paper import PAPER_CLAIMS, PAPER_NOTES, PAPER_SOURCE, explain
-from ..results import (METRIC_DISPLAY, Result, ResultError, derived_metrics, format_number, metric_unit, read_result,
-                       save_result, sensor_label, trace_path_for, utc_now_iso)
+from ..report.paper import PAPER_CLAIMS, PAPER_NOTES, PAPER_SOURCE, explain
+from ..report.results import METRIC_DISPLAY, Result, ResultError, derived_metrics, format_number, metric_unit, read_result, save_result, sensor_label, trace_path_for, utc_now_iso
 from .main import CliError
 from .simulate import add_common_options, build_params, check_period, run_one
 
@@ -319,7 +318,7 @@ def build_report(results: list[Result], out_dir: str | Path, *, plots: bool = Tr
     files: dict[str, str | None] = {"report_md": str(out / "report.md"), "report_json": str(out / "report.json"), "paper_figures": None}
     plot_files = [None] * len(results)
     if plots:
-        from ..plotting import plot_paper_figures, plot_run
+        from ..report.plotting import plot_paper_figures, plot_run
 
         for i, (r, name) in enumerate(zip(results, names)):
             if r.trace:
@@ -407,7 +406,7 @@ def _cmd(args: argparse.Namespace) -> int:
                                        ("--period-s", args.period_s is not None)) if given]
         if sim_opts:
             raise CliError(f"{', '.join(sim_opts)} only apply when report runs the simulations itself (no RESULT files)")
-        from ..logdecode import LogError, is_log_file, result_from_log
+        from ..logs.decode import LogError, is_log_file, result_from_log
 
         results = []
         for path in args.results:

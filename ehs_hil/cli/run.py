@@ -27,9 +27,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..control_registry import controller_names
+from ..control.registry import controller_names
 from ..hostcheck import StallTracker, describe_stall, stall_near
-from ..results import WIRE_QUANTISATION  # one definition, shared with results.sensor_label
+from ..report.results import WIRE_QUANTISATION  # one definition, shared with results.sensor_label
 from ..transport import add_bus_arguments
 from .main import CliError
 from .simulate import EXIT_POOR_QUALITY, add_quality_option
@@ -259,7 +259,7 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.controller not in controller_names():
         raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(controller_names())} "
                        "(ehs-hil simulate --controller list describes them)")
-    from ..params import check_period_s
+    from ..physics.params import check_period_s
 
     check_period_s(args.period_s)
     for opt in ("connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles",
@@ -346,7 +346,7 @@ def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, **mo
     needs to build the same ControllerSession, and where the log came from."""
     import dataclasses
 
-    from ..recording import sidecar_base
+    from ..logs.recording import sidecar_base
 
     return sidecar_base(
         "controller", scenario=session.scenario.describe(), controller=session.controller_kind,
@@ -382,7 +382,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     frame to that log (rotated at `log_max_bytes` > 0) and its sidecar `<log>.json`.
     `host_check`: the start-up host check (cli.check_host.startup_check), kept in the result.
     """
-    from ..recording import FrameRecorder
+    from ..logs.recording import FrameRecorder
     from ..session import Phase, SessionFault
     from ..transport import describe_bus, log_channel, open_bus, receive_filters
 
@@ -461,9 +461,9 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from ..params import load_params
+    from ..physics.params import load_params
     from ..protocol import Codec
-    from ..recording import RecorderError
+    from ..logs.recording import RecorderError
     from ..scenarios import by_name, check_limits
     from ..session import ControllerSession, SessionLimits
     from ..transport import TransportError, bus_kwargs_from_args
@@ -551,7 +551,7 @@ def _cmd(args: argparse.Namespace) -> int:
 
 def _save(result: dict, session, params, json_path=None, plot_path=None):
     """The Result (kind "run"); writes JSON + trace CSV and the plot when asked."""
-    from ..results import Result, library_versions, save_result, utc_now_iso
+    from ..report.results import Result, library_versions, save_result, utc_now_iso
 
     extra = {k: v for k, v in result.items() if k not in ("metrics", "scenario", "controller", "period_s")}
     # what the controller saw: at least the wire's resolution (docs/protocol.md)
@@ -569,7 +569,7 @@ def _save(result: dict, session, params, json_path=None, plot_path=None):
     if json_path:
         save_result(res, json_path)
     if plot_path and res.trace["time_s"].size >= 2:
-        from ..plotting import PlottingUnavailable, plot_run
+        from ..report.plotting import PlottingUnavailable, plot_run
 
         try:
             plot_run(res, plot_path)

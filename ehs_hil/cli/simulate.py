@@ -11,9 +11,9 @@ import sys
 import textwrap
 from pathlib import Path
 
-from ..control_registry import controller_names, describe_controllers
-from ..params import SensorParams, SystemParams, load_params
-from ..results import METRIC_DISPLAY, Result, format_metric, from_simulation, save_result
+from ..control.registry import controller_names, describe_controllers
+from ..physics.params import SensorParams, SystemParams, load_params
+from ..report.results import METRIC_DISPLAY, Result, format_metric, from_simulation, save_result
 from ..simulation import DEFAULT_PERIOD_S
 from .main import CliError
 
@@ -116,8 +116,8 @@ def check_work(duration_s: float, period_s: float) -> int:
 
 
 def check_period(period_s: float) -> float:
-    """The one period check of every command (ehs_hil.params.check_period_s)."""
-    from ..params import check_period_s
+    """The one period check of every command (ehs_hil.physics.params.check_period_s)."""
+    from ..physics.params import check_period_s
 
     return check_period_s(period_s)
 
@@ -244,7 +244,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.json:
         save_result(result, args.json)
     if args.plot:
-        from ..plotting import PlottingUnavailable, plot_run
+        from ..report.plotting import PlottingUnavailable, plot_run
 
         try:
             plot_run(result, args.plot)

@@ -21,10 +21,10 @@ from .run import add_log_arguments, add_realtime_arguments
 def _cmd(args: argparse.Namespace) -> int:
     from sim_target.node import run_target  # composition point: the CLI wires sim_target in
 
-    from ..recording import RecorderError
+    from ..logs.recording import RecorderError
     from ..transport import TransportError
 
-    from ..params import check_period_s
+    from ..physics.params import check_period_s
 
     check_period_s(args.period_s)
     if args.command_timeout_s is not None and not (math.isfinite(args.command_timeout_s) and args.command_timeout_s > 0):
@@ -50,7 +50,7 @@ def _host_check(args: argparse.Namespace) -> None:
     or bus is reported first (one line), as without the check."""
     from sim_target.node import DEFAULT_COMMAND_TIMEOUT_CYCLES
 
-    from ..params import load_params
+    from ..physics.params import load_params
     from ..protocol import Codec
     from ..transport import bus_kwargs_from_args, open_bus
     from .check_host import startup_check

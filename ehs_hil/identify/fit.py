@@ -9,7 +9,7 @@ reflective with bounds), both on the physics the plant and the controller share:
        (V1(x)/beta) dp1 + Ap dx =  c(dir) * R1(p) * integral of (spool - u0) dt
       -(V2(x)/beta) dp2 + Ah dx =  c(dir) * R2(p) * integral of (spool - u0) dt
 
-   with R the orifice law of ehs_hil.hydraulics (regularised sqrt of the pressure drop of
+   with R the orifice law of ehs_hil.physics.hydraulics (regularised sqrt of the pressure drop of
    the branch the opening selects), the spool a first-order lag of time constant tau on
    the command delayed by d (held over each period, as the drive holds it). Unknowns:
    flow coefficient per direction c+ and c-, 1/beta (with the nominal chamber volumes),
@@ -43,8 +43,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, signal
 
-from ..hydraulics import regularised_sqrt
-from ..params import SystemParams
+from ..physics.hydraulics import regularised_sqrt
+from ..physics.params import SystemParams
 from .sequencer import Recording
 
 STEADY_TRAVEL_G = 20.0
@@ -148,7 +148,7 @@ def _rsqrt(dp: np.ndarray, lam: float) -> np.ndarray:
 
 
 def _rsqrt_vec(dp: np.ndarray, lam: float) -> np.ndarray:
-    """Vectorised ehs_hil.hydraulics.regularised_sqrt (same formula, tested equal)."""
+    """Vectorised ehs_hil.physics.hydraulics.regularised_sqrt (same formula, tested equal)."""
     out = np.sign(dp) * np.sqrt(np.abs(dp))
     inside = np.abs(dp) < lam
     r = dp[inside] / lam

@@ -6,8 +6,8 @@ of ehs_hil.identify that imports sim_target.
 
 from __future__ import annotations
 
-from ..controller import Measurement
-from ..params import SystemParams
+from ..control.controller import Measurement
+from ..physics.params import SystemParams
 from .plan import Plan
 from .sequencer import ExperimentSequencer, Recording
 
@@ -27,7 +27,7 @@ def run_in_process(plant_params: SystemParams, start_params: SystemParams, plan:
     """Play `plan` on a plant built from `plant_params` (or the given plant object); the
     sequencer only knows `start_params`. Stops at an abort (the valve then stays at null)."""
     if plant is None:
-        from sim_target.plant import CylinderPlant
+        from ehs_hil.physics.plant import CylinderPlant
 
         plant = CylinderPlant(plant_params)
     seq = ExperimentSequencer(start_params, plan, on_experiment=on_experiment)

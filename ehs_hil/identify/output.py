@@ -1,6 +1,6 @@
 """The identified parameter file (TOML text) and the report text: pure, no I/O.
 
-The file has every section and key of ehs_hil.params.SystemParams, so `run --params` and
+The file has every section and key of ehs_hil.physics.params.SystemParams, so `run --params` and
 `simulate --params` read it as is. Each key carries a comment: `identified` with its 95 %
 confidence interval, or `default` (not identified: the start parameters' value). A fitted
 value whose interval is wider than `MAX_REL_CI` of the value, or that sits on a bound of
@@ -13,7 +13,7 @@ import dataclasses
 import math
 from typing import Any
 
-from ..params import SystemParams, params_from_dict
+from ..physics.params import SystemParams, params_from_dict
 from .fit import Estimate, IdentifyFit
 
 MAX_REL_CI = 0.5

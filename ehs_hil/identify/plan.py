@@ -22,7 +22,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from ..params import ParameterError
+from ..physics.params import ParameterError
 
 KINDS = ("hold", "pulse", "ramp", "move", "sine", "force")
 

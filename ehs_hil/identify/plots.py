@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..params import SystemParams
+from ..physics.params import SystemParams
 from .fit import IdentifyFit, _rsqrt_vec, lugre_blocks, spool_average, stribeck_curve
 from .sequencer import Recording
 

@@ -4,7 +4,7 @@
     seq.reset(position_m)                      # at the first sample (the session calls it)
     out = seq.update(Measurement(...), setpoint_m) -> ControlOutput   # once per period
 
-The same protocol as the controllers of ehs_hil.controller, so `ehs-hil identify` drives
+The same protocol as the controllers of ehs_hil.control.controller, so `ehs-hil identify` drives
 it through the very ControllerSession and run loop of `ehs-hil run` (same bus, same
 supervision), and tools drive it in process like `simulate`. The setpoint argument is
 ignored: the plan makes its own targets, relative to the position at reset.
@@ -32,9 +32,9 @@ from typing import Callable
 
 import numpy as np
 
-from ..controller import ControlOutput, Measurement
-from ..controller import _Base as _ValveModel  # the controllers' velocity observer and valve inversion
-from ..params import SystemParams
+from ..control.controller import ControlOutput, Measurement
+from ..control.controller import _Base as _ValveModel  # the controllers' velocity observer and valve inversion
+from ..physics.params import SystemParams
 from .plan import Plan, Segment, seg_samples
 
 # The position loop's prefilter during identification: slower than the step's (350 rad/s)

@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from ..params import SystemParams
+from ..physics.params import SystemParams
 from ..scenarios import Scenario
 from ..session import ControllerSession, Phase, SessionLimits
 from .plan import IdentifyLimits, Plan, build_plan
@@ -63,7 +63,7 @@ class IdentifySession(ControllerSession):
 
 def plan_from_sidecar(side: dict | None) -> tuple[Plan, SystemParams, str]:
     """(plan, start parameters, mode) of a recorded identification log."""
-    from ..replay import ReplayError, _params_from
+    from ..logs.replay import ReplayError, _params_from
 
     sc = (side or {}).get("scenario") or {}
     doc = sc.get("identify") if isinstance(sc, dict) else None
@@ -78,7 +78,7 @@ def feed_log(frames: Sequence, session: IdentifySession, start_frame: int | None
     """Feed a recorded log's input frames to `session` (LogFrame-like: timestamp,
     arbitration_id, data, is_extended_id, is_special) in log order; a recorded output the
     session has not produced yet gets one tick first (a timeout fault), as in replay."""
-    from ..replay import INPUT_MESSAGES
+    from ..logs.replay import INPUT_MESSAGES
 
     codec = session.e2e.codec
     inputs = {codec.frame_id(n) for n in INPUT_MESSAGES}

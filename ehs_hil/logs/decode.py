@@ -23,7 +23,7 @@ where and why it stopped; only a log with no readable frame at all raises `LogEr
 The core (reading, decoding, rows, resampling, trace) uses no numpy: columns are
 `array.array('d')` (NaN where a frame has no value, e.g. a short DLC) or lists of
 strings; `np.frombuffer(col)` is a zero-copy numpy view. `result_from_log` builds numpy arrays,
-as `ehs_hil.results.Result` and the metrics expect. docs/logs.md describes the columns.
+as `ehs_hil.report.results.Result` and the metrics expect. docs/logs.md describes the columns.
 """
 
 from __future__ import annotations
@@ -318,7 +318,7 @@ def _utc(ts: float | None) -> str | None:
 def _status_columns() -> dict:
     """E2EStatus -> (e2e_status, crc_ok, counter_status): the counter is only judged on a
     frame of the right length with a good CRC."""
-    from .protocol import E2EStatus
+    from ..protocol import E2EStatus
 
     out = {}
     for status in E2EStatus:
@@ -449,7 +449,7 @@ class _MessageDecoder:
 
 
 def _load_codec(dbc):
-    from .protocol import Codec
+    from ..protocol import Codec
 
     if dbc is None or isinstance(dbc, (str, Path)):
         return Codec(dbc)  # ProtocolError names the missing message or signal
@@ -1183,7 +1183,7 @@ def _side(doc: dict | None, key: str):
 
 def _scenario_from(value, where: str, base_dir: Path | None = None):
     """A Scenario from a Scenario, a name/CSV path, or a `Scenario.describe()` dict."""
-    from . import scenarios as sc
+    from .. import scenarios as sc
 
     if value is None:
         return None
@@ -1232,8 +1232,8 @@ def result_from_log(
     """
     import numpy as np
 
-    from .metrics import scenario_metrics
-    from .results import Result, library_versions
+    from ..metrics import scenario_metrics
+    from ..report.results import Result, library_versions
 
     path = Path(path)
     side = read_sidecar(path)
@@ -1265,7 +1265,7 @@ def result_from_log(
         raise LogError(f"{path}: only {n} samples of a run in the log ({why})")
     if scenario is not None and side is None and isinstance(scenario, str) and sc.name in ("step", "ramp"):
         # Given by name only: the run's length is what the log shows.
-        from .scenarios import by_name
+        from ..scenarios import by_name
 
         sc = by_name(scenario, duration_s=(n - 1) * tr.period_s)
     trace = {k: np.asarray(v, dtype=float) for k, v in tr.columns.items()}

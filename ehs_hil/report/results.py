@@ -30,8 +30,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from . import __version__
-from .metrics import json_safe
+from .. import __version__
+from ..metrics import json_safe
 
 SCHEMA = "ehs-hil/result/1"
 RESULT_KINDS = ("simulate", "run")

@@ -1,6 +1,6 @@
 """The cascade's linearised sampled-data model and the outer-loop gain search (pure numpy).
 
-`design_cascade` (ehs_hil.controller) uses `stable_outer_gain` to pick the largest outer
+`design_cascade` (ehs_hil.control.controller) uses `stable_outer_gain` to pick the largest outer
 gain k for which the closed loop -- the plant linearised at rest (mass, bristle spring and
 damping or free sliding, chamber force dynamics, first-order spool, transport delay, hold)
 and the controller exactly as discretised (extended-state velocity observer, outer law,

@@ -4,7 +4,7 @@ Adding a controller is one module: define a class with the controller protocol
 (`update(Measurement, setpoint_m) -> ControlOutput`, `reset(position_m)`,
 `diagnostics() -> dict`) and register it:
 
-    from ehs_hil.control_registry import register_controller
+    from ehs_hil.control.registry import register_controller
 
     @register_controller("mine", "what it is, in one line")
     def _make(params, period_s):
@@ -12,7 +12,7 @@ Adding a controller is one module: define a class with the controller protocol
 
 `make_controller(name, params, period_s)` builds one; `controller_names()` lists them in
 registration order; `describe_controllers()` gives (name, description) pairs (the CLI's
-`--controller list`). The built-in controllers register in `ehs_hil.controller`, which
+`--controller list`). The built-in controllers register in `ehs_hil.control.controller`, which
 every user of the registry imports first.
 """
 
@@ -49,7 +49,7 @@ def register_controller(name: str, description: str) -> Callable[[Factory], Fact
 
 
 def _ensure_builtins() -> None:
-    from . import controller  # noqa: F401  (registers the built-in controllers)
+    from . import controller
 
 
 def controller_names() -> tuple[str, ...]:

@@ -24,7 +24,7 @@ flushes and closes the file. When `max_queue` frames are waiting (the disk canno
 up) frames are dropped and counted in `dropped`, never stalling the loop.
 
 Sidecar: with `sidecar` (a dict), `<path>.json` (`run.blf.json`, where
-`ehs_hil.logdecode.read_sidecar` looks) is written when recording starts, with the
+`ehs_hil.logs.decode.read_sidecar` looks) is written when recording starts, with the
 caller's keys plus a `log` section (`complete: false`), and rewritten by `close(final)`
 with `final`'s keys, the frame counters, the files and `complete: true`. Both writes are
 atomic (temporary file + rename), so the sidecar is always valid JSON; one still saying
@@ -101,7 +101,7 @@ def sidecar_base(role: str, **keys: Any) -> dict[str, Any]:
     """What every sidecar starts with: schema, role, versions, time, command line."""
     import sys
 
-    from .results import library_versions, utc_now_iso
+    from ..report.results import library_versions, utc_now_iso
 
     doc: dict[str, Any] = {"schema": SIDECAR_SCHEMA, "role": role, "created_utc": utc_now_iso(),
                            "versions": library_versions(), "argv": list(sys.argv[1:])}
@@ -319,7 +319,7 @@ class FrameRecorder:
                 "dropped": self.dropped, "write_errors": self.write_errors}
 
     def _log_section(self, started: bool) -> dict[str, Any]:
-        from .results import utc_now_iso
+        from ..report.results import utc_now_iso
 
         section: dict[str, Any] = {"file": self.path.name, "format": self.format, "writer": "python-can " +
                                    ("SizedRotatingLogger" if self.max_bytes else "Logger"),

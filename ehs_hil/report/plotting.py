@@ -3,7 +3,7 @@
     plot_run(result, "out/step_compensated.png")      # one run, every signal
     plot_paper_figures({("step", "compensated"): r, ...}, "out/paper_figures.png")
 
-Both take `ehs_hil.results.Result` objects, so a simulated run, a CAN run or a decoded
+Both take `ehs_hil.report.results.Result` objects, so a simulated run, a CAN run or a decoded
 log plot the same way; `run_figure` and `paper_figure` return the Figure unsaved (the
 tests inspect its artists). Figures are drawn on matplotlib's Agg canvas directly (no
 pyplot, no global backend switch, safe in threads and under pytest). Trace columns that a
@@ -24,7 +24,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .metrics import SETTLING_BAND
+from ..metrics import SETTLING_BAND
 from .paper import PAPER_CLAIMS, agrees, presliding_note
 from .results import COMMAND_UNIT, VOLT_FACTORS, Result, format_metric, scale_volts, sensor_label
 
@@ -97,7 +97,7 @@ def _varies(a: np.ndarray | None) -> bool:
 def _nominals(result: Result) -> dict[str, float]:
     """Nominal friction values for normalising the estimates: from the result's params,
     else the defaults (the paper's values)."""
-    from .params import FrictionParams
+    from ..physics.params import FrictionParams
 
     fr = dict(vars(FrictionParams()))
     stored = result.params.get("friction") if isinstance(result.params, dict) else None

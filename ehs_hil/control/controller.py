@@ -8,7 +8,7 @@ Each controller is a plain object stepped once per control period:
 `update` is a pure function of the measurement, the setpoint and the controller's own
 state (no clock, no bus, no plant truth), so the in-process simulation, the CAN process and
 log replay drive the very same object. Controllers are registered by name in
-`ehs_hil.control_registry` (this module registers the built-in ones). docs/controller.md
+`ehs_hil.control.registry` (this module registers the built-in ones). docs/controller.md
 derives the laws, lists every design rule and gives the equations as implemented.
 
     compensated    robust dual-observer adaptive LuGre compensator (AdaptiveLuGreController)
@@ -26,11 +26,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from .filters import Prefilter, SpoolLead, VelocityObserver
-from .friction import LuGre
-from .hydraulics import regularised_sqrt
-from .params import FrictionParams, SystemParams
+from ..physics.friction import LuGre
+from ..physics.hydraulics import regularised_sqrt
+from ..physics.params import FrictionParams, SystemParams
 
-from .control_registry import controller_names, make_controller as _registry_make, register_controller
+from .registry import controller_names, make_controller as _registry_make, register_controller
 
 # The built-in controllers (registration order). Registered later ones: controller_names().
 CONTROLLER_KINDS = ("compensated", "uncompensated", "static_ff", "pid", "paper")
@@ -444,7 +444,7 @@ def integral_ratio(params: SystemParams, k: float) -> float:
 @functools.lru_cache(maxsize=256)
 def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float, wv: float, alpha: float,
               sliding_e2_gain_ratio: float = 0.0) -> float:
-    """The largest k <= k_cap stable on the linearised sampled-data loop (ehs_hil.loop_design)
+    """The largest k <= k_cap stable on the linearised sampled-data loop (ehs_hil.control.loop_design)
     with gain margin outer_gain_margin, for the robustness set of plant models: bristles
     stuck (sigma0 x1, x2, /2) or sliding, modelled spool +-20 %, modelled delay +-delay_error_s."""
     from .loop_design import LinearController, LinearPlant, force_constants, stable_outer_gain

@@ -1,7 +1,7 @@
 """Nonlinear valve-controlled asymmetric cylinder with LuGre friction (docs/equations.md section 1).
 
 The one implementation of the plant physics: the in-process simulation, the CAN target and
-the batch simulator (sim_target.batch, same equations over numpy arrays) all use it.
+the batch simulator (ehs_hil.physics.batch_plant, same equations over numpy arrays) all use it.
 
 State: x (m, from mid stroke), v (m/s), p1, p2 (Pa), z (m, LuGre bristle), spool (V, the
 valve opening in volts when a first-order spool lag is modelled). Input: valve command u
@@ -16,9 +16,9 @@ import math
 import random
 from dataclasses import dataclass
 
-from ehs_hil.friction import LuGre
-from ehs_hil.hydraulics import regularised_sqrt
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.friction import LuGre
+from ehs_hil.physics.hydraulics import regularised_sqrt
+from ehs_hil.physics.params import SystemParams
 
 # 2 RK4 sub-steps per 1 ms control period: halving it changes every step and ramp metric by
 # well under 1 % (tests/test_closed_loop.py, tools/bench_core.py).

@@ -5,7 +5,7 @@
     report["identical"], report["messages"]["DriveCommand"]["first_divergence"]
 
 Pure: no file, no bus, no clock. The frames of the log are walked in log order, which is
-the order in which the recording shell handled them (`ehs_hil.recording` keeps the order
+the order in which the recording shell handled them (`ehs_hil.logs.recording` keeps the order
 of `record` calls):
 
 * an **input** (PositionFeedback, PressureFeedback, DriveStatus: what the controller
@@ -98,7 +98,7 @@ class ReplaySetup:
 
 
 def _params_from(doc: dict | None):
-    from .params import SystemParams, params_from_dict
+    from ..physics.params import SystemParams, params_from_dict
 
     if not doc:
         return SystemParams()
@@ -110,7 +110,7 @@ def _params_from(doc: dict | None):
 def _limits_from(doc: dict | None):
     from dataclasses import fields
 
-    from .session import SessionLimits
+    from ..session import SessionLimits
 
     if not isinstance(doc, dict):
         return SessionLimits()
@@ -126,7 +126,7 @@ def setup_from_sidecar(side: dict | None, *, scenario=None, controller: str | No
     `params`: a SystemParams, or a callable taking the sidecar's SystemParams and
     returning the one to use (e.g. a parameter file applied over them).
     """
-    from .logdecode import LogError, _scenario_from, _side
+    from .decode import LogError, _scenario_from, _side
 
     if side is not None and side.get("role") not in (None, "controller"):
         raise ReplayError(f"the sidecar says this is the {side.get('role')}'s log: replay a controller's log "
@@ -204,8 +204,8 @@ def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
     DriveCommand (the CLI uses it to redo the shell's transport-delay estimate).
     Returns the report (plain data, JSON-ready).
     """
-    from .protocol import Codec
-    from .session import ControllerSession
+    from ..protocol import Codec
+    from ..session import ControllerSession
 
     codec = codec or Codec()
     session = ControllerSession(setup.params, setup.controller, setup.scenario, setup.period_s, setup.mode,
@@ -332,7 +332,7 @@ def replay_completeness(n_frames: int, result: dict, finished: bool, sidecar: di
     """Whether the replay saw the whole run (logdecode.LogCompleteness): the file was
     not cut (`file_problem`), it holds the frames its sidecar says were written, the
     replayed session finished within the log and ran as many samples as the recorded one."""
-    from .logdecode import LogCompleteness, _sidecar_log
+    from .decode import LogCompleteness, _sidecar_log
 
     reasons = [file_problem] if file_problem else []
     section = _sidecar_log(sidecar)

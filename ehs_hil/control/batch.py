@@ -1,10 +1,10 @@
-"""Batch mode: N parameter sets simulated at once, closed loop, over numpy arrays.
+"""Batch controllers: N parameter sets stepped at once over numpy arrays.
 
 For tuning and robustness sweeps. This is the one place where the scalar core
-(`ehs_hil.controller`, `ehs_hil.filters`, `sim_target.plant`) is restated over arrays;
+(`ehs_hil.control.controller`, `ehs_hil.control.filters`, `ehs_hil.physics.plant`) is restated over arrays;
 tests/test_batch.py pins it to the scalar reference member by member.
 
-    res = simulate_batch(scenarios.step(), "compensated", params_list)
+    res = ehs_hil.simulation.simulate_batch(scenarios.step(), "compensated", params_list)
     res["trace"]["position_m"]        # (N, steps)
     res["metrics"][i]                  # member i, same keys as simulate().metrics
     res["metrics_table"]["overshoot_pct"]  # (N,)
@@ -16,15 +16,15 @@ adaptation with projection. Its per-member constants (filter matrices, gains, bo
 taken from scalar controllers built for each member, so the two can never be configured
 differently. Expressions keep the scalar evaluation order, so each member's arithmetic is
 the scalar arithmetic; the only known difference is numpy's SIMD `exp` against `math.exp`
-(at most one ulp), see sim_target/batch.py.
+(at most one ulp), see ehs_hil/physics/batch_plant.py.
 
 Every other registered controller (compensated, uncompensated, static_ff, pid and any
 added later) runs as `LoopBatchController`: one scalar controller per member stepped in a
 Python loop. Correct by construction (it IS the scalar law) but not vectorised: about
 N x 15 us per period. A numpy restatement of the robust law is future work.
 
-Dependency direction as in simulation.py: the core never imports sim_target; only
-`simulate_batch`, the composition function, does (locally).
+The closed loop over arrays, `simulate_batch`, is in ehs_hil/simulation.py with the scalar
+loop: that module is where controller and plant meet.
 """
 
 from __future__ import annotations
@@ -34,12 +34,9 @@ from typing import Sequence
 
 import numpy as np
 
-from .hydraulics import regularised_sqrt_array
+from ..physics.hydraulics import regularised_sqrt_array
 from .controller import Measurement, PaperAdaptiveLuGreController, controller_names, make_controller
-from .metrics import scenario_metrics
-from .params import SystemParams
-from .scenarios import Scenario
-from .simulation import DEFAULT_PERIOD_S, TRACE_FIELDS
+from ..physics.params import SystemParams
 
 
 
@@ -401,121 +398,3 @@ def make_batch_controller(kind: str, params_list: Sequence[SystemParams], period
     if kind not in controller_names():
         make_controller(kind, SystemParams(), period_s)  # raises the registry's error
     return LoopBatchController(kind, params_list, period_s)
-
-
-def simulate_batch(
-    scenario: Scenario,
-    controller_kind: str,
-    params_list: Sequence[SystemParams],
-    plant_params_list: Sequence[SystemParams] | None = None,
-    period_s: float = DEFAULT_PERIOD_S,
-    internal_dt_s: float | None = None,
-    substeps: str = "max",
-    noise_seed: int | None = None,
-    trace_fields: Sequence[str] | None = None,
-    with_metrics: bool = True,
-    command_delay_s: float = 0.0,
-) -> dict:
-    """Closed loop for N members at once: the loop of `ehs_hil.simulation.simulate` over arrays.
-
-    `params_list` configures the controllers, `plant_params_list` (default: the same) the
-    plants, member by member. `trace_fields` chooses the recorded columns (default: all of
-    TRACE_FIELDS; a long ramp with many members needs 8*N*steps bytes per column, so pass
-    a few for big sweeps). `command_delay_s` as in `simulate` (previous command held that
-    long into each period). Returns a dict:
-
-        n_members, controller, period_s, scenario (describe()), steps,
-        time_s (steps,), start_position_m (N,), max_substeps (most RK4 sub-steps in a call),
-        trace {field: (N, steps)}, metrics [dict per member], metrics_table {key: (N,)}
-    """
-    from sim_target.batch import BatchPlant
-    from sim_target.plant import DEFAULT_INTERNAL_DT_S
-
-    if not 0.0 <= command_delay_s < period_s:
-        raise ValueError(f"command_delay_s must be in [0, period_s), got {command_delay_s!r}")
-
-    params_list = list(params_list)
-    plant_params_list = params_list if plant_params_list is None else list(plant_params_list)
-    if len(plant_params_list) != len(params_list):
-        raise ValueError("params_list and plant_params_list must have the same length")
-    fields = tuple(TRACE_FIELDS) if trace_fields is None else tuple(trace_fields)
-    unknown = [f for f in fields if f not in TRACE_FIELDS]
-    if unknown:
-        raise ValueError(f"unknown trace fields {unknown}: choose from {', '.join(TRACE_FIELDS)}")
-    plant = BatchPlant(
-        plant_params_list,
-        internal_dt_s=internal_dt_s or DEFAULT_INTERNAL_DT_S,
-        substeps=substeps,
-        noise_seed=noise_seed,
-    )
-    ctl = make_batch_controller(controller_kind, params_list, period_s)
-    nm = plant.n
-    n = int(round(scenario.duration_s / period_s)) + 1
-    record = set(fields) | {"setpoint_m", "position_m", "command_v"}
-    bufs = {name: np.empty((n, nm)) for name in TRACE_FIELDS if name in record and name != "time_s"}
-    start = plant.position_m
-    ctl.reset(plant.sample().position_m)
-    max_sub = 0
-    previous_command = np.zeros(nm)
-    need_truth = record & {"position_m", "velocity_m_per_s", "p1_pa", "p2_pa", "z_m"}
-    for k in range(n):
-        t = k * period_s
-        s = plant.sample()
-        r = start + scenario.setpoint(t)
-        out = ctl.update(s.position_m, s.p1_pa, s.p2_pa, r, s.ps_pa)
-        st = plant.state_rows if need_truth else None
-        for name, buf in bufs.items():
-            if name == "setpoint_m":
-                buf[k] = r
-            elif name == "position_m":
-                buf[k] = st[0]
-            elif name == "measured_position_m":
-                buf[k] = s.position_m
-            elif name == "velocity_m_per_s":
-                buf[k] = st[1]
-            elif name == "p1_pa":
-                buf[k] = st[2]
-            elif name == "p2_pa":
-                buf[k] = st[3]
-            elif name == "z_m":
-                buf[k] = st[4]
-            elif name == "hydraulic_force_n":
-                buf[k] = plant.hydraulic_force_n()
-            elif name == "friction_force_n":
-                buf[k] = plant.friction_force_n()
-            else:
-                buf[k] = getattr(out, name)
-        if command_delay_s > 0.0:
-            plant.step(previous_command, command_delay_s)
-            max_sub = max(max_sub, plant.last_substeps)
-            plant.step(out.command_v, period_s - command_delay_s)
-        else:
-            plant.step(out.command_v, period_s)
-        previous_command = out.command_v
-        max_sub = max(max_sub, plant.last_substeps)
-    time_s = np.arange(n) * period_s
-    trace = {name: np.ascontiguousarray(bufs[name].T) for name in fields if name != "time_s"}
-    if "time_s" in fields:
-        trace["time_s"] = np.broadcast_to(time_s, (nm, n))
-    result = {
-        "n_members": nm,
-        "controller": controller_kind,
-        "period_s": period_s,
-        "scenario": scenario.describe(),
-        "steps": n,
-        "time_s": time_s,
-        "start_position_m": start,
-        "max_substeps": max_sub,
-        "trace": trace,
-    }
-    if with_metrics:
-        pos = bufs["position_m"].T
-        ref = bufs["setpoint_m"].T
-        cmd = bufs["command_v"].T
-        metrics = [
-            scenario_metrics(scenario, time_s, pos[i] - start[i], ref[i] - start[i], cmd[i]) for i in range(nm)
-        ]
-        keys = list(metrics[0]) if metrics else []
-        result["metrics"] = metrics
-        result["metrics_table"] = {key: np.array([m[key] for m in metrics], dtype=float) for key in keys}
-    return result

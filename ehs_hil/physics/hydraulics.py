@@ -28,7 +28,7 @@ _min_reduce = np.minimum.reduce
 
 
 def regularised_sqrt_array(dp: np.ndarray, dp_lam, inv_sqrt_lam, dp_lam_max: float | None = None) -> np.ndarray:
-    """ehs_hil.hydraulics.regularised_sqrt elementwise (same branches, same rounding).
+    """ehs_hil.physics.hydraulics.regularised_sqrt elementwise (same branches, same rounding).
 
     sign(dp) sqrt|dp| outside the laminar band (copysign of sqrt|dp| is exactly the scalar
     `-sqrt(-dp)` for dp <= -dp_lam), the cubic inside it; `dp_lam`, `inv_sqrt_lam`

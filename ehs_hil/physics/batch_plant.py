@@ -1,6 +1,6 @@
 """Batch plant: CylinderPlant's equations over numpy arrays of N parameter sets at once.
 
-For tuning and robustness sweeps. `sim_target.plant.CylinderPlant` stays the reference;
+For tuning and robustness sweeps. `ehs_hil.physics.plant.CylinderPlant` stays the reference;
 this module restates the very same equations (orifice flows with the same regularised
 sqrt branch, chamber volumes, leakage, LuGre friction, inelastic end stops, spool lag,
 saturation, RK4 with the same sub-step rule) member-wise over arrays of shape (N,).
@@ -40,9 +40,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ehs_hil.hydraulics import regularised_sqrt_array
-from ehs_hil.params import SystemParams
-from sim_target.plant import _RK4_ACCURATE_LAMBDA_DT, _RK4_SAFE_LAMBDA_DT, DEFAULT_INTERNAL_DT_S, PlantDiverged, fixed_rate_per_s
+from ehs_hil.physics.hydraulics import regularised_sqrt_array
+from ehs_hil.physics.params import SystemParams
+from ehs_hil.physics.plant import _RK4_ACCURATE_LAMBDA_DT, _RK4_SAFE_LAMBDA_DT, DEFAULT_INTERNAL_DT_S, PlantDiverged, fixed_rate_per_s
 
 SUBSTEP_MODES = ("max", "member")
 

@@ -67,7 +67,7 @@ class CylinderParams:
     # so it is off by default (a user can switch it on to study the drift it causes).
     internal_leakage_m3_per_s_pa: float = 0.0
     # End stops are inelastic: the piston stops at +-stroke_half_m without rebound
-    # (sim_target/plant.py), so chamber volumes never reach zero.
+    # (ehs_hil/physics/plant.py), so chamber volumes never reach zero.
     external_load_n: float = 0.0  # paper: FL = 0
 
     @property
@@ -199,7 +199,7 @@ class ControllerParams:
     """Gains of the dual-observer adaptive compensator and its baselines (docs/controller.md)."""
 
     # Paper: h = 100, k = 50. With m = 52 kg, h = 100 gives m/h = 0.5 s, far slower than the
-    # paper's own figures (ehs_hil/paper.py), so we choose our own: the error dynamics
+    # paper's own figures (ehs_hil/report/paper.py), so we choose our own: the error dynamics
     # e1'' + (k + h/m) e1' + k (h/m) e1 = 0 get a double pole at -k when h = m*k.
     h_ns_per_m: float = 52.0 * 300.0
     k_per_s: float = 300.0
@@ -242,7 +242,7 @@ class ControllerParams:
     # the pid_* gains above as given.
     pid_auto_tune: bool = True
     # --- Robust cascade (compensated, uncompensated, static_ff; docs/controller.md) ---
-    # Every gain below is a design rule; ehs_hil.controller.design_cascade turns the rules
+    # Every gain below is a design rule; ehs_hil.control.controller.design_cascade turns the rules
     # and the parameter file (valve lag, transport delay, encoder quantum, mass) into gains.
     # Inner force loop: the largest kf (capped by force_loop_rad_per_s) with this phase
     # margin on kf/s * exp(-s (T/2 + delay)) / (alpha tau s + 1).
@@ -275,7 +275,7 @@ class ControllerParams:
     # z1 injection rate min(|v|/g, z1_injection_gain_ratio * h / sigma1_hat): the feedback
     # gain it adds through -sigma1_hat |v|/g z1_hat is then at most this fraction of h.
     z1_injection_gain_ratio: float = 1.0
-    # Outer gain search on the linearised sampled-data loop (ehs_hil.loop_design): stable
+    # Outer gain search on the linearised sampled-data loop (ehs_hil.control.loop_design): stable
     # with this gain margin on every model of the robustness set; 0 switches the search off.
     # The search goes no lower than outer_gain_min_fraction * the cap.
     outer_gain_margin: float = 1.5
