@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ehs_hil.cli.main import main
-from ehs_hil.cli.report import build_report, render_text
+from ehs_hil.report.build import build_report, render_text
 from ehs_hil.report.results import SCHEMA, Result, ResultError, read_result, trace_path_for, write_result
 from ehs_hil.simulation import TRACE_FIELDS
 

@@ -18,7 +18,8 @@ import pytest
 
 from ehs_hil import scenarios
 from ehs_hil.cli.main import main
-from ehs_hil.logs.decode import LogError, decode_frames, decode_log, frame_rows, is_log_file, message_rows, resampled_rows, result_from_log, sidecar_path, trace_from_log
+from ehs_hil.logs.decode import LogError, decode_frames, decode_log, frame_rows, is_log_file, message_rows, resampled_rows, sidecar_path, trace_from_log
+from ehs_hil.report.from_log import result_from_log
 from ehs_hil.protocol import (
     Codec,
     DriveCommand,
@@ -365,7 +366,7 @@ def test_trace_from_log_mirrors_the_session(step_run):
 
 
 def test_result_from_log_has_the_sessions_metrics_and_feeds_the_report(tmp_path, logs, step_run):
-    from ehs_hil.cli.report import build_report
+    from ehs_hil.report.build import build_report
 
     sess, _frames = step_run
     log = tmp_path / "run.blf"

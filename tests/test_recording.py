@@ -31,7 +31,8 @@ import pytest
 can = pytest.importorskip("can")
 
 from ehs_hil.cli.main import main  # noqa: E402
-from ehs_hil.logs.decode import decode_log, result_from_log  # noqa: E402
+from ehs_hil.logs.decode import decode_log
+from ehs_hil.report.from_log import result_from_log  # noqa: E402
 from ehs_hil.report.results import read_result  # noqa: E402
 from ehs_hil.transport import open_bus  # noqa: E402
 from test_bridge import CODEC, ID, ROOT, env, start_run, start_target, stop_process, unique_group  # noqa: E402

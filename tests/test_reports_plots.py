@@ -17,8 +17,7 @@ pytest.importorskip("matplotlib")
 
 from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.cli.main import main  # noqa: E402
-from ehs_hil.cli.report import build_report, build_table, render_text  # noqa: E402
-from ehs_hil.cli.simulate import run_one  # noqa: E402
+from ehs_hil.report.build import build_report, build_table, render_text, run_one  # noqa: E402
 from ehs_hil.report.paper import PAPER_CLAIMS  # noqa: E402
 from ehs_hil.physics.params import SensorParams, SystemParams  # noqa: E402
 from ehs_hil.report.plotting import paper_figure, run_figure  # noqa: E402
@@ -157,8 +156,9 @@ def lockstep_frames():
 def _timing_fig(tmp_path, mode, lockstep_frames):
     from test_logs import write_log
 
-    from ehs_hil.cli.plot import timing_figure
-    from ehs_hil.logs.decode import decode_log, result_from_log, sidecar_path
+    from ehs_hil.report.timing import timing_figure
+    from ehs_hil.logs.decode import decode_log, sidecar_path
+    from ehs_hil.report.from_log import result_from_log
 
     sess, frames = lockstep_frames
     log = write_log(tmp_path / f"{mode}.blf", frames)

@@ -100,7 +100,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..protocol import Codec
     from ..scenarios import by_name
     from ..session import ControllerSession, SessionLimits
-    from .report import build_report, render_text
+    from ..report.build import build_report, render_text
     from .run import controller_params_for_mode, execute_run, set_realtime_priority, timing_line
 
     out = Path(args.out)

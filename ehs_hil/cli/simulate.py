@@ -13,7 +13,8 @@ from pathlib import Path
 
 from ..control.registry import controller_names, describe_controllers
 from ..physics.params import SensorParams, SystemParams, load_params
-from ..report.results import METRIC_DISPLAY, Result, format_metric, from_simulation, save_result
+from ..report.build import run_one
+from ..report.results import METRIC_DISPLAY, Result, format_metric, save_result
 from ..simulation import DEFAULT_PERIOD_S
 from .main import CliError
 
@@ -158,22 +159,6 @@ def controller_help() -> str:
     return "one of " + ", ".join(controller_names()) + "; 'list' prints each with a one-line description"
 
 
-def run_one(scenario, controller: str, params: SystemParams, period_s: float, extra: dict | None = None,
-            plant_params: SystemParams | None = None, progress=None) -> Result:
-    """Simulate in process and wrap the outcome as a Result (kind 'simulate');
-    `progress(samples_done)` as in ehs_hil.simulation.simulate.
-
-    Raises ehs_hil.simulation.SimulationError when a value turns NaN or infinite."""
-    from ..simulation import simulate
-
-    sim = simulate(scenario, controller, params=params, plant_params=plant_params, period_s=period_s,
-                   progress=progress)
-    res = from_simulation(sim, params, extra=extra)
-    if plant_params is not None:
-        res.extra["plant_params"] = plant_params.to_dict()
-    return res
-
-
 def quality_text(quality: dict) -> str:
     """', quality ok' / ', POOR QUALITY: limit cycle (...)' for the summary's first line."""
     if not quality:
@@ -307,5 +292,5 @@ def register(subparsers) -> None:
     p.set_defaults(func=_cmd)
 
 
-__all__ = ["register", "add_common_options", "add_quality_option", "build_params", "build_plant_params", "run_one",
+__all__ = ["register", "add_common_options", "add_quality_option", "build_params", "build_plant_params",
            "summary_lines", "quality_text", "EXIT_POOR_QUALITY", "EXIT_NOT_FINITE"]

@@ -101,7 +101,7 @@ def sidecar_base(role: str, **keys: Any) -> dict[str, Any]:
     """What every sidecar starts with: schema, role, versions, time, command line."""
     import sys
 
-    from ..report.results import library_versions, utc_now_iso
+    from ..provenance import library_versions, utc_now_iso
 
     doc: dict[str, Any] = {"schema": SIDECAR_SCHEMA, "role": role, "created_utc": utc_now_iso(),
                            "versions": library_versions(), "argv": list(sys.argv[1:])}
@@ -319,7 +319,7 @@ class FrameRecorder:
                 "dropped": self.dropped, "write_errors": self.write_errors}
 
     def _log_section(self, started: bool) -> dict[str, Any]:
-        from ..report.results import utc_now_iso
+        from ..provenance import utc_now_iso
 
         section: dict[str, Any] = {"file": self.path.name, "format": self.format, "writer": "python-can " +
                                    ("SizedRotatingLogger" if self.max_bytes else "Logger"),

@@ -19,19 +19,17 @@ Pure apart from the two functions that name a file. No printing.
 
 from __future__ import annotations
 
-import datetime as _dt
 import io
 import json
 import math
-import platform
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from .. import __version__
 from ..metrics import json_safe
+from ..provenance import library_versions, utc_now_iso
 
 SCHEMA = "ehs-hil/result/1"
 RESULT_KINDS = ("simulate", "run")
@@ -80,29 +78,6 @@ def trace_path_for(path_json: str | Path) -> Path:
     p = Path(path_json)
     stem = p.name[: -len(".json")] if p.name.endswith(".json") else p.name
     return p.with_name(stem + TRACE_SUFFIX)
-
-
-def library_versions() -> dict[str, str | None]:
-    """Versions of what produced a result (None for a library that is not installed)."""
-    from importlib import metadata
-
-    def dist(name: str) -> str | None:
-        try:
-            return metadata.version(name)
-        except metadata.PackageNotFoundError:
-            return None
-
-    return {
-        "ehs-hil": __version__,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "python-can": dist("python-can"),
-        "cantools": dist("cantools"),
-    }
-
-
-def utc_now_iso() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
 def result_document(
