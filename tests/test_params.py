@@ -70,3 +70,17 @@ def test_replace_with_section_keys():
 def test_dict_roundtrip():
     p = SystemParams().replace(friction__coulomb_n=310.0)
     assert params_from_dict(p.to_dict()) == p
+
+
+def test_a_removed_key_of_an_old_file_is_dropped_and_has_no_field():
+    # controller.pid_derivative_filter_s was validated but never read: removed, yet old
+    # parameter files and the params of old log sidecars must still load.
+    import dataclasses
+
+    from ehs_hil.physics.params import REMOVED_KEYS, SystemParams, params_from_dict
+
+    assert ("controller", "pid_derivative_filter_s") in REMOVED_KEYS
+    assert "pid_derivative_filter_s" not in {f.name for f in dataclasses.fields(SystemParams().controller)}
+    old = SystemParams().to_dict()
+    old["controller"]["pid_derivative_filter_s"] = 0.001
+    assert params_from_dict(old) == SystemParams()

@@ -485,3 +485,23 @@ def test_drive_session_feedback_reaches_controller(codec):
 def test_encode_rejects_another_messages_protector(codec):
     with pytest.raises(ValueError):
         codec.encode(DriveCommand(0, 0.0), codec.protector("PositionFeedback"))
+
+
+def test_adaptation_diagnostics_hold_the_projection_bounds_on_the_wire():
+    # The paper law's projection keeps sigma1^ and beta^ within param_upper_factor times
+    # nominal (3796.5 and 3919.0 N*s/m on the default axis); the DBC range must hold them
+    # (it was +-3276.7 once: an estimate at its bound was clipped on the wire).
+    from ehs_hil.control.controller import PaperAdaptiveLuGreController
+    from ehs_hil.physics.params import SystemParams
+    from ehs_hil.protocol import Codec, ControllerDiagAdaptation
+
+    codec = Codec()
+    ctl = PaperAdaptiveLuGreController(SystemParams(), 1e-3)
+    hi = ctl._hi
+    msg = codec.database.get_message_by_name("ControllerDiagAdaptation")
+    for name, bound in (("Sigma1Hat", hi[1]), ("BetaHat", hi[2])):
+        sig = msg.get_signal_by_name(name)
+        assert sig.minimum <= -bound and sig.maximum >= bound, (name, sig.maximum, bound)
+    aid, data = codec.encode(ControllerDiagAdaptation(1e5, hi[1], hi[2]))
+    back = codec.decode(aid, data).record
+    assert abs(back.sigma1_hat_ns_per_m - hi[1]) <= 0.1 and abs(back.beta_hat_ns_per_m - hi[2]) <= 0.1

@@ -237,7 +237,6 @@ class ControllerParams:
     pid_kp_v_per_m: float = 7.0
     pid_ki_v_per_m_s: float = 0.0
     pid_kd_v_s_per_m: float = 0.0
-    pid_derivative_filter_s: float = 0.001
     # true: PID gains from controller.design_pid (the plant's hydraulic resonance); false:
     # the pid_* gains above as given.
     pid_auto_tune: bool = True
@@ -315,7 +314,6 @@ class ControllerParams:
             "z_bound_factor",
             "velocity_observer_rad_per_s",
             "prefilter_rad_per_s",
-            "pid_derivative_filter_s",
             "force_loop_phase_margin_deg",
             "spool_lead_ratio",
             "outer_bandwidth_ratio",
@@ -404,10 +402,20 @@ _SECTIONS = {
 }
 
 
+# Keys that were parameters once and are read (from old parameter files and the `params`
+# of old log sidecars and result files) but have no effect: dropped when read.
+REMOVED_KEYS = {
+    # the PID's derivative acts on the velocity observer's estimate (bandwidth
+    # velocity_observer_rad_per_s); this filter constant was validated but never used
+    ("controller", "pid_derivative_filter_s"),
+}
+
+
 def params_from_dict(data: dict[str, Any], base: SystemParams | None = None, source: str = "<dict>") -> SystemParams:
     """Build a SystemParams from nested dicts, overriding `base` (default: the paper's set).
 
-    Unknown sections or keys and values of the wrong type raise ParameterError naming them.
+    Unknown sections or keys and values of the wrong type raise ParameterError naming them;
+    the REMOVED_KEYS are dropped.
     """
     base = base or SystemParams()
     sections: dict[str, Any] = {}
@@ -420,6 +428,8 @@ def params_from_dict(data: dict[str, Any], base: SystemParams | None = None, sou
         known = {f.name: f for f in fields(cls)}
         clean: dict[str, Any] = {}
         for key, value in values.items():
+            if (sec_name, key) in REMOVED_KEYS:
+                continue
             if key not in known:
                 raise ParameterError(f"{source}: unknown key {sec_name}.{key} (known: {', '.join(known)})")
             default = getattr(getattr(base, sec_name), key)
