@@ -20,7 +20,8 @@ can = pytest.importorskip("can")
 from test_bridge import ROOT, env, start_target, stop_process, unique_group  # noqa: E402
 
 from ehs_hil.cli.main import main  # noqa: E402
-from ehs_hil.logs.decode import decode_log, log_completeness, read_sidecar
+from ehs_hil.logs.decode import decode_log, log_completeness
+from ehs_hil.logs.sidecar import read_sidecar
 from ehs_hil.report.from_log import result_from_log  # noqa: E402
 from ehs_hil.protocol import Codec  # noqa: E402
 

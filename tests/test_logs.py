@@ -18,7 +18,10 @@ import pytest
 
 from ehs_hil import scenarios
 from ehs_hil.cli.main import main
-from ehs_hil.logs.decode import LogError, decode_frames, decode_log, frame_rows, is_log_file, message_rows, resampled_rows, sidecar_path, trace_from_log
+from ehs_hil.logs.decode import LogError, decode_frames, decode_log, is_log_file
+from ehs_hil.logs.tables import frame_rows, message_rows, resampled_rows
+from ehs_hil.logs.sidecar import sidecar_path
+from ehs_hil.logs.trace import trace_from_log
 from ehs_hil.report.from_log import result_from_log
 from ehs_hil.protocol import (
     Codec,

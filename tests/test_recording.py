@@ -398,7 +398,7 @@ def test_sidecar_says_what_the_log_is(lockstep_logs):
     assert side["log"]["frames"]["written"] == n == side["log"]["frames"]["sent"] + side["log"]["frames"]["received"]
     assert side["created_utc"].endswith("Z") and side["log"]["closed_unix"] >= side["log"]["started_unix"]
     assert res.extra["log"]["sidecar"].endswith("run.blf.json") and res.extra["log"]["complete"] is True
-    # what logdecode reads from it
+    # what ehs_hil.logs reads from it
     assert decode_log(tmp / "run.blf").complete
     drive = sidecar(tmp / "drive.log")
     assert drive["role"] == "target" and drive["mode"] == "lockstep" and drive["exit"]["stopped_by"] == "SIGTERM"

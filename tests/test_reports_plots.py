@@ -157,7 +157,8 @@ def _timing_fig(tmp_path, mode, lockstep_frames):
     from test_logs import write_log
 
     from ehs_hil.report.timing import timing_figure
-    from ehs_hil.logs.decode import decode_log, sidecar_path
+    from ehs_hil.logs.decode import decode_log
+    from ehs_hil.logs.sidecar import sidecar_path
     from ehs_hil.report.from_log import result_from_log
 
     sess, frames = lockstep_frames

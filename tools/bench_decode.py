@@ -33,7 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import can  # noqa: E402
 
-from ehs_hil.logs.decode import decode_log, trace_from_log  # noqa: E402
+from ehs_hil.logs.decode import decode_log
+from ehs_hil.logs.trace import trace_from_log  # noqa: E402
 from ehs_hil.protocol import (  # noqa: E402
     Codec,
     ControllerDiagAdaptation,

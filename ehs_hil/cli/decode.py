@@ -19,7 +19,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..logs.decode import DecodedLog, LogError, Table, decode_log, frame_rows, message_rows, resampled_rows
+from ..logs.decode import DecodedLog, LogError, decode_log
+from ..logs.tables import Table, frame_rows, message_rows, resampled_rows
 from .main import CliError
 
 OUTPUT_SUFFIXES = (".csv", ".parquet")
@@ -41,7 +42,7 @@ def write_table(table: Table, out: Path, progress=None) -> int:
     `progress(rows_written)` every 4096 rows, if given."""
     out.parent.mkdir(parents=True, exist_ok=True)
     if progress is not None:
-        from ..logs.decode import _counted
+        from ..logs.reader import _counted
 
         table = Table(table.header, table.kinds, _counted(table.rows, progress))
     if out.suffix.lower() == ".parquet":

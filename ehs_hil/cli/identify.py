@@ -85,10 +85,10 @@ def _finish(rec, params, plan_lines: list[str], args: argparse.Namespace, source
 
 def _from_log(args: argparse.Namespace) -> int:
     from ..identify.session import IdentifySession, feed_log, plan_from_sidecar
-    from ..logs.decode import read_sidecar
+    from ..logs.sidecar import read_sidecar
     from ..protocol import Codec
     from ..logs.replay import ReplayError, _limits_from
-    from .replay import read_log_frames
+    from ..logs.replay import read_log_frames
 
     frames = read_log_frames(args.from_log)
     side = read_sidecar(args.from_log)
@@ -98,9 +98,8 @@ def _from_log(args: argparse.Namespace) -> int:
         plan, params, mode = plan_from_sidecar(side)
     except ReplayError as exc:
         raise CliError(f"{args.from_log}: {exc}") from None
-    session = IdentifySession(params, plan, mode, Codec(args.dbc), _limits_from(side.get("limits")))
-    start = side.get("rx_frames_before_start")
-    feed_log(frames, session, start if isinstance(start, int) else None)
+    session = IdentifySession(params, plan, mode, Codec(args.dbc), _limits_from(side.limits))
+    feed_log(frames, session, side.rx_frames_before_start)
     rec = session.controller.recording()
     if rec.aborted or session.fault is not None:
         what = rec.aborted or session.fault.message

@@ -25,10 +25,12 @@ class CliError(Exception):
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
+    from ..logs.decode import LogError
     from ..physics.params import ParameterError
     from ..scenarios import ScenarioError
 
-    errors: list[type[BaseException]] = [CliError, ParameterError, ScenarioError, FileNotFoundError, IsADirectoryError, PermissionError]
+    errors: list[type[BaseException]] = [CliError, LogError, ParameterError, ScenarioError, FileNotFoundError,
+                                         IsADirectoryError, PermissionError]
     try:
         from ..protocol import ProtocolError
 

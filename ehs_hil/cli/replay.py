@@ -21,65 +21,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 from ..control.registry import controller_names
 from ..transport import add_bus_arguments
+from ..logs.replay import read_log_frames, read_log_frames_checked  # the one log reader (logs.decode.open_reader)
 from .main import CliError
-
-
-def read_log_frames(path: str | Path) -> list:
-    """Every frame of a log as `replay.LogFrame`, in log order. CliError (one line) when
-    the file is missing, not a log, or cannot be read to its end."""
-    return read_log_frames_checked(path)[0]
-
-
-def read_log_frames_checked(path: str | Path) -> tuple[list, str | None]:
-    """(frames, problem): as `read_log_frames`, with what the file's end says
-    (`logdecode.file_end_problem`: cut, never closed), None when nothing."""
-    import can
-
-    from ..logs.decode import LOG_SUFFIXES, _log_suffix, file_end_problem, is_log_file
-    from ..logs.replay import LogFrame
-
-    path = Path(path)
-    if not path.exists():
-        raise CliError(f"log file not found: {path}")
-    if path.is_dir():
-        raise CliError(f"{path} is a directory, not a log file")
-    if not is_log_file(path):
-        raise CliError(f"{path}: unknown log format {path.suffix or '(no extension)'!r}; python-can reads "
-                       f"{', '.join(LOG_SUFFIXES)}")
-    suffix, _gz = _log_suffix(path)
-    attempts = [{"relative_timestamp": False}, {}] if suffix == ".asc" else [{}]
-    for n, kwargs in enumerate(attempts):
-        frames: list = []
-        try:
-            reader = can.LogReader(str(path), **kwargs)
-        except NotImplementedError as exc:  # .mf4 without asammdf
-            raise CliError(f"{path}: {exc}") from None
-        except Exception as exc:
-            raise CliError(f"{path}: not a readable {suffix} log ({type(exc).__name__}: {exc})") from None
-        try:
-            for m in reader:
-                frames.append(LogFrame(m.timestamp, m.arbitration_id, bytes(m.data), bool(m.is_extended_id),
-                                       bool(m.is_error_frame or m.is_remote_frame)))
-        except Exception as exc:
-            if not frames and n + 1 < len(attempts):
-                continue  # an ASC header date python-can cannot parse: relative timestamps
-            raise CliError(f"{path}: cannot be read to its end (stopped after {len(frames)} frames: "
-                           f"{type(exc).__name__}: {exc}); replay needs the whole log") from None
-        finally:
-            try:
-                reader.stop()
-            except Exception:
-                pass
-        break
-    if not frames:
-        raise CliError(f"{path}: no CAN frame in the log")
-    return frames, file_end_problem(path, reader, len(frames))
 
 
 def _delay_hook(setup):
@@ -108,7 +56,8 @@ def _delay_hook(setup):
 def run_replay(log_path: str | Path, *, params_file=None, controller=None, scenario=None, mode=None,
                period_s=None) -> dict[str, Any]:
     """Read the log and its sidecar, replay, return the report (CliError for bad input)."""
-    from ..logs.decode import LogError, read_sidecar
+    from ..logs.decode import LogError
+    from ..logs.sidecar import read_sidecar, sidecar_path
     from ..physics.params import ParameterError, load_params
     from ..logs.replay import ReplayError, replay, setup_from_sidecar
 
@@ -124,7 +73,7 @@ def run_replay(log_path: str | Path, *, params_file=None, controller=None, scena
     hook, hook_note = _delay_hook(setup)
     report = replay(frames, setup, on_command=hook, sidecar=side, file_problem=file_problem)
     report["log"] = str(log_path)
-    report["sidecar"] = None if side is None else str(log_path.with_name(log_path.name + ".json"))
+    report["sidecar"] = None if side is None else str(sidecar_path(log_path))
     report["params_file"] = params_file
     warnings = []  # an unclosed log or dropped frames: in report["completeness"]
     if hook_note:

@@ -61,17 +61,20 @@ class IdentifySession(ControllerSession):
         return {}
 
 
-def plan_from_sidecar(side: dict | None) -> tuple[Plan, SystemParams, str]:
-    """(plan, start parameters, mode) of a recorded identification log."""
+def plan_from_sidecar(side) -> tuple[Plan, SystemParams, str]:
+    """(plan, start parameters, mode) of a recorded identification log (`side`: a
+    logs.sidecar.Sidecar, its JSON document, or None)."""
     from ..logs.replay import ReplayError, _params_from
+    from ..logs.sidecar import as_sidecar
 
-    sc = (side or {}).get("scenario") or {}
+    side = as_sidecar(side)
+    sc = (side.scenario if side is not None else None) or {}
     doc = sc.get("identify") if isinstance(sc, dict) else None
     if not isinstance(doc, dict):
         raise ReplayError("the log's sidecar does not describe an identification run (ehs-hil identify --log)")
     limits = IdentifyLimits.from_dict(doc.get("limits") or {})
     plan = build_plan(limits, float(doc.get("period_s", 1e-3)))
-    return plan, _params_from(side.get("params")), str(side.get("mode") or "lockstep")
+    return plan, _params_from(side.params), str(side.mode or "lockstep")
 
 
 def feed_log(frames: Sequence, session: IdentifySession, start_frame: int | None = None) -> IdentifySession:

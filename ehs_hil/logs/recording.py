@@ -24,7 +24,7 @@ flushes and closes the file. When `max_queue` frames are waiting (the disk canno
 up) frames are dropped and counted in `dropped`, never stalling the loop.
 
 Sidecar: with `sidecar` (a dict), `<path>.json` (`run.blf.json`, where
-`ehs_hil.logs.decode.read_sidecar` looks) is written when recording starts, with the
+`ehs_hil.logs.sidecar.read_sidecar` looks) is written when recording starts, with the
 caller's keys plus a `log` section (`complete: false`), and rewritten by `close(final)`
 with `final`'s keys, the frame counters, the files and `complete: true`. Both writes are
 atomic (temporary file + rename), so the sidecar is always valid JSON; one still saying
@@ -46,11 +46,12 @@ from typing import Any
 import can
 from can.io.generic import TextIOMessageWriter
 
+from .sidecar import SIDECAR_SCHEMA, sidecar_path
+
 __all__ = ["FrameRecorder", "RecorderError", "SIDECAR_SCHEMA", "ROTATING_SUFFIXES", "sidecar_base", "write_json_atomic"]
 
 log = logging.getLogger(__name__)
 
-SIDECAR_SCHEMA = "ehs-hil/log-sidecar/1"
 # What python-can's SizedRotatingLogger can rotate (its _supported_formats, minus .txt)
 ROTATING_SUFFIXES = (".asc", ".blf", ".csv", ".log")
 WAKE_S = 0.05  # the writer also wakes this often (a node that only receives)
@@ -306,7 +307,7 @@ class FrameRecorder:
 
     @property
     def sidecar_path(self) -> Path:
-        return self.path.with_name(self.path.name + ".json")
+        return sidecar_path(self.path)
 
     @property
     def files(self) -> list[str]:

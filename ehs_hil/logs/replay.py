@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Iterable, NamedTuple, Sequence
 
 __all__ = [
@@ -118,18 +119,22 @@ def _limits_from(doc: dict | None):
     return SessionLimits(**{k: v for k, v in doc.items() if k in known})
 
 
-def setup_from_sidecar(side: dict | None, *, scenario=None, controller: str | None = None,
+def setup_from_sidecar(side, *, scenario=None, controller: str | None = None,
                        mode: str | None = None, period_s: float | None = None, params=None,
                        base_dir=None) -> ReplaySetup:
-    """The session of the recorded run (sidecar), with the given parts overridden.
+    """The session of the recorded run (a `sidecar.Sidecar`, its JSON document, or None),
+    with the given parts overridden.
 
     `params`: a SystemParams, or a callable taking the sidecar's SystemParams and
     returning the one to use (e.g. a parameter file applied over them).
     """
-    from .decode import LogError, _scenario_from, _side
+    from .reader import LogError
+    from .sidecar import as_sidecar
+    from .trace import _scenario_from
 
-    if side is not None and side.get("role") not in (None, "controller"):
-        raise ReplayError(f"the sidecar says this is the {side.get('role')}'s log: replay a controller's log "
+    side = as_sidecar(side)
+    if side is not None and side.role not in (None, "controller"):
+        raise ReplayError(f"the sidecar says this is the {side.role}'s log: replay a controller's log "
                           f"(ehs-hil run --log)")
     sources: dict[str, str] = {}
 
@@ -137,7 +142,7 @@ def setup_from_sidecar(side: dict | None, *, scenario=None, controller: str | No
         if given is not None:
             sources[name] = "option"
             return given
-        value = _side(side, name)
+        value = getattr(side, name) if side is not None else None
         if value is None:
             return None
         sources[name] = "sidecar"
@@ -145,7 +150,7 @@ def setup_from_sidecar(side: dict | None, *, scenario=None, controller: str | No
 
     try:
         sc = _scenario_from(scenario, "scenario") if scenario is not None else _scenario_from(
-            _side(side, "scenario"), "sidecar scenario", base_dir)
+            side.scenario if side is not None else None, "sidecar scenario", base_dir)
     except LogError as exc:
         raise ReplayError(str(exc)) from None
     sources["scenario"] = "option" if scenario is not None else "sidecar"
@@ -158,20 +163,20 @@ def setup_from_sidecar(side: dict | None, *, scenario=None, controller: str | No
         raise ReplayError(f"{why} what the run was: give {', '.join(missing)}")
     if period is None:
         period, sources["period_s"] = 1e-3, "default"
-    side_params = _params_from(_side(side, "params"))
-    sources["params"] = "sidecar" if _side(side, "params") else "default"
+    side_params = _params_from(side.params if side is not None else None)
+    sources["params"] = "sidecar" if side is not None and side.params else "default"
     if params is not None:
         side_params = params(side_params) if callable(params) else params
         sources["params"] = "option"
-    start = _side(side, "rx_frames_before_start")
-    stop_doc = _side(side, "stop")
+    start = side.rx_frames_before_start if side is not None else None
+    stop_doc = side.stop if side is not None else None
     stop = None
     if isinstance(stop_doc, dict) and isinstance(stop_doc.get("at_frame"), int):
         stop = ReplayStop(str(stop_doc.get("signal") or "SIGINT"), int(stop_doc["at_frame"]), stop_doc.get("time_s"))
     return ReplaySetup(scenario=sc, controller=ctl, period_s=float(period), mode=md, params=side_params,
-                       limits=_limits_from(_side(side, "limits")),
-                       start_frame=int(start) if isinstance(start, int) else None, stop=stop,
-                       auto_delay=bool(_side(side, "auto_delay")), sources=sources)
+                       limits=_limits_from(side.limits if side is not None else None),
+                       start_frame=start, stop=stop,
+                       auto_delay=side is not None and side.auto_delay, sources=sources)
 
 
 def _find_start(frames: Sequence[LogFrame], input_ids: set[int], output_ids: set[int], status_id: int) -> int:
@@ -197,7 +202,7 @@ class _Out(NamedTuple):
 
 def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
            on_command: Callable[[Any, float, float | None], None] | None = None,
-           sidecar: dict | None = None, file_problem: str | None = None) -> dict[str, Any]:
+           sidecar=None, file_problem: str | None = None) -> dict[str, Any]:
     """Feed the log's inputs to a fresh ControllerSession; compare outputs (module docstring).
 
     `on_command(session, sent_s, last_pressure_arrival_s)`: called after each replayed
@@ -327,33 +332,26 @@ def replay(frames: Sequence[LogFrame], setup: ReplaySetup, codec=None, *,
     }
 
 
-def replay_completeness(n_frames: int, result: dict, finished: bool, sidecar: dict | None = None,
+def replay_completeness(n_frames: int, result: dict, finished: bool, sidecar=None,
                         file_problem: str | None = None):
-    """Whether the replay saw the whole run (logdecode.LogCompleteness): the file was
+    """Whether the replay saw the whole run (decode.LogCompleteness): the file was
     not cut (`file_problem`), it holds the frames its sidecar says were written, the
     replayed session finished within the log and ran as many samples as the recorded one."""
-    from .decode import LogCompleteness, _sidecar_log
+    from .decode import LogCompleteness
+    from .sidecar import as_sidecar
 
+    sidecar = as_sidecar(sidecar)
     reasons = [file_problem] if file_problem else []
-    section = _sidecar_log(sidecar)
-    frames = section.get("frames") if isinstance(section.get("frames"), dict) else {}
-    written = frames.get("written") if isinstance(frames.get("written"), int) else None
-    files = section.get("files") if isinstance(section.get("files"), list) else []
-    recorded = written if len(files) <= 1 else None
-    if section.get("complete") is False:
-        reasons.append("the sidecar says the recorder never closed this log (its process was killed)")
-    if recorded is not None and n_frames < recorded:
-        reasons.append(f"the sidecar says {recorded} frames were written, the file holds {n_frames}")
-    if frames.get("dropped"):
-        reasons.append(f"the recorder dropped {frames['dropped']} frames")
+    recorded = sidecar.log.frames_recorded if sidecar is not None else None
+    if sidecar is not None:
+        reasons.extend(sidecar.log.problems(n_frames))
     run, planned = result.get("samples_run"), result.get("samples_planned")
     if not finished:
         reasons.append(f"the log ends before the replayed session finished ({run} of {planned} samples)")
-    exit_doc = sidecar.get("exit") if isinstance(sidecar, dict) and isinstance(sidecar.get("exit"), dict) else {}
-    ran = exit_doc.get("samples_run")
-    if isinstance(ran, int) and isinstance(run, int) and run < ran:
+    ran = sidecar.exit.samples_run if sidecar is not None else None
+    if ran is not None and isinstance(run, int) and run < ran:
         reasons.append(f"the recorded run had {ran} samples, the replay {run}")
-    return LogCompleteness(tuple(reasons), n_frames, recorded, run, ran if isinstance(ran, int) else planned)
+    return LogCompleteness(tuple(reasons), n_frames, recorded, run, ran if ran is not None else planned)
 
 
 _NOTES = {
@@ -446,3 +444,40 @@ def frames_from_messages(messages: Iterable) -> list[LogFrame]:
     """`can.Message`s (a LogReader, a list) as LogFrames, in order."""
     return [LogFrame(m.timestamp, m.arbitration_id, bytes(m.data), bool(m.is_extended_id),
                      bool(m.is_error_frame or m.is_remote_frame)) for m in messages]
+
+
+def read_log_frames(path: str | Path) -> list:
+    """Every frame of a log as `LogFrame`, in log order. LogError (one line) when the file
+    is missing, not a log, or cannot be read to its end."""
+    return read_log_frames_checked(path)[0]
+
+
+def read_log_frames_checked(path: str | Path) -> tuple[list, str | None]:
+    """(frames, problem): as `read_log_frames`, with what the file's end says
+    (`decode.file_end_problem`: cut, never closed), None when nothing."""
+    from .reader import LogError, check_log_path, file_end_problem, open_reader, reader_attempts
+
+    path = Path(path)
+    suffix, gz = check_log_path(path)
+    attempts = reader_attempts(suffix)
+    for n, kwargs in enumerate(attempts):
+        frames: list = []
+        reader = open_reader(path, suffix, gz, kwargs)
+        try:
+            for m in reader:
+                frames.append(LogFrame(m.timestamp, m.arbitration_id, bytes(m.data), bool(m.is_extended_id),
+                                       bool(m.is_error_frame or m.is_remote_frame)))
+        except Exception as exc:
+            if not frames and n + 1 < len(attempts):
+                continue  # an ASC header date python-can cannot parse: relative timestamps
+            raise LogError(f"{path}: cannot be read to its end (stopped after {len(frames)} frames: "
+                           f"{type(exc).__name__}: {exc}); replay needs the whole log") from None
+        finally:
+            try:
+                reader.stop()
+            except Exception:
+                pass
+        break
+    if not frames:
+        raise LogError(f"{path}: no CAN frame in the log")
+    return frames, file_end_problem(path, reader, len(frames))

@@ -30,6 +30,8 @@ import cantools
 from . import e2e
 from .e2e import E2EChecker, E2EProtector, E2EStatus
 from .messages import (
+    DIAG_SAMPLE_INDEX_MODULO,
+    SAMPLE_INDEX_MODULO,
     ControllerDiagAdaptation,
     ControllerDiagObserver,
     ControllerDiagTiming,
@@ -127,7 +129,7 @@ _SPECS: tuple[_MessageSpec, ...] = (
     )),
     _MessageSpec("PositionFeedback", PositionFeedback, (
         _S("position_m", "Position", 32, True, max_scale=1e-8),
-        _S("sample_index", "SampleIndex", 16, False),
+        _S("sample_index", "SampleIndex", SAMPLE_INDEX_MODULO.bit_length() - 1, False),
         _S("command_delay_s", "CommandDelay", 4, False),
     )),
     _MessageSpec("PressureFeedback", PressureFeedback, (
@@ -146,12 +148,12 @@ _SPECS: tuple[_MessageSpec, ...] = (
     _MessageSpec("ControllerDiagTracking", ControllerDiagTracking, (
         _S("tracking_error_m", "TrackingError", 24, True, max_scale=1e-8),
         _S("friction_estimate_n", "FrictionEstimate", 16, True),
-        _S("sample_index", "SampleIndex", 12, False),
+        _S("sample_index", "SampleIndex", DIAG_SAMPLE_INDEX_MODULO.bit_length() - 1, False),
     )),
     _MessageSpec("ControllerDiagObserver", ControllerDiagObserver, (
         _S("z0_hat_m", "Z0Hat", 20, True, max_scale=1e-8),
         _S("z1_hat_m", "Z1Hat", 20, True, max_scale=1e-8),
-        _S("sample_index", "SampleIndex", 12, False),
+        _S("sample_index", "SampleIndex", DIAG_SAMPLE_INDEX_MODULO.bit_length() - 1, False),
     )),
     _MessageSpec("ControllerDiagAdaptation", ControllerDiagAdaptation, (
         _S("sigma0_hat_n_per_m", "Sigma0Hat", 20, True),
@@ -205,9 +207,9 @@ class _Signal:
     __slots__ = ("name", "field", "shift", "mask", "sign", "identity", "scale", "offset",
                  "lo", "hi", "zero", "bits", "enum")
 
-    def __init__(self, signal: cantools.database.can.Signal, spec: _SignalSpec) -> None:
+    def __init__(self, signal: cantools.database.can.Signal, spec: _SignalSpec | None = None) -> None:
         self.name = signal.name
-        self.field = spec.field
+        self.field = spec.field if spec is not None else None
         self.shift = signal.start
         self.mask = (1 << signal.length) - 1
         self.sign = 1 << (signal.length - 1) if signal.is_signed else 0
@@ -228,8 +230,10 @@ class _Signal:
             raise ProtocolError(f"signal {signal.name}: DBC range is empty for its bit width")
         self.lo, self.hi = lo, hi
         self.zero = min(max(_raw_bound(0.0, self.scale, self.offset, round), lo), hi)
-        self.bits = spec.bits
-        self.enum = _ENUM_FIELDS.get(spec.field) if spec.field else None
+        self.bits = spec.bits if spec is not None else False
+        self.enum = _ENUM_FIELDS.get(spec.field) if spec is not None and spec.field else None
+        if self.enum is not None and not self.identity:
+            raise ProtocolError(f"signal {signal.name}: a value-table signal must have scale 1 and offset 0")
 
     def to_raw(self, value: float) -> int:
         raw = (value - self.offset) / self.scale
@@ -255,7 +259,7 @@ def _raw_bound(physical: float, scale: float, offset: float, direction) -> int:
 
 class _Packer:
     __slots__ = ("name", "frame_id", "data_id", "record_type", "getter", "fields",
-                 "signals", "id_state", "cycle_time_s")
+                 "signals", "id_state", "cycle_time_s", "layout", "signal_names", "record_slots")
 
     def __init__(self, message: cantools.database.can.Message, spec: _MessageSpec,
                  data_id: int) -> None:
@@ -265,6 +269,17 @@ class _Packer:
         self.record_type = spec.record_type
         by_name = {s.name: s for s in message.signals}
         self.signals = tuple(_Signal(by_name[s.signal], s) for s in spec.signals)
+        # every signal of the DBC message in DBC order (CRC and AliveCounter too): what one
+        # unpack of a frame gives (`values`); the record takes its fields from it
+        specs = {s.signal: s for s in spec.signals}
+        # (a signal the codec does not use and cannot unpack by this rule, big-endian or
+        # float, is left out: `signal_names` says what `values` holds)
+        self.layout = tuple(_Signal(s, specs.get(s.name)) for s in message.signals
+                            if s.name in specs or s.name in _E2E_START_BITS
+                            or (s.byte_order == "little_endian" and not s.is_float))
+        self.signal_names = tuple(s.name for s in self.layout)
+        position = {name: i for i, name in enumerate(self.signal_names)}
+        self.record_slots = tuple((position[sig.name], sig) for sig in self.signals)
         self.fields = tuple(s.field for s in spec.signals)
         self.getter = attrgetter(*self.fields)
         self.id_state = e2e._id_state(data_id)
@@ -279,24 +294,34 @@ class _Packer:
         frame[e2e.CRC_BYTE] = e2e._crc_from_state(self.id_state, frame)
         return bytes(frame)
 
-    def unpack(self, data: bytes) -> Record | str:
-        """Signal values -> record, or a reason string when a value is malformed."""
+    def values(self, data: bytes) -> list:
+        """The physical value of every DBC signal of the frame (`layout` order): THE unpack
+        of ehs-hil, raw = bits, sign-extended, raw * scale + offset (integers stay ints)."""
         acc = int.from_bytes(data, "little")
-        values = []
-        for sig in self.signals:
+        out = []
+        for sig in self.layout:
             raw = (acc >> sig.shift) & sig.mask
             if raw & sig.sign:
                 raw -= sig.mask + 1
+            out.append(raw if sig.identity else raw * sig.scale + sig.offset)
+        return out
+
+    def record_from(self, values: list) -> Record | str:
+        """The record of an unpacked frame, or a reason string when a value is malformed."""
+        fields = []
+        for index, sig in self.record_slots:
+            value = values[index]
             if sig.enum is not None:
-                value = sig.enum.get(raw)
-                if value is None:
-                    return f"{self.name}.{sig.name}: raw value {raw} not in its value table"
-            elif sig.identity:
-                value = raw
-            else:
-                value = raw * sig.scale + sig.offset
-            values.append(value)
-        return self.record_type(*values)
+                member = sig.enum.get(value)
+                if member is None:
+                    return f"{self.name}.{sig.name}: raw value {value} not in its value table"
+                value = member
+            fields.append(value)
+        return self.record_type(*fields)
+
+    def unpack(self, data: bytes) -> Record | str:
+        """Signal values -> record, or a reason string when a value is malformed."""
+        return self.record_from(self.values(data))
 
 
 class Codec:
@@ -420,18 +445,34 @@ class Codec:
 
     def decode(self, arbitration_id: int, data: bytes, checker: E2EChecker | None = None) -> Decoded:
         """Never raises. Without a checker only the CRC is verified (status OK or WRONG_CRC)."""
+        return self.decode_values(arbitration_id, data, checker)[0]
+
+    def signal_names(self, name: str) -> tuple[str, ...]:
+        """Every DBC signal of message `name`, in the order `decode_values` gives them."""
+        return self._by_name[name].signal_names
+
+    def decode_values(self, arbitration_id: int, data: bytes,
+                      checker: E2EChecker | None = None) -> tuple[Decoded, list | None]:
+        """`decode`, plus the physical value of every DBC signal of the frame
+        (`signal_names` order; None for an unknown ID, non-bytes data or fewer than 8
+        bytes; the first 8 of a longer frame), from the same single unpack: for readers
+        that show every frame, accepted or not (the log decoder). Never raises."""
+        values = None
         try:
             packer = self._by_id.get(arbitration_id)
             if packer is None:
-                return Decoded(None, None, None, None, f"unknown arbitration id {arbitration_id!r}")
+                return Decoded(None, None, None, None, f"unknown arbitration id {arbitration_id!r}"), None
             if not isinstance(data, (bytes, bytearray, memoryview)):
-                return Decoded(packer.name, None, None, None, f"data is {type(data).__name__}, not bytes")
+                return Decoded(packer.name, None, None, None, f"data is {type(data).__name__}, not bytes"), None
             data = bytes(data)
             if len(data) != FRAME_LENGTH:
                 if checker is not None:
                     checker.check(data)
+                if len(data) > FRAME_LENGTH:
+                    values = packer.values(data[:FRAME_LENGTH])
                 return Decoded(packer.name, None, E2EStatus.WRONG_LENGTH, None,
-                               f"DLC {len(data)}, expected {FRAME_LENGTH}")
+                               f"DLC {len(data)}, expected {FRAME_LENGTH}"), values
+            values = packer.values(data)
             counter = data[e2e.COUNTER_BYTE] & 0x0F
             if checker is not None:
                 status = checker.check(data)
@@ -440,13 +481,13 @@ class Codec:
             else:
                 status = E2EStatus.WRONG_CRC
             if not status.accepted:
-                return Decoded(packer.name, None, status, counter, f"E2E {status.name}")
-            record = packer.unpack(data)
+                return Decoded(packer.name, None, status, counter, f"E2E {status.name}"), values
+            record = packer.record_from(values)
             if isinstance(record, str):
-                return Decoded(packer.name, None, status, counter, record)
-            return Decoded(packer.name, record, status, counter)
+                return Decoded(packer.name, None, status, counter, record), values
+            return Decoded(packer.name, record, status, counter), values
         except Exception as exc:  # wire input must never take the loop down
-            return Decoded(None, None, None, None, f"malformed frame: {exc!r}")
+            return Decoded(None, None, None, None, f"malformed frame: {exc!r}"), values
 
 
 _VIOLATION_KINDS = tuple(

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 __all__ = [
     "ECHO_NONE",
+    "SAMPLE_INDEX_MODULO",
+    "DIAG_SAMPLE_INDEX_MODULO",
     "sample_echo_for",
     "echo_lag",
     "DriveState",
@@ -120,6 +122,10 @@ class SessionAnswer:
 
 ECHO_NONE = 0
 ECHO_MODULO = 15  # echoes 1..15 stand for SampleIndex mod 15
+# SampleIndex wraps: 16 bits in PositionFeedback, 12 bits in the diagnostic frames
+# (the codec's message specs take the signal widths from these and check the DBC at load)
+SAMPLE_INDEX_MODULO = 65536
+DIAG_SAMPLE_INDEX_MODULO = 4096
 
 
 def sample_echo_for(sample_index: int) -> int:

@@ -15,7 +15,8 @@ from typing import Any, Iterable
 
 from ..metrics import json_safe
 from .paper import PAPER_CLAIMS, PAPER_NOTES, PAPER_SOURCE, explain
-from .results import METRIC_DISPLAY, Result, ResultError, derived_metrics, format_number, from_simulation, metric_unit, read_result, save_result, sensor_label, trace_path_for
+from .results import (METRIC_DISPLAY, Result, derived_metrics, format_number, from_simulation, metric_unit, save_result,
+                      sensor_label, trace_path_for)
 from ..provenance import utc_now_iso
 from ..physics.params import SystemParams
 

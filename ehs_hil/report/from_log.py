@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..logs.decode import (DecodedLog, LogError, _first_sample_index, _scenario_from, _side, _utc, decode_log,
-                           log_completeness, read_sidecar, sidecar_path, trace_from_log)
+from ..logs.decode import DecodedLog, LogError, _utc, decode_log, log_completeness
+from ..logs.trace import _first_sample_index, _scenario_from, trace_from_log
+from ..logs.sidecar import read_sidecar, sidecar_path
 from ..metrics import scenario_metrics
 from ..provenance import library_versions
 from .results import Result
@@ -38,13 +39,13 @@ def result_from_log(
     path = Path(path)
     side = read_sidecar(path)
     sc = _scenario_from(scenario, "scenario") if scenario is not None else _scenario_from(
-        _side(side, "scenario"), str(sidecar_path(path)), path.parent)
+        side.scenario if side is not None else None, str(sidecar_path(path)), path.parent)
     if sc is None and require_scenario:
         raise LogError(f"{path}: scenario unknown (no sidecar {sidecar_path(path).name}): pass the scenario "
                        f"(step, ramp or a CSV file)")
-    ctl = controller or _side(side, "controller") or "unknown"
-    period = period_s or _side(side, "period_s")
-    t0_idx = _side(side, "t0_sample_index")
+    ctl = controller or (side.controller if side is not None else None) or "unknown"
+    period = period_s or (side.period_s if side is not None else None)
+    t0_idx = side.t0_sample_index if side is not None else None
     planned = None
     if sc is not None and scenario is None and side is not None and period:
         planned = int(round(sc.duration_s / float(period))) + 1  # as ControllerSession plans it
@@ -98,19 +99,19 @@ def result_from_log(
         "ended_by": tr.ended_by,
         "trace_counters": tr.counters,
         "warnings": tr.warnings,
-        "mode": _side(side, "mode"),
-        "bus": _side(side, "bus"),
+        "mode": side.mode if side is not None else None,
+        "bus": side.bus if side is not None else None,
     }
-    created = _side(side, "created_utc") or _utc(decoded.first_timestamp) or ""
+    created = (side.created_utc if side is not None else None) or _utc(decoded.first_timestamp) or ""
     return Result(
         kind="run",
         scenario=scenario_doc,
         controller=str(ctl),
         period_s=tr.period_s,
         metrics=metrics,
-        params=dict(_side(side, "params") or {}),
+        params=dict((side.params if side is not None else None) or {}),
         trace=trace,
-        versions=dict(_side(side, "versions") or library_versions()),
+        versions=dict((side.versions if side is not None else None) or library_versions()),
         created_utc=str(created),
         extra=extra,
         path=path,

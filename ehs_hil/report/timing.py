@@ -11,20 +11,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..logs.decode import DecodedLog, LogError, decode_log
+from ..logs.decode import DecodedLog, decode_log
 from .from_log import result_from_log
-from .plotting import PlottingUnavailable
-
-
-def _figure(width_in: float, height_in: float):
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError:
-        raise PlottingUnavailable("plots need matplotlib: pip install ehs-hil[plot]") from None
-    fig = Figure(figsize=(width_in, height_in), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
+from .plotting import _figure
 
 
 def timing_path(out_png: Path) -> Path:

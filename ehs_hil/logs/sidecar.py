@@ -1,0 +1,160 @@
+"""The sidecar of a log: `<log>.json` next to it, written by the recorder, read as a typed
+record.
+
+One path rule (`sidecar_path`), used by the writer (`recording.FrameRecorder`) and every
+reader. The file is JSON (a dict only at that edge); readers get a `Sidecar`: the run's
+description (role, scenario, controller, mode, period, parameters, limits, bus, versions,
+the start and stop frames) and what the recorder says of the file (`SidecarLog`) and of
+the run's end (`SidecarExit`). A key is looked up at the top level or inside the
+`run`/`session`/`result` section (older sidecars nest them).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from .reader import LogError
+
+SIDECAR_SCHEMA = "ehs-hil/log-sidecar/1"
+
+__all__ = ["SIDECAR_SCHEMA", "Sidecar", "SidecarExit", "SidecarLog", "as_sidecar", "read_sidecar", "sidecar_path"]
+
+
+def sidecar_path(log_path: str | Path) -> Path:
+    """`run.blf` -> `run.blf.json`: the one rule, for the writer and every reader."""
+    p = Path(log_path)
+    return p.with_name(p.name + ".json")
+
+
+def _int(value) -> int | None:
+    return value if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def _dict(value) -> dict | None:
+    return value if isinstance(value, dict) else None
+
+
+@dataclass(frozen=True)
+class SidecarLog:
+    """What the recorder says of the log file (the sidecar's `log` section)."""
+
+    complete: bool | None = None  # False: the recorder never closed the file
+    frames_written: int | None = None
+    frames_dropped: int = 0
+    files: tuple[str, ...] = ()  # the parts of a rotated log, oldest first
+
+    @classmethod
+    def from_doc(cls, section) -> "SidecarLog":
+        section = _dict(section) or {}
+        frames = _dict(section.get("frames")) or {}
+        files = section.get("files") if isinstance(section.get("files"), list) else []
+        complete = section.get("complete")
+        return cls(complete=complete if isinstance(complete, bool) else None,
+                   frames_written=_int(frames.get("written")), frames_dropped=_int(frames.get("dropped")) or 0,
+                   files=tuple(str(f) for f in files))
+
+    @property
+    def frames_recorded(self) -> int | None:
+        """Frames this file should hold: the written count, unless the log was rotated
+        (then this file is the newest part only and the count says nothing of it)."""
+        return self.frames_written if len(self.files) <= 1 else None
+
+    def problems(self, frames_in_file: int) -> list[str]:
+        """Why the file is not the whole recording, by the sidecar (empty: nothing known)."""
+        out = []
+        if self.complete is False:
+            out.append("the sidecar says the recorder never closed this log (its process was killed or the "
+                       "disk failed)")
+        recorded = self.frames_recorded
+        if recorded is not None and frames_in_file < recorded:
+            out.append(f"the sidecar says {recorded} frames were written, the file holds {frames_in_file}")
+        if self.frames_dropped:
+            out.append(f"the recorder dropped {self.frames_dropped} frames")
+        return out
+
+
+@dataclass(frozen=True)
+class SidecarExit:
+    """How the recording process ended (the sidecar's `exit` section; absent while it runs)."""
+
+    status: str | None = None  # "completed", "fault", "stopped", ...
+    samples_run: int | None = None
+
+    @classmethod
+    def from_doc(cls, section) -> "SidecarExit":
+        section = _dict(section) or {}
+        status = section.get("status")
+        return cls(status=str(status) if status is not None else None, samples_run=_int(section.get("samples_run")))
+
+
+@dataclass(frozen=True)
+class Sidecar:
+    """A log's sidecar, typed. `doc` keeps the JSON as read (for reports that show it)."""
+
+    doc: Mapping[str, Any] = field(repr=False, default_factory=dict)
+    role: str | None = None
+    scenario: Any = None  # a scenario document (dict) or a name
+    controller: str | None = None
+    mode: str | None = None
+    period_s: float | None = None
+    params: dict | None = None
+    limits: dict | None = None
+    bus: Any = None
+    versions: dict | None = None
+    created_utc: str | None = None
+    t0_sample_index: int | None = None
+    rx_frames_before_start: int | None = None
+    stop: dict | None = None
+    auto_delay: bool = False
+    log: SidecarLog = field(default_factory=SidecarLog)
+    exit: SidecarExit = field(default_factory=SidecarExit)
+
+    @classmethod
+    def from_doc(cls, doc: Mapping[str, Any]) -> "Sidecar":
+        def look(key: str):
+            if doc.get(key) is not None:
+                return doc[key]
+            for section in ("run", "session", "result"):
+                sub = doc.get(section)
+                if isinstance(sub, dict) and sub.get(key) is not None:
+                    return sub[key]
+            return None
+
+        period = look("period_s")
+        role, controller, mode, created = look("role"), look("controller"), look("mode"), look("created_utc")
+        return cls(
+            doc=doc, role=None if role is None else str(role), scenario=look("scenario"),
+            controller=None if controller is None else str(controller), mode=None if mode is None else str(mode),
+            period_s=float(period) if isinstance(period, (int, float)) and not isinstance(period, bool) else None,
+            params=_dict(look("params")), limits=_dict(look("limits")), bus=look("bus"), versions=_dict(look("versions")),
+            created_utc=None if created is None else str(created), t0_sample_index=_int(look("t0_sample_index")),
+            rx_frames_before_start=_int(look("rx_frames_before_start")), stop=_dict(look("stop")),
+            auto_delay=bool(look("auto_delay")), log=SidecarLog.from_doc(doc.get("log")),
+            exit=SidecarExit.from_doc(doc.get("exit")),
+        )
+
+
+def as_sidecar(side: "Sidecar | Mapping[str, Any] | None") -> Sidecar | None:
+    """A Sidecar from a Sidecar, a sidecar document (dict) or None."""
+    if side is None or isinstance(side, Sidecar):
+        return side
+    return Sidecar.from_doc(side)
+
+
+def read_sidecar(log_path: str | Path) -> Sidecar | None:
+    """The sidecar of a log, None when there is none; LogError (one line) if unreadable."""
+    p = sidecar_path(log_path)
+    if not p.exists():
+        return None
+    try:
+        doc = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LogError(f"cannot read sidecar {p}: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise LogError(f"sidecar {p}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(doc, dict):
+        raise LogError(f"sidecar {p}: top level is not a JSON object")
+    return Sidecar.from_doc(doc)
