@@ -36,6 +36,35 @@ KNOWN: dict[tuple[str, str], str] = {
 }
 
 
+# The map of docs/architecture.md: what each unit of the library may import (besides
+# itself and `ehs_hil`, the root package with __version__). A new unit, or a new
+# dependency, is a decision: add it here and to the table of docs/architecture.md.
+LAYERS: dict[str, set[str]] = {
+    "ehs_hil.physics": set(),
+    "ehs_hil.protocol": set(),
+    "ehs_hil.control": {"ehs_hil.physics"},
+    "ehs_hil.metrics": {"ehs_hil.physics"},
+    "ehs_hil.quality": {"ehs_hil.physics", "ehs_hil.metrics"},
+    "ehs_hil.scenarios": {"ehs_hil.physics"},
+    "ehs_hil.progress": set(),
+    "ehs_hil.provenance": set(),
+    "ehs_hil.hostcheck": set(),
+    "ehs_hil.transport": {"ehs_hil.protocol"},
+    "ehs_hil.simulation": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.metrics", "ehs_hil.quality",
+                           "ehs_hil.scenarios"},
+    "ehs_hil.session": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.metrics",
+                        "ehs_hil.scenarios", "ehs_hil.simulation"},
+    "ehs_hil.faults": {"ehs_hil.protocol", "ehs_hil.session", "ehs_hil.transport"},
+    "ehs_hil.logs": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.metrics",
+                     "ehs_hil.scenarios", "ehs_hil.simulation", "ehs_hil.session", "ehs_hil.provenance"},
+    "ehs_hil.report": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.metrics",
+                       "ehs_hil.quality", "ehs_hil.scenarios", "ehs_hil.simulation", "ehs_hil.session",
+                       "ehs_hil.provenance", "ehs_hil.progress", "ehs_hil.logs"},
+    "ehs_hil.identify": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.metrics",
+                         "ehs_hil.scenarios", "ehs_hil.simulation", "ehs_hil.session", "ehs_hil.logs"},
+}
+
+
 def _module_name(path: Path) -> str:
     parts = list(path.relative_to(ROOT).with_suffix("").parts)
     if parts[-1] == "__init__":
@@ -173,6 +202,26 @@ def test_no_forbidden_import_direction():
 def test_no_import_cycle_between_units():
     edges = EDGES - set(KNOWN)
     assert _cycles(edges) == []
+
+
+def test_every_unit_imports_only_what_the_map_allows():
+    found = []
+    for src, dst in sorted(EDGES - set(KNOWN)):
+        a, b = _unit(src), _unit(dst)
+        if a == b or b == "ehs_hil" or not a.startswith("ehs_hil.") or a in ("ehs_hil.cli", "ehs_hil.__main__"):
+            continue
+        if a not in LAYERS:
+            found.append(f"{a} (from {src}) is not in the map: add it to LAYERS and docs/architecture.md")
+        elif b not in LAYERS[a]:
+            found.append(f"{src} -> {dst}: {a} may not import {b} (LAYERS, docs/architecture.md)")
+    assert not found, "; ".join(found)
+
+
+def test_the_map_is_the_documented_one():
+    doc = (ROOT / "docs" / "architecture.md").read_text()
+    for unit in LAYERS:
+        folder = unit.replace(".", "/")
+        assert f"`{folder}/`" in doc or f"`{folder}.py`" in doc or f"{unit.rpartition('.')[2]}.py" in doc, unit
 
 
 def test_the_cycle_finder_finds_a_cycle():
