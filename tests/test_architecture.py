@@ -31,8 +31,8 @@ SHELL = ("ehs_hil.cli", "ehs_hil.__main__")
 
 # (importing module, imported module): why it is still here, and who removes it.
 KNOWN: dict[tuple[str, str], str] = {
-    ("sim_target.node", "ehs_hil.cli.run"): "set_realtime_priority lives in the CLI; branch `seam` moves it to ehs_hil.bridge",
-    ("sim_target.node", "ehs_hil.session"): "StreamStats lives in the controller session; branch `seam` moves it to ehs_hil.bridge",
+    # empty since branch `seam` (e7d7ba9) moved set_realtime_priority and StreamStats to
+    # ehs_hil.bridge: sim_target.node imported ehs_hil.cli.run and ehs_hil.session before
 }
 
 
@@ -50,17 +50,23 @@ LAYERS: dict[str, set[str]] = {
     "ehs_hil.provenance": set(),
     "ehs_hil.hostcheck": set(),
     "ehs_hil.transport": {"ehs_hil.protocol"},
+    "ehs_hil.links": {"ehs_hil.protocol"},
     "ehs_hil.simulation": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.metrics", "ehs_hil.quality",
                            "ehs_hil.scenarios"},
     "ehs_hil.session": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.metrics",
-                        "ehs_hil.scenarios", "ehs_hil.simulation"},
+                        "ehs_hil.scenarios", "ehs_hil.simulation", "ehs_hil.links"},
     "ehs_hil.faults": {"ehs_hil.protocol", "ehs_hil.session", "ehs_hil.transport"},
     "ehs_hil.logs": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.metrics",
-                     "ehs_hil.scenarios", "ehs_hil.simulation", "ehs_hil.session", "ehs_hil.provenance"},
-    "ehs_hil.report": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.metrics",
+                     "ehs_hil.scenarios", "ehs_hil.simulation", "ehs_hil.session", "ehs_hil.provenance",
+                     "ehs_hil.links"},
+    "ehs_hil.report": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.links", "ehs_hil.metrics",
                        "ehs_hil.quality", "ehs_hil.scenarios", "ehs_hil.simulation", "ehs_hil.session",
                        "ehs_hil.provenance", "ehs_hil.progress", "ehs_hil.logs"},
-    "ehs_hil.identify": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.metrics",
+    "ehs_hil.bridge": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.links",
+                       "ehs_hil.transport", "ehs_hil.hostcheck", "ehs_hil.progress", "ehs_hil.provenance",
+                       "ehs_hil.metrics", "ehs_hil.quality", "ehs_hil.scenarios", "ehs_hil.simulation",
+                       "ehs_hil.session", "ehs_hil.faults", "ehs_hil.logs", "ehs_hil.report"},
+    "ehs_hil.identify": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.links", "ehs_hil.metrics",
                          "ehs_hil.scenarios", "ehs_hil.simulation", "ehs_hil.session", "ehs_hil.logs"},
 }
 
