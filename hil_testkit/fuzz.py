@@ -14,7 +14,8 @@ The oracle does not use ehs_hil's E2E code: a bitwise CRC-8 SAE J1850 (poly 0x1D
 and its own model of the receiver rules of docs/protocol.md (DLC 8, CRC, counter 0..14, a
 jump of 1..max_delta_counter accepted, 0 repeated, anything else a sequence error that
 becomes the new reference). A frame "acted on" is one whose decoded record reaches the
-node's logic: for the controller `_on_sample` / `_on_status`, for the drive the state
+node's logic: for the controller every DriveSample and StatusEvent its drive link hands the
+session (a checking link `ehs` given to the session's constructor), for the drive the state
 machine's `on_command`. Every such frame must pass the oracle, and every record acted on
 must be one decoded from such a frame (checked by identity). Exceptions escaping a
 receive path are counted, never expected.
@@ -32,6 +33,8 @@ from __future__ import annotations
 import random
 import time
 from typing import Any
+
+from ehs_hil.links.ehs import EhsLink
 
 __all__ = ["reference_crc8", "ReferenceReceiver", "fuzz_codec", "fuzz_nodes", "fuzz_all", "FuzzViolation"]
 
@@ -235,6 +238,25 @@ def _sample_records():
             ControllerDiagTiming(1000, 250, 0)]
 
 
+class _CheckedEhsLink(EhsLink):
+    """Link `ehs` that hands the session only checked events (`_Pair.check_events`), given
+    to the session through its constructor (`link=`): the public methods of the link
+    protocol are wrapped, nothing private of the session is touched."""
+
+    def __init__(self, pair: "_Pair", config, codec) -> None:
+        super().__init__(config, codec)
+        self._pair = pair
+
+    def start(self, now_s):
+        return self._pair.check_events(super().start(now_s))
+
+    def on_frame(self, arbitration_id, data, arrival_s):
+        return self._pair.check_events(super().on_frame(arbitration_id, data, arrival_s))
+
+    def on_tick(self, now_s):
+        return self._pair.check_events(super().on_tick(now_s))
+
+
 class _Pair:
     """A drive and a controller session in real time on simulated time, instrumented."""
 
@@ -242,16 +264,22 @@ class _Pair:
         from sim_target.node import DriveNode
 
         from ehs_hil import scenarios
+        from ehs_hil.links import LinkConfig
         from ehs_hil.physics.params import SystemParams
         from ehs_hil.protocol import DRIVE_SENDS
-        from ehs_hil.session import ControllerSession
+        from ehs_hil.session import ControllerSession, SessionLimits
 
         self.rng = rng
         self.codec = codec
         self.period_s = period_s
         kind = rng.choice(("compensated", "uncompensated", "pid"))
         scenario = scenarios.step(duration_s=rng.choice((0.05, 0.2, 0.5)))
-        self.session = ControllerSession(SystemParams(), kind, scenario, period_s, "realtime", codec)
+        lim = SessionLimits()
+        # the session's drive link, given to it (its constructor's seam): the link `ehs` it
+        # builds by default, checking every event it hands the session
+        link = _CheckedEhsLink(self, LinkConfig(period_s, "realtime", lim.max_invalid_frames, lim.max_delta_counter),
+                               codec)
+        self.session = ControllerSession(SystemParams(), kind, scenario, period_s, "realtime", limits=lim, link=link)
         self.node = DriveNode(SystemParams(), period_s, "realtime", codec)
         self.t = 0.0
         self.st_ctl, self.st_drv = st_ctl, st_drv
@@ -295,24 +323,6 @@ class _Pair:
 
         s.e2e.decode = checked_ctl_decode
         n.e2e.decode = checked_drv_decode
-        on_sample, on_status = s._on_sample, s._on_status
-
-        def checked_on_sample(sample, now_s):  # a DriveSample of link ehs: raw = (position, pressure) records
-            pair.st_ctl.acted_on += 1
-            for record in sample.raw:
-                if id(record) not in pair.ctl_approved:
-                    pair.st_ctl.invalid_acted_on += 1
-                    pair.st_ctl.problem(f"controller acted on an unapproved {record!r}")
-            return on_sample(sample, now_s)
-
-        def checked_on_status(st, now_s):  # a StatusEvent: raw = the DriveStatus record
-            pair.st_ctl.acted_on += 1
-            if id(st.raw) not in pair.ctl_approved:
-                pair.st_ctl.invalid_acted_on += 1
-                pair.st_ctl.problem(f"controller acted on an unapproved {st.raw!r}")
-            return on_status(st, now_s)
-
-        s._on_sample, s._on_status = checked_on_sample, checked_on_status
         machine_on_command = n.machine.on_command
 
         def checked_on_command(word, valve):
@@ -325,16 +335,38 @@ class _Pair:
             return machine_on_command(word, valve)
 
         n.machine.on_command = checked_on_command
-        open_session = n._open_session
-
-        def checked_open_session(session_id):
-            pair.drv_oracle[cmd_id].reset()  # a new session forgets the command counter reference
-            return open_session(session_id)
-
-        n._open_session = checked_open_session
-        cmd_id = self.codec.frame_id("DriveCommand")
+        self._sessions_opened = n.sessions_opened
         self._keep: list = []
         self.answers: list = []
+
+    def check_events(self, events: list) -> list:
+        """What the controller acts on: every DriveSample and StatusEvent its link hands the
+        session must be made of records the controller's E2E accepted on frames the oracle
+        accepts (`raw`: the decoded records of link ehs)."""
+        from ehs_hil.links import DriveSample, StatusEvent
+
+        st = self.st_ctl
+        for event in events:
+            if isinstance(event, DriveSample):
+                records = event.raw
+            elif isinstance(event, StatusEvent):
+                records = (event.raw,)
+            else:
+                continue
+            st.acted_on += 1
+            for record in records:
+                if id(record) not in self.ctl_approved:
+                    st.invalid_acted_on += 1
+                    st.problem(f"controller acted on an unapproved {record!r}")
+        return events
+
+    def drive_ticked(self) -> None:
+        """After the drive handled a frame or a tick: a new session (public counter
+        `sessions_opened`) forgets the oracle's command counter reference, as the drive's
+        own checker does."""
+        if self.node.sessions_opened != self._sessions_opened:
+            self._sessions_opened = self.node.sessions_opened
+            self.drv_oracle[self.codec.frame_id("DriveCommand")].reset()
 
     def deliver_to_controller(self, aid: int, data) -> list:
         st = self.st_ctl
@@ -367,6 +399,7 @@ class _Pair:
             return []
         finally:
             self._current_ok = False
+            self.drive_ticked()
 
     @property
     def finished(self) -> bool:
@@ -401,6 +434,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
         # one period: drive tick, frames to the controller (mutated / junk), commands back
         pair.t += period
         to_ctl = pair.answers + pair.node.on_tick(pair.t)  # the drive's answers to last period's frames first
+        pair.drive_ticked()
         pair.answers = []
         to_drv = []
         for aid, data in to_ctl:
