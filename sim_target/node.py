@@ -90,7 +90,7 @@ from ehs_hil.protocol import (
     echo_lag,
     status_word,
 )
-from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
+from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S, SAMPLE_INDEX_MODULO
 
 from .drive import DriveStateMachine
 from .axis import VirtualAxis
@@ -106,7 +106,6 @@ MODES = ("realtime", "lockstep")
 DEFAULT_COMMAND_TIMEOUT_CYCLES = 5
 DEFAULT_COMMAND_TIMEOUT_S = {"realtime": DEFAULT_COMMAND_TIMEOUT_CYCLES * 1e-3, "lockstep": 0.5}  # at 1 kHz
 DEFAULT_RESEND_INTERVAL_S = 0.05  # lock step: 20 Hz while waiting for a command
-SAMPLE_INDEX_MODULO = 65536
 
 _E2E_FAULT = {
     E2EStatus.WRONG_CRC: FaultCode.E2E_CRC,

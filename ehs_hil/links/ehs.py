@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 from typing import Any, ClassVar
 
+from ..protocol.messages import DIAG_SAMPLE_INDEX_MODULO, SAMPLE_INDEX_MODULO
 from ..protocol import (
     DRIVE_SENDS,
     Codec,
@@ -66,7 +67,7 @@ log = logging.getLogger(__name__)
 
 ARM_RETRY_SAMPLES = 25  # > status gap (10) + cyclic status (10) + slack
 MAX_FAULT_RESETS = 3
-SAMPLE_MODULO = 65536
+SAMPLE_MODULO = SAMPLE_INDEX_MODULO  # the wire's SampleIndex (16 bits)
 SESSION_REQUEST_INTERVAL_S = 0.05  # re-send an unanswered SessionRequest (the DBC's GenMsgDelayTime)
 
 _DISABLE = control_word(Command.DISABLE)
@@ -215,7 +216,7 @@ class EhsLink:
         return [] if self._last_command is None else [self.e2e.encode(self._last_command)]
 
     def diagnostics(self, d: ControlDiag) -> list[Frame]:
-        i12 = d.k % 4096
+        i12 = d.k % DIAG_SAMPLE_INDEX_MODULO
         enc = self.e2e.encode
         return [
             enc(ControllerDiagTracking(d.tracking_error_m, d.friction_estimate_n, i12)),
