@@ -17,11 +17,9 @@ import numpy as np
 
 from .control.controller import Measurement, make_controller
 from .metrics import scenario_metrics
-from .physics.params import SystemParams
+from .physics.params import DEFAULT_PERIOD_S, SystemParams
 from .quality import assess
 from .scenarios import Scenario
-
-DEFAULT_PERIOD_S = 1e-3  # 1 kHz: a rate a CAN loop can keep (docs/controller.md)
 
 # Columns of a recorded trajectory (docs/metrics.md).
 TRACE_FIELDS = (

@@ -50,7 +50,7 @@ LAYERS: dict[str, set[str]] = {
     "ehs_hil.provenance": set(),
     "ehs_hil.hostcheck": set(),
     "ehs_hil.transport": {"ehs_hil.protocol"},
-    "ehs_hil.links": {"ehs_hil.protocol"},
+    "ehs_hil.links": {"ehs_hil.protocol", "ehs_hil.physics"},
     "ehs_hil.simulation": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.metrics", "ehs_hil.quality",
                            "ehs_hil.scenarios"},
     "ehs_hil.session": {"ehs_hil.physics", "ehs_hil.control", "ehs_hil.protocol", "ehs_hil.metrics",

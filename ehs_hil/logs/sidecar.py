@@ -96,6 +96,7 @@ class Sidecar:
 
     doc: Mapping[str, Any] = field(repr=False, default_factory=dict)
     role: str | None = None
+    link: str | None = None  # the drive link of the run (absent: link ehs, before links existed)
     scenario: Any = None  # a scenario document (dict) or a name
     controller: str | None = None
     mode: str | None = None
@@ -125,8 +126,12 @@ class Sidecar:
 
         period = look("period_s")
         role, controller, mode, created = look("role"), look("controller"), look("mode"), look("created_utc")
+        link = look("link")
+        if isinstance(link, dict):  # a link's describe(): {"link": name, ...}
+            link = link.get("link")
         return cls(
-            doc=doc, role=None if role is None else str(role), scenario=look("scenario"),
+            doc=doc, role=None if role is None else str(role), link=None if link is None else str(link),
+            scenario=look("scenario"),
             controller=None if controller is None else str(controller), mode=None if mode is None else str(mode),
             period_s=float(period) if isinstance(period, (int, float)) and not isinstance(period, bool) else None,
             params=_dict(look("params")), limits=_dict(look("limits")), bus=look("bus"), versions=_dict(look("versions")),
