@@ -277,3 +277,20 @@ def describe_stall(gap_s: float, timeout_s: float) -> str:
     return (f"host stall of {gap_s * 1e3:.1f} ms around the fault: this process was not scheduled for that "
             f"long (timeout {timeout_s * 1e3:g} ms); the host, not the bus or the drive, is the limit "
             "(`ehs-hil check-host` measures it)")
+
+
+# The supervision timeouts of a real-time run, for the checks (`ehs-hil check-host`, the
+# start-up check of `run` / `target`)
+DRIVE_COMMAND_TIMEOUT_CYCLES = 5  # sim_target.node.DEFAULT_COMMAND_TIMEOUT_CYCLES (the library may not import it)
+STATUS_TIMEOUT_CYCLES = 3  # ehs_hil.session.SessionLimits.status_timeout_cycles; DriveStatus every 10 periods
+
+
+def default_timeouts(period_s: float, sensor_timeout_cycles: int = 3, command_timeout_s: float | None = None,
+                     status_timeout_cycles: int = STATUS_TIMEOUT_CYCLES) -> dict[str, float]:
+    """The real-time supervision timeouts of a run at `period_s` (docs/bridge.md)."""
+    return {
+        "controller sensor timeout": sensor_timeout_cycles * period_s,
+        "drive command timeout": command_timeout_s if command_timeout_s is not None
+        else DRIVE_COMMAND_TIMEOUT_CYCLES * period_s,
+        "controller status timeout": status_timeout_cycles * 10 * period_s,
+    }

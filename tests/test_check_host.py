@@ -11,7 +11,8 @@ from types import SimpleNamespace
 import pytest
 
 from ehs_hil import hostcheck
-from ehs_hil.cli.check_host import default_timeouts, startup_check
+from ehs_hil.cli.check_host import startup_check
+from ehs_hil.hostcheck import default_timeouts
 from ehs_hil.cli.main import CliError, main
 from ehs_hil.hostcheck import StallTracker, judge, measure_ticks, stall_near, tick_stats
 

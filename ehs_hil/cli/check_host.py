@@ -17,22 +17,8 @@ import os
 import sys
 from typing import Any
 
+from ..hostcheck import DRIVE_COMMAND_TIMEOUT_CYCLES, default_timeouts
 from .main import CliError
-
-DRIVE_COMMAND_TIMEOUT_CYCLES = 5  # sim_target.node.DEFAULT_COMMAND_TIMEOUT_CYCLES (the library may not import it)
-STATUS_TIMEOUT_CYCLES = 3  # ehs_hil.session.SessionLimits.status_timeout_cycles; DriveStatus every 10 periods
-
-
-def default_timeouts(period_s: float, sensor_timeout_cycles: int = 3, command_timeout_s: float | None = None,
-                     status_timeout_cycles: int = STATUS_TIMEOUT_CYCLES) -> dict[str, float]:
-    """The real-time supervision timeouts of a run at `period_s` (docs/bridge.md)."""
-    return {
-        "controller sensor timeout": sensor_timeout_cycles * period_s,
-        "drive command timeout": command_timeout_s if command_timeout_s is not None
-        else DRIVE_COMMAND_TIMEOUT_CYCLES * period_s,
-        "controller status timeout": status_timeout_cycles * 10 * period_s,
-    }
-
 
 def _set_scheduling(cpu: int | None, priority: int) -> str | None:
     """Pin / raise priority for one measurement; an error text if refused."""

@@ -146,7 +146,7 @@ def _live(args, params, plan, lines) -> int:
     from ..logs.recording import RecorderError
     from ..session import SessionLimits
     from ..transport import TransportError, bus_kwargs_from_args
-    from .run import execute_run
+    from ..bridge.controller import execute_run
 
     n_exp = len(plan.experiments)
     bar = Progress(plan.n_samples, "identify", quiet=args.quiet)
