@@ -77,7 +77,7 @@ from typing import Any
 
 import numpy as np
 
-from .controller import Measurement, make_controller
+from .control.controller import Measurement, make_controller
 from .links.base import (
     AxisState,
     ControlDiag,
@@ -93,7 +93,7 @@ from .links.base import (
     Transmit,
 )
 from .metrics import scenario_metrics
-from .params import SystemParams
+from .physics.params import SystemParams
 from .protocol import Codec
 from .scenarios import Scenario
 from .simulation import TRACE_FIELDS

@@ -18,9 +18,9 @@ from __future__ import annotations
 import logging
 from typing import Callable
 
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 
-from .plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
+from ehs_hil.physics.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
 
 __all__ = ["VirtualAxis"]
 

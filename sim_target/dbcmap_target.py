@@ -38,7 +38,7 @@ from ehs_hil.links import TargetConfig, register_target_link
 from ehs_hil.links.dbcmap import MAP_OPTION, mapping_from_options, mapping_identity
 from ehs_hil.links.dbcmap_codec import DriveCodec
 from ehs_hil.links.base import LinkConfig
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.protocol.messages import DriveState, FaultCode
 
 from .axis import VirtualAxis

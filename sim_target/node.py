@@ -71,7 +71,7 @@ import math
 from typing import Any
 
 from ehs_hil.bridge.target import SPIN_S  # noqa: F401  (its old home)
-from ehs_hil.params import DEFAULT_PERIOD_S, SystemParams
+from ehs_hil.physics.params import DEFAULT_PERIOD_S, SystemParams
 from ehs_hil.protocol import (
     DRIVE_RECEIVES,
     SESSION_NONE,
@@ -91,11 +91,11 @@ from ehs_hil.protocol import (
     status_word,
 )
 from ehs_hil.links.ehs import period_of, wire_identity
-from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
+from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S, SAMPLE_INDEX_MODULO
 
 from .drive import DriveStateMachine
 from .axis import VirtualAxis
-from .plant import CylinderPlant
+from ehs_hil.physics.plant import CylinderPlant
 
 __all__ = ["MODES", "DEFAULT_COMMAND_TIMEOUT_S", "DEFAULT_COMMAND_TIMEOUT_CYCLES", "DriveNode", "run_target"]
 
@@ -107,7 +107,6 @@ MODES = ("realtime", "lockstep")
 DEFAULT_COMMAND_TIMEOUT_CYCLES = 5
 DEFAULT_COMMAND_TIMEOUT_S = {"realtime": DEFAULT_COMMAND_TIMEOUT_CYCLES * DEFAULT_PERIOD_S, "lockstep": 0.5}  # at 1 kHz
 DEFAULT_RESEND_INTERVAL_S = 0.05  # lock step: 20 Hz while waiting for a command
-SAMPLE_INDEX_MODULO = 65536
 
 _E2E_FAULT = {
     E2EStatus.WRONG_CRC: FaultCode.E2E_CRC,
@@ -508,7 +507,7 @@ def target_run_from_args(args: Any):
 
 def node_from_args(args: Any) -> DriveNode:
     """The ehs DriveNode of `ehs-hil target`'s parsed arguments."""
-    from ehs_hil.params import load_params
+    from ehs_hil.physics.params import load_params
 
     return DriveNode(load_params(args.params), args.period_s, args.mode, Codec(getattr(args, "dbc", None)),
                      args.command_timeout_s, max_late_commands=getattr(args, "max_late_commands", None) or 25,

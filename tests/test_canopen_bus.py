@@ -40,7 +40,7 @@ def _lockstep_step_and_decode(tmp_path, bus: list[str]) -> None:
     # the quality verdict decides the exit status (3: poor quality, named on stderr)
     assert run.returncode == (0 if result["quality"]["ok"] else 3), run.stderr
     # deterministic lock step: the same numbers as the in-process loop
-    from sim_target.canopen.inprocess import run_inprocess
+    from hil_testkit.canopen_inprocess import run_inprocess
     from ehs_hil import scenarios
 
     session, _ = run_inprocess("compensated", scenarios.step())

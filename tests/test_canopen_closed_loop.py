@@ -12,7 +12,7 @@ import pytest
 from ehs_hil import scenarios
 from ehs_hil.links.canopen.axis import default_axis_path, eds_folder
 from ehs_hil.session import Phase
-from sim_target.canopen.inprocess import run_inprocess as _run
+from hil_testkit.canopen_inprocess import run_inprocess as _run
 
 
 def run_inprocess(kind: str, scenario, options: dict | None = None, controller_delay_s: float | None = None):

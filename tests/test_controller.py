@@ -5,16 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from ehs_hil.controller import (
-    AdaptiveLuGreController,
-    Measurement,
-    PaperAdaptiveLuGreController,
-    make_controller,
-)
-from ehs_hil.filters import Prefilter, VelocityObserver, zoh
-from ehs_hil.friction import LuGre
-from ehs_hil.params import FrictionParams, SystemParams
-from sim_target.plant import CylinderPlant
+from ehs_hil.control.controller import AdaptiveLuGreController, Measurement, PaperAdaptiveLuGreController, make_controller
+from ehs_hil.control.filters import Prefilter, VelocityObserver, zoh
+from ehs_hil.physics.friction import LuGre
+from ehs_hil.physics.params import FrictionParams, SystemParams
+from ehs_hil.physics.plant import CylinderPlant
 
 P = SystemParams()
 
@@ -220,7 +215,7 @@ def test_nan_measurement_gives_a_null_not_nan_command():
 def test_valve_timing_model_gives_the_asked_average_opening(tau, delay):
     # The command chosen through _ValveTiming, put through the plant's own spool lag and
     # the transport delay, gives the average opening asked for over each period.
-    from ehs_hil.controller import _ValveTiming
+    from ehs_hil.control.controller import _ValveTiming
 
     T = 1e-3
     vt = _ValveTiming(tau, delay, T)
@@ -274,13 +269,7 @@ def test_fourth_order_prefilter_has_continuous_jerk():
 
 # --- the robust law's changes (docs/controller.md), one property each ----------------------
 
-from ehs_hil.controller import (  # noqa: E402
-    StaticFrictionController,
-    UncompensatedController,
-    SpoolLead as _SpoolLead,
-    design_cascade,
-    force_loop_phase_deg,
-)
+from ehs_hil.control.controller import StaticFrictionController, UncompensatedController, SpoolLead as _SpoolLead, design_cascade, force_loop_phase_deg
 
 
 @pytest.mark.parametrize("tau, delay", [(0.0, 0.0), (1e-3, 0.0), (2.5e-3, 0.0), (5e-3, 0.0), (0.0, 5e-4), (2.5e-3, 9e-4)])
@@ -301,7 +290,7 @@ def test_inner_force_loop_has_the_designed_phase_margin_on_the_linearised_model(
 
 @pytest.mark.parametrize("sigma0", [1.2e5, 1e7, 1e8])
 def test_designed_outer_gain_is_stable_on_the_linearised_sampled_loop_and_the_next_step_is_not_always(sigma0):
-    from ehs_hil.loop_design import LinearController, LinearPlant, force_constants, spectral_radius
+    from ehs_hil.control.loop_design import LinearController, LinearPlant, force_constants, spectral_radius
 
     p = P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5))
     d = design_cascade(p, 1e-3)
@@ -405,7 +394,7 @@ def test_velocity_observer_is_sized_for_the_encoder():
 
 
 def test_registry_lists_every_controller_with_a_description_and_builds_each():
-    from ehs_hil.control_registry import controller_names, describe_controllers
+    from ehs_hil.control.registry import controller_names, describe_controllers
 
     names = controller_names()
     assert set(("compensated", "uncompensated", "static_ff", "pid", "paper")) <= set(names)
@@ -447,7 +436,7 @@ from hypothesis import given, settings, strategies as st  # noqa: E402
 @given(m=st.floats(10.0, 300.0), c=st.floats(0.0, 500.0), kq=st.floats(5e4, 2e6), kh=st.floats(1e4, 1e6),
        w=st.floats(20.0, 400.0))
 def test_pid_pole_placement_puts_the_sliding_axis_poles_at_minus_w(m, c, kq, kh, w):
-    from ehs_hil.loop_design import pid_pole_placement
+    from ehs_hil.control.loop_design import pid_pole_placement
 
     kp, ki, kd, kpf = pid_pole_placement(m, c, kq, kh, w)
     # x' = v, m v' = Fg - c v, Fg' = Kq u - Kh v, I' = -x, u = -Kp x - Kd v - Kpf Fg + Ki I
@@ -460,8 +449,8 @@ def test_pid_pole_placement_puts_the_sliding_axis_poles_at_minus_w(m, c, kq, kh,
 @pytest.mark.parametrize("sigma0, tau, delay", [(1.2e5, 0.0, 0.0), (1e7, 0.0, 0.0), (1e8, 2.5e-3, 0.0),
                                                 (1e6, 5e-3, 5e-4)])
 def test_designed_pid_is_stable_with_margin_on_the_robustness_set_and_the_next_bandwidth_is_not(sigma0, tau, delay):
-    from ehs_hil.controller import PID_BANDWIDTH_MAX_RAD_PER_S, design_pid
-    from ehs_hil.loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix, pid_pole_placement
+    from ehs_hil.control.controller import PID_BANDWIDTH_MAX_RAD_PER_S, design_pid
+    from ehs_hil.control.loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix, pid_pole_placement
 
     p = P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5),
                   valve__spool_time_constant_s=tau, controller__command_delay_s=delay)
@@ -497,8 +486,8 @@ def test_pi_on_position_alone_cannot_damp_the_paper_axis():
     # linear model has no valve leakage, so the sliding mode is damped by sigma2 only) or,
     # if one were, it would decay slower than 15 rad/s; the designed PID decays faster than
     # 100 rad/s on the same models.
-    from ehs_hil.controller import design_pid
-    from ehs_hil.loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix
+    from ehs_hil.control.controller import design_pid
+    from ehs_hil.control.loop_design import LinearPID, LinearPlant, force_constants, pid_loop_matrix
 
     kq, kh = force_constants(P)
     m, f = P.cylinder.mass_kg, P.friction
@@ -544,7 +533,7 @@ def test_prefilter_jerk_limit_keeps_the_steps_force_rate_within_the_valves(ampli
 
 
 def test_heavy_axis_reference_is_limited_by_the_valve_authority_and_the_paper_axis_is_not():
-    from ehs_hil.loop_design import force_constants
+    from ehs_hil.control.loop_design import force_constants
 
     heavy = P.replace(cylinder__mass_kg=154.0)
     for params, limited in ((P, False), (heavy, True)):

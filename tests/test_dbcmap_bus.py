@@ -12,7 +12,7 @@ import cantools
 import numpy as np
 import pytest
 
-from ehs_hil.results import read_result as load_result
+from ehs_hil.report.results import read_result as load_result
 from test_bridge import ROOT, start_run, start_target, stop_process, unique_group
 
 AXES = ROOT / "axes"

@@ -1,4 +1,4 @@
-"""Link `dbcmap` end to end on simulated time (sim_target/dbcmap_lab.py): both example axes
+"""Link `dbcmap` end to end on simulated time (hil_testkit/dbcmap_lab.py): both example axes
 in lock step and real time, the predicted resolution cost against the measured one, a
 third-party decoding with plain cantools, the mapped-axis fault rows, and the CLI's
 one-line mapping errors."""
@@ -17,7 +17,7 @@ import pytest
 from ehs_hil import scenarios
 from ehs_hil.cli.main import main
 from ehs_hil.links.dbcmap_config import load_mapping
-from sim_target.dbcmap_lab import FAULTS, ONSET_S, run_fault, run_mapped
+from hil_testkit.dbcmap_lab import FAULTS, ONSET_S, run_fault, run_mapped
 
 ROOT = Path(__file__).resolve().parents[1]
 AXES = ROOT / "axes"

@@ -25,7 +25,7 @@ from ehs_hil.links import (
     make_link,
 )
 from ehs_hil.metrics import scenario_metrics
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.session import ControllerSession, Phase
 from sim_target.axis import VirtualAxis
 
@@ -297,7 +297,7 @@ def test_a_period_mismatch_is_refused_at_the_handshake():
 def test_the_same_period_from_the_parameter_file_connects(tmp_path):
     """[loop] period_s is the one default: both cores take it when no period is given, and
     the fingerprint at the DBC's 1 ms is the DBC's own (logs of earlier versions replay)."""
-    from ehs_hil.params import ParameterError, load_params
+    from ehs_hil.physics.params import ParameterError, load_params
     from sim_target.node import DriveNode
 
     f = tmp_path / "p.toml"
@@ -342,8 +342,8 @@ def test_replay_redoes_the_adaptive_delay_of_a_realtime_run_exactly_in_process()
     import random
 
     from ehs_hil.bridge.controller import DEFAULT_REALTIME_COMMAND_DELAY_S
-    from ehs_hil.bridge.delay import DelayTracker
-    from ehs_hil.replay import LogFrame, ReplaySetup, replay
+    from ehs_hil.links.delay import DelayTracker
+    from ehs_hil.logs.replay import LogFrame, ReplaySetup, replay
     from sim_target.node import DriveNode
 
     rng = random.Random(1)

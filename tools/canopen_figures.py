@@ -32,7 +32,7 @@ from ehs_hil import scenarios  # noqa: E402
 from ehs_hil.links.canopen.axis import default_axis_path, eds_folder, parse_axis  # noqa: E402
 from ehs_hil.links.canopen.budget import bus_budget  # noqa: E402
 from ehs_hil.progress import Progress  # noqa: E402
-from sim_target.canopen.inprocess import run_inprocess  # noqa: E402
+from hil_testkit.canopen_inprocess import run_inprocess  # noqa: E402
 
 
 def _metrics(session) -> dict:
@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     from ehs_hil.simulation import simulate
 
     for name, plant in [("default", None)] + sims:
-        from ehs_hil.params import SystemParams
+        from ehs_hil.physics.params import SystemParams
         p = plant or SystemParams()
         p = dataclasses.replace(p, controller=dataclasses.replace(p.controller, command_delay_s=0.95e-3))
         m = simulate(scenarios.step(), "compensated", p, command_delay_s=1e-3).metrics

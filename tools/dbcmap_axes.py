@@ -4,7 +4,7 @@ the loop measures; prints one JSON object (docs/dbcmap.md, "Measured").
 
     python3 tools/dbcmap_axes.py            # about 5 s
 
-Each axis runs through sim_target/dbcmap_lab.py (link `dbcmap` and its mirrored target,
+Each axis runs through hil_testkit/dbcmap_lab.py (link `dbcmap` and its mirrored target,
 simulated time, 100 us per hop): the compensated 1 mm step in lock step and in real time,
 and the 0.01 mm/s ramp for 2 s in lock step, whose tracking error (measured position -
 setpoint, after 0.5 s) is set next to the load-time prediction from the position's step
@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ehs_hil import scenarios  # noqa: E402
-from sim_target.dbcmap_lab import run_mapped  # noqa: E402
+from hil_testkit.dbcmap_lab import run_mapped  # noqa: E402
 
 
 def _round(value, digits=4):

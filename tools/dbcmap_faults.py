@@ -4,7 +4,7 @@
     python3 tools/dbcmap_faults.py            # the rows, about 3 s
     python3 tools/dbcmap_faults.py --json out/dbcmap_faults.json
 
-Each scenario of sim_target.dbcmap_lab.FAULTS runs link `dbcmap` and its mirrored target
+Each scenario of hil_testkit.dbcmap_lab.FAULTS runs link `dbcmap` and its mirrored target
 (sim_target/dbcmap_target.py) in real time on simulated time (1 kHz, 100 us per hop),
 faults from t = 0.15 s of a 0.3 s step run, as tools/fault_table.py does for link `ehs`.
 Times are from the first frame the fault changed (onset); "cycles" are 1 ms periods.
@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sim_target.dbcmap_lab import FAULTS, run_fault  # noqa: E402
+from hil_testkit.dbcmap_lab import FAULTS, run_fault  # noqa: E402
 
 TEST = "`tests/test_dbcmap_link.py::test_mapped_fault_rows`"
 

@@ -37,7 +37,7 @@ import ehs_hil.identify.fit as F  # noqa: E402
 import ehs_hil.identify.sequencer as S  # noqa: E402
 from ehs_hil.identify.inprocess import run_in_process  # noqa: E402
 from ehs_hil.identify.plan import build_plan  # noqa: E402
-from ehs_hil.params import SystemParams  # noqa: E402
+from ehs_hil.physics.params import SystemParams  # noqa: E402
 
 
 def lugre_debiased(v, dt, sigma0, sigma1, sigma2, fc, fs, vs, sigma_v):
@@ -105,9 +105,9 @@ def diagnose(i: int, seed: int) -> dict:
 
 
 def timing(i: int, seed: int) -> dict:
-    from ehs_hil.controller import Measurement
+    from ehs_hil.control.controller import Measurement
     from ehs_hil.identify.inprocess import WIRE_POSITION_M, WIRE_PRESSURE_PA, WIRE_SUPPLY_PA, _q
-    from sim_target.plant import CylinderPlant
+    from ehs_hil.physics.plant import CylinderPlant
 
     truth = random_plant(seed, i)
     plant, plan = CylinderPlant(truth), build_plan()

@@ -21,9 +21,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ehs_hil import scenarios  # noqa: E402
-from ehs_hil.batch import simulate_batch  # noqa: E402
+from ehs_hil.simulation import simulate_batch  # noqa: E402
 from ehs_hil.metrics import json_safe  # noqa: E402
-from ehs_hil.params import SensorParams, SystemParams  # noqa: E402
+from ehs_hil.physics.params import SensorParams, SystemParams  # noqa: E402
 
 KP_V_PER_M = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
 KI_V_PER_M_S = (0.0, 1.0, 2.0, 5.0, 10.0, 20.0)

@@ -8,7 +8,7 @@ The loop: read (`bus.recv`, with a timeout that ends at the next supervision dea
 most one period), update (`session.on_frame` / `on_tick`), write (`bus.send`, the command
 right after the frame that completes a sample). `run`, `demo`, `identify`, the tests and
 tools/bench_bridge.py drive this same code; `ehs-hil replay` feeds a log to the same
-session (ehs_hil.replay).
+session (ehs_hil.logs.replay).
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from ..hostcheck import StallTracker, describe_stall, stall_near
-from ..results import WIRE_QUANTISATION  # one definition, shared with results.sensor_label
+from ..report.results import WIRE_QUANTISATION  # one definition, shared with results.sensor_label
 from . import BridgeError
-from .delay import DelayTracker, TransportDelayEstimator
+from ..links.delay import DelayTracker, TransportDelayEstimator
 from .shell import SWITCH_INTERVAL_RECORDING_S, FrameSender, Stop, install_signals, prepare_process, restore_signals
 
 __all__ = ["ShellStats", "StopRecord", "run_session", "execute_run", "name_host_stall", "log_sidecar", "log_sidecar_final", "save_result_files",
@@ -223,7 +223,7 @@ def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, **mo
     needs to build the same ControllerSession, and where the log came from."""
     import dataclasses
 
-    from ..recording import sidecar_base
+    from ..logs.recording import sidecar_base
 
     return sidecar_base(
         "controller", scenario=session.scenario.describe(), controller=session.controller_kind,
@@ -258,7 +258,7 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
     frame to that log (rotated at `log_max_bytes` > 0) and its sidecar `<log>.json`.
     `host_check`: the start-up host check (cli.check_host.startup_check), kept in the result.
     """
-    from ..recording import FrameRecorder
+    from ..logs.recording import FrameRecorder
     from ..session import Phase, SessionFault
     from ..transport import describe_bus, id_filters, log_channel, open_bus
 
@@ -338,7 +338,8 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
 
 def save_result_files(result: dict, session, params, json_path=None, plot_path=None):
     """The Result (kind "run"); writes JSON + trace CSV and the plot when asked."""
-    from ..results import Result, library_versions, save_result, utc_now_iso
+    from ..report.results import Result, save_result
+    from ..provenance import library_versions, utc_now_iso
 
     extra = {k: v for k, v in result.items() if k not in ("metrics", "scenario", "controller", "period_s")}
     # what the controller saw: at least the wire's resolution (docs/protocol.md; a link
@@ -358,7 +359,7 @@ def save_result_files(result: dict, session, params, json_path=None, plot_path=N
     if json_path:
         save_result(res, json_path)
     if plot_path and res.trace["time_s"].size >= 2:
-        from ..plotting import PlottingUnavailable, plot_run
+        from ..report.plotting import PlottingUnavailable, plot_run
 
         try:
             plot_run(res, plot_path)

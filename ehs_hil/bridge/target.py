@@ -67,7 +67,7 @@ def run_target_node(node, bus_kwargs: dict, run: TargetRun | None = None,
     Raises TransportError / RecorderError before anything was sent."""
     import can
 
-    from ..recording import FrameRecorder, sidecar_base
+    from ..logs.recording import FrameRecorder, sidecar_base
     from ..transport import id_filters, log_channel, open_bus
 
     run = run or TargetRun()

@@ -81,7 +81,7 @@ def add_session_arguments(p: argparse.ArgumentParser, *, mode_default: str | Non
 def loop_params(args: argparse.Namespace, params):
     """The parameter set with `--period-s` applied (given, it overrides the file's [loop]
     period_s); `args.period_s` becomes the period in force. One rule for every command."""
-    from ..params import check_period_s
+    from ..physics.params import check_period_s
 
     if getattr(args, "period_s", None) is not None:
         params = params.replace(loop__period_s=check_period_s(args.period_s))

@@ -19,7 +19,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..logdecode import DecodedLog, LogError, Table, decode_log, frame_rows, message_rows, resampled_rows
+from ..logs.decode import DecodedLog, LogError, decode_log
+from ..logs.tables import Table, frame_rows, message_rows, resampled_rows
 from .main import CliError
 
 OUTPUT_SUFFIXES = (".csv", ".parquet")
@@ -41,7 +42,7 @@ def write_table(table: Table, out: Path, progress=None) -> int:
     `progress(rows_written)` every 4096 rows, if given."""
     out.parent.mkdir(parents=True, exist_ok=True)
     if progress is not None:
-        from ..logdecode import _counted
+        from ..logs.reader import _counted
 
         table = Table(table.header, table.kinds, _counted(table.rows, progress))
     if out.suffix.lower() == ".parquet":
@@ -219,12 +220,13 @@ def _decode_mapped(args: argparse.Namespace, out: Path | None, messages) -> int 
     SI columns, ehs_hil.links.dbcmap_log); None for any other log."""
     from ..links.dbcmap_config import MappingError
     from ..links.dbcmap_log import COLUMNS, decode_mapped_log, is_mapped
-    from ..logdecode import read_sidecar
+    from ..logs.sidecar import read_sidecar
 
     try:
         side = read_sidecar(args.log)
     except LogError:
         return None  # reported by the ordinary path
+    side = side.doc if side is not None else None  # the mapped-log reader takes the JSON document
     if not is_mapped(side):
         return None
     if args.dbc or args.split or args.resample_s is not None or messages or (out and out.suffix.lower() != ".csv"):

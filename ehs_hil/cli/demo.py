@@ -97,10 +97,10 @@ class _Target:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from ..params import load_params
+    from ..physics.params import load_params
     from ..scenarios import by_name
     from ..session import ControllerSession, SessionLimits
-    from .report import build_report, render_text
+    from ..report.build import build_report, render_text
     from ..bridge.console import timing_line
     from ..bridge.controller import execute_run
     from ..bridge.shell import set_realtime_priority
@@ -109,7 +109,7 @@ def _cmd(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} exists and is not a directory")
-    from ..params import check_period_s
+    from ..physics.params import check_period_s
     from .args import link_choice, loop_params
 
     loop_base = loop_params(args, load_params(args.params))  # the period: --period-s, else the file's [loop]

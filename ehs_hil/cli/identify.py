@@ -86,10 +86,10 @@ def _finish(rec, params, plan_lines: list[str], args: argparse.Namespace, source
 
 def _from_log(args: argparse.Namespace) -> int:
     from ..identify.session import IdentifySession, feed_log, plan_from_sidecar
-    from ..logdecode import read_sidecar
+    from ..logs.sidecar import read_sidecar
     from ..protocol import Codec
-    from ..replay import ReplayError, _limits_from
-    from .replay import read_log_frames
+    from ..logs.replay import ReplayError, _limits_from
+    from ..logs.replay import read_log_frames
 
     frames = read_log_frames(args.from_log)
     side = read_sidecar(args.from_log)
@@ -99,9 +99,8 @@ def _from_log(args: argparse.Namespace) -> int:
         plan, params, mode = plan_from_sidecar(side)
     except ReplayError as exc:
         raise CliError(f"{args.from_log}: {exc}") from None
-    session = IdentifySession(params, plan, mode, Codec(args.dbc), _limits_from(side.get("limits")))
-    start = side.get("rx_frames_before_start")
-    feed_log(frames, session, start if isinstance(start, int) else None)
+    session = IdentifySession(params, plan, mode, Codec(args.dbc), _limits_from(side.limits))
+    feed_log(frames, session, side.rx_frames_before_start)
     rec = session.controller.recording()
     if rec.aborted or session.fault is not None:
         what = rec.aborted or session.fault.message
@@ -117,7 +116,8 @@ def _side(side, key: str):
 
 def is_identify_log(path: str | Path) -> bool:
     """True when the log's sidecar names an identification run (`ehs-hil identify --log`)."""
-    from ..logdecode import LogError, read_sidecar
+    from ..logs.decode import LogError
+    from ..logs.sidecar import read_sidecar
 
     try:
         side = read_sidecar(path)
@@ -131,10 +131,10 @@ def recording_from_log(path: str | Path, dbc: str | None = None):
     """(recording, start params, plan) of a recorded identification log, its frames fed to
     a fresh session in log order (what `--from-log` fits; here for `plot` and `report`)."""
     from ..identify.session import IdentifySession, feed_log, plan_from_sidecar
-    from ..logdecode import read_sidecar
+    from ..logs.sidecar import read_sidecar
     from ..protocol import Codec
-    from ..replay import ReplayError, _limits_from
-    from .replay import read_log_frames
+    from ..logs.replay import ReplayError, _limits_from
+    from ..logs.replay import read_log_frames
 
     side = read_sidecar(path)
     if side is None:
@@ -171,13 +171,13 @@ def report_log(path: str | Path, out_dir: str | Path, dbc: str | None = None, qu
 
 def _cmd(args: argparse.Namespace) -> int:
     from ..identify.plan import PlanError, build_plan
-    from ..params import load_params
+    from ..physics.params import load_params
 
     if args.from_log:
         if not args.out and not args.report:
             raise CliError("--from-log needs --out PARAMS.toml and/or --report DIR")
         return _from_log(args)
-    from ..params import check_period_s
+    from ..physics.params import check_period_s
 
     check_period_s(args.period_s)  # the bound and the words of every command
     if args.period_s > 0.01:  # identification's own, tighter limit
@@ -204,10 +204,10 @@ def _live(args, params, plan, lines) -> int:
     from ..identify.session import IdentifySession
     from ..progress import Progress
     from ..protocol import Codec
-    from ..recording import RecorderError
+    from ..logs.recording import RecorderError
     from ..session import SessionLimits
     from ..transport import TransportError, bus_kwargs_from_args
-    from .run import execute_run
+    from ..bridge.controller import execute_run
 
     n_exp = len(plan.experiments)
     bar = Progress(plan.n_samples, "identify", quiet=args.quiet)

@@ -36,7 +36,7 @@ from ..bridge.controller import (  # the library; re-exported under their old na
 from ..bridge.controller import controller_params_for_mode as _controller_params_for_mode
 from ..bridge.shell import Stop as _Stop
 from ..bridge.shell import set_realtime_priority
-from ..control_registry import controller_names
+from ..control.registry import controller_names
 from ..transport import add_bus_arguments
 from .args import add_session_arguments, link_choice, loop_params
 from .main import CliError
@@ -62,7 +62,7 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.controller not in controller_names():
         raise CliError(f"unknown controller {args.controller!r}: choose one of {', '.join(controller_names())} "
                        "(ehs-hil simulate --controller list describes them)")
-    from ..params import check_period_s
+    from ..physics.params import check_period_s
 
     check_period_s(args.period_s)  # resolved (loop_params) before
     for opt in ("connect_timeout_s", "duration_s", "rate_limit_v_per_s", "sensor_timeout_cycles",
@@ -82,8 +82,8 @@ def _check_args(args: argparse.Namespace) -> None:
 
 def _cmd(args: argparse.Namespace) -> int:
     from ..links import LinkError, controller_link
-    from ..params import load_params
-    from ..recording import RecorderError
+    from ..physics.params import load_params
+    from ..logs.recording import RecorderError
     from ..scenarios import by_name, check_limits
     from ..session import ControllerSession, SessionLimits
     from ..transport import TransportError, bus_kwargs_from_args

@@ -11,9 +11,10 @@ import sys
 import textwrap
 from pathlib import Path
 
-from ..control_registry import controller_names, describe_controllers
-from ..params import SensorParams, SystemParams, load_params
-from ..results import METRIC_DISPLAY, Result, format_metric, from_simulation, save_result
+from ..control.registry import controller_names, describe_controllers
+from ..physics.params import SensorParams, SystemParams, load_params
+from ..report.build import run_one
+from ..report.results import METRIC_DISPLAY, Result, format_metric, save_result
 from ..simulation import DEFAULT_PERIOD_S
 from .main import CliError
 
@@ -116,8 +117,8 @@ def check_work(duration_s: float, period_s: float) -> int:
 
 
 def check_period(period_s: float) -> float:
-    """The one period check of every command (ehs_hil.params.check_period_s)."""
-    from ..params import check_period_s
+    """The one period check of every command (ehs_hil.physics.params.check_period_s)."""
+    from ..physics.params import check_period_s
 
     return check_period_s(period_s)
 
@@ -156,22 +157,6 @@ def controller_list_text() -> str:
 
 def controller_help() -> str:
     return "one of " + ", ".join(controller_names()) + "; 'list' prints each with a one-line description"
-
-
-def run_one(scenario, controller: str, params: SystemParams, period_s: float, extra: dict | None = None,
-            plant_params: SystemParams | None = None, progress=None) -> Result:
-    """Simulate in process and wrap the outcome as a Result (kind 'simulate');
-    `progress(samples_done)` as in ehs_hil.simulation.simulate.
-
-    Raises ehs_hil.simulation.SimulationError when a value turns NaN or infinite."""
-    from ..simulation import simulate
-
-    sim = simulate(scenario, controller, params=params, plant_params=plant_params, period_s=period_s,
-                   progress=progress)
-    res = from_simulation(sim, params, extra=extra)
-    if plant_params is not None:
-        res.extra["plant_params"] = plant_params.to_dict()
-    return res
 
 
 def quality_text(quality: dict) -> str:
@@ -244,7 +229,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.json:
         save_result(result, args.json)
     if args.plot:
-        from ..plotting import PlottingUnavailable, plot_run
+        from ..report.plotting import PlottingUnavailable, plot_run
 
         try:
             plot_run(result, args.plot)
@@ -307,5 +292,5 @@ def register(subparsers) -> None:
     p.set_defaults(func=_cmd)
 
 
-__all__ = ["register", "add_common_options", "add_quality_option", "build_params", "build_plant_params", "run_one",
+__all__ = ["register", "add_common_options", "add_quality_option", "build_params", "build_plant_params",
            "summary_lines", "quality_text", "EXIT_POOR_QUALITY", "EXIT_NOT_FINITE"]

@@ -27,8 +27,8 @@ def _cmd(args: argparse.Namespace) -> int:
 
     from ..bridge.target import run_target_node
     from ..links import LinkError, TargetConfig, make_target_link
-    from ..params import check_period_s, load_params
-    from ..recording import RecorderError
+    from ..physics.params import check_period_s, load_params
+    from ..logs.recording import RecorderError
     from ..transport import TransportError, bus_kwargs_from_args
 
     params = loop_params(args, load_params(args.params))  # the period: --period-s, else the file's [loop]
@@ -66,7 +66,7 @@ def _host_check(args: argparse.Namespace) -> None:
     or bus is reported first (one line), as without the check."""
     from sim_target.node import DEFAULT_COMMAND_TIMEOUT_CYCLES
 
-    from ..params import load_params
+    from ..physics.params import load_params
     from ..protocol import Codec
     from ..transport import bus_kwargs_from_args, open_bus
     from ..bridge.shell import set_realtime_priority

@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from ..params import SystemParams
+from ..physics.params import SystemParams
 from ..scenarios import Scenario
 from ..session import ControllerSession, Phase, SessionLimits
 from .plan import IdentifyLimits, Plan, build_plan
@@ -61,24 +61,27 @@ class IdentifySession(ControllerSession):
         return {}
 
 
-def plan_from_sidecar(side: dict | None) -> tuple[Plan, SystemParams, str]:
-    """(plan, start parameters, mode) of a recorded identification log."""
-    from ..replay import ReplayError, _params_from
+def plan_from_sidecar(side) -> tuple[Plan, SystemParams, str]:
+    """(plan, start parameters, mode) of a recorded identification log (`side`: a
+    logs.sidecar.Sidecar, its JSON document, or None)."""
+    from ..logs.replay import ReplayError, _params_from
+    from ..logs.sidecar import as_sidecar
 
-    sc = (side or {}).get("scenario") or {}
+    side = as_sidecar(side)
+    sc = (side.scenario if side is not None else None) or {}
     doc = sc.get("identify") if isinstance(sc, dict) else None
     if not isinstance(doc, dict):
         raise ReplayError("the log's sidecar does not describe an identification run (ehs-hil identify --log)")
     limits = IdentifyLimits.from_dict(doc.get("limits") or {})
     plan = build_plan(limits, float(doc.get("period_s", 1e-3)))
-    return plan, _params_from(side.get("params")), str(side.get("mode") or "lockstep")
+    return plan, _params_from(side.params), str(side.mode or "lockstep")
 
 
 def feed_log(frames: Sequence, session: IdentifySession, start_frame: int | None = None) -> IdentifySession:
     """Feed a recorded log's input frames to `session` (LogFrame-like: timestamp,
     arbitration_id, data, is_extended_id, is_special) in log order; a recorded output the
     session has not produced yet gets one tick first (a timeout fault), as in replay."""
-    from ..replay import INPUT_MESSAGES
+    from ..logs.replay import INPUT_MESSAGES
 
     codec = session.e2e.codec
     inputs = {codec.frame_id(n) for n in INPUT_MESSAGES}

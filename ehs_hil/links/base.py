@@ -32,7 +32,7 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol, Union, runtime_checkable
 
-from ..params import DEFAULT_PERIOD_S
+from ..physics.params import DEFAULT_PERIOD_S
 
 __all__ = [
     "Frame", "AxisState", "Request", "DriveSample", "StatusEvent", "Rejected", "LinkFault", "Transmit",

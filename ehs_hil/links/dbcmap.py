@@ -171,7 +171,7 @@ class DbcMapLink:
 
     def design_params(self, params):
         """The controller's model with the sensor quanta raised to what the mapping carries
-        (the design reduces its velocity observer for a coarse encoder, ehs_hil.controller):
+        (the design reduces its velocity observer for a coarse encoder, ehs_hil.control.controller):
         a 1 um position is a 1 um encoder to the controller, whatever the plant has."""
         import dataclasses
 

@@ -36,7 +36,7 @@ import cantools
 
 from ..busload import load_pct
 from . import LinkError
-from ..params import SystemParams
+from ..physics.params import SystemParams
 from ..protocol.messages import DriveState
 
 try:

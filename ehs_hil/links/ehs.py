@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 from typing import Any, ClassVar
 
+from ..protocol.messages import DIAG_SAMPLE_INDEX_MODULO, SAMPLE_INDEX_MODULO
 from ..protocol import (
     DRIVE_SENDS,
     Codec,
@@ -67,7 +68,7 @@ log = logging.getLogger(__name__)
 
 ARM_RETRY_SAMPLES = 25  # > status gap (10) + cyclic status (10) + slack
 MAX_FAULT_RESETS = 3
-SAMPLE_MODULO = 65536
+SAMPLE_MODULO = SAMPLE_INDEX_MODULO  # the wire's SampleIndex (16 bits)
 SESSION_REQUEST_INTERVAL_S = 0.05  # re-send an unanswered SessionRequest (the DBC's GenMsgDelayTime)
 
 _DISABLE = control_word(Command.DISABLE)
@@ -127,7 +128,7 @@ def period_fingerprint(fingerprint: int, period_s: float, design_period_s: float
 def period_of(wire_fingerprint: int, dbc_fingerprint: int, design_period_s: float) -> float | None:
     """The loop period a peer with this DBC announced (s), or None when `wire_fingerprint`
     is not this DBC's at any period the project accepts (another DBC)."""
-    from ..params import MAX_PERIOD_S, MIN_PERIOD_S
+    from ..physics.params import MAX_PERIOD_S, MIN_PERIOD_S
 
     x = (wire_fingerprint ^ dbc_fingerprint) & _U32
     us = period_us(design_period_s) if x == 0 else _unmix(x ^ _mix(period_us(design_period_s)))
@@ -278,7 +279,7 @@ class EhsLink:
         return [] if self._last_command is None else [self.e2e.encode(self._last_command)]
 
     def diagnostics(self, d: ControlDiag) -> list[Frame]:
-        i12 = d.k % 4096
+        i12 = d.k % DIAG_SAMPLE_INDEX_MODULO
         enc = self.e2e.encode
         return [
             enc(ControllerDiagTracking(d.tracking_error_m, d.friction_estimate_n, i12)),

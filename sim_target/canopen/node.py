@@ -46,8 +46,8 @@ from canopen.objectdictionary import ODVariable
 
 from ehs_hil.links.canopen.axis import UNITS, AxisConfig, load_axis
 from ehs_hil.links.canopen.cia408 import FAULT_STATES, Cia408Device, State, valve_setpoint
-from ehs_hil.params import SystemParams
-from sim_target.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
+from ehs_hil.physics.params import SystemParams
+from ehs_hil.physics.plant import DEFAULT_INTERNAL_DT_S, CylinderPlant, PlantDiverged
 
 __all__ = ["CanopenTargetNode", "EMCY_RPDO_TIMEOUT", "EMCY_HEARTBEAT", "EMCY_SYNC_LOSS", "EMCY_NMT"]
 

@@ -12,7 +12,7 @@ What runs is exactly what runs over a bus (`DbcMapLink` inside `ControllerSessio
 `DbcMapTarget`), frames as bytes, each through `fault(direction, t_s, id, data) -> [frames]` (a frame
 `(id, data, extra_s)` is delivered `extra_s` later)
 (directions `to_drive`, `to_controller`) and then a fixed delay per hop (`hop_s`, 100 us),
-as sim_target/faultlab.py does for link `ehs`. Time moves in steps of period/20; the drive
+as hil_testkit/faultlab.py does for link `ehs`. Time moves in steps of period/20; the drive
 ticks every period, the session is supervised every step. Nothing depends on the machine's
 load, so the figures in docs/faults.md ("A mapped axis") are reproducible.
 """
@@ -27,11 +27,11 @@ from ehs_hil import scenarios as _scenarios
 from ehs_hil.links import LinkConfig, TargetConfig
 from ehs_hil.links.dbcmap import DbcMapLink
 from ehs_hil.links.dbcmap_config import Mapping, load_mapping, resolve_map_path
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.protocol.messages import DriveState
 from ehs_hil.session import ControllerSession, SessionLimits
 
-from .dbcmap_target import DbcMapTarget
+from sim_target.dbcmap_target import DbcMapTarget
 
 __all__ = ["MappedRun", "run_mapped", "STEPS_PER_PERIOD"]
 
@@ -70,7 +70,7 @@ def run_mapped(map_path, scenario=None, mode: str = "lockstep", controller: str 
     params = params or SystemParams()
     if mode == "realtime" and params.controller.command_delay_s == 0.0:
         # the command lands two hops after its sample: the controller corrects for that,
-        # as `ehs-hil run` does with its measured delay (sim_target/faultlab.py does the same)
+        # as `ehs-hil run` does with its measured delay (hil_testkit/faultlab.py does the same)
         params = params.replace(controller__command_delay_s=2 * hop_s)
     scenario = scenario or _scenarios.step(duration_s=0.3)
     mapping = load_mapping(resolve_map_path(map_path), params, period_s)

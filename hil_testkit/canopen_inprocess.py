@@ -9,10 +9,10 @@ from __future__ import annotations
 import dataclasses
 
 from ehs_hil.links import LinkConfig, make_link
-from ehs_hil.params import SystemParams
+from ehs_hil.physics.params import SystemParams
 from ehs_hil.session import ControllerSession
 
-from .node import CanopenTargetNode
+from sim_target.canopen.node import CanopenTargetNode
 
 __all__ = ["run_inprocess"]
 

@@ -1,6 +1,6 @@
 """Fuzz every receive path with random and mutated frames, against an independent oracle.
 
-    from ehs_hil.fuzz import fuzz_all
+    from hil_testkit.fuzz import fuzz_all
     report = fuzz_all(frames=1_000_000, seed=1)     # tools/fuzz.py prints it as JSON
     assert report["invalid_acted_on"] == 0 and report["exceptions"] == 0
 
@@ -14,7 +14,8 @@ The oracle does not use ehs_hil's E2E code: a bitwise CRC-8 SAE J1850 (poly 0x1D
 and its own model of the receiver rules of docs/protocol.md (DLC 8, CRC, counter 0..14, a
 jump of 1..max_delta_counter accepted, 0 repeated, anything else a sequence error that
 becomes the new reference). A frame "acted on" is one whose decoded record reaches the
-node's logic: for the controller `_on_sample` / `_on_status`, for the drive the state
+node's logic: for the controller every DriveSample and StatusEvent its drive link hands the
+session (a checking link `ehs` given to the session's constructor), for the drive the state
 machine's `on_command`. Every such frame must pass the oracle, and every record acted on
 must be one decoded from such a frame (checked by identity). Exceptions escaping a
 receive path are counted, never expected.
@@ -32,6 +33,8 @@ from __future__ import annotations
 import random
 import time
 from typing import Any
+
+from ehs_hil.links.ehs import EhsLink
 
 __all__ = ["reference_crc8", "ReferenceReceiver", "fuzz_codec", "fuzz_nodes", "fuzz_all", "FuzzViolation"]
 
@@ -181,7 +184,7 @@ class _Stats:
 
 def fuzz_codec(frames: int, seed: int = 0, codec=None) -> dict[str, Any]:
     """Codec.decode (with a checker per ID, and without) on random and mutated frames."""
-    from .protocol import Codec, E2EChecker
+    from ehs_hil.protocol import Codec, E2EChecker
 
     codec = codec or Codec()
     rng = random.Random(seed)
@@ -226,9 +229,7 @@ def fuzz_codec(frames: int, seed: int = 0, codec=None) -> dict[str, Any]:
 
 
 def _sample_records():
-    from .protocol import (ControllerDiagAdaptation, ControllerDiagObserver, ControllerDiagTiming,
-                           ControllerDiagTracking, DriveCommand, DriveState, DriveStatus, PositionFeedback,
-                           PressureFeedback)
+    from ehs_hil.protocol import ControllerDiagAdaptation, ControllerDiagObserver, ControllerDiagTiming, ControllerDiagTracking, DriveCommand, DriveState, DriveStatus, PositionFeedback, PressureFeedback
 
     return [DriveCommand(7, 0.5), DriveCommand(0, 0.0), DriveCommand(3, -1.0), PositionFeedback(1e-3, 5),
             PressureFeedback(1e7, 8e6, 2.1e7), DriveStatus(0x25, 0, DriveState.ACTIVE, 0.1, 0),
@@ -237,23 +238,48 @@ def _sample_records():
             ControllerDiagTiming(1000, 250, 0)]
 
 
+class _CheckedEhsLink(EhsLink):
+    """Link `ehs` that hands the session only checked events (`_Pair.check_events`), given
+    to the session through its constructor (`link=`): the public methods of the link
+    protocol are wrapped, nothing private of the session is touched."""
+
+    def __init__(self, pair: "_Pair", config, codec) -> None:
+        super().__init__(config, codec)
+        self._pair = pair
+
+    def start(self, now_s):
+        return self._pair.check_events(super().start(now_s))
+
+    def on_frame(self, arbitration_id, data, arrival_s):
+        return self._pair.check_events(super().on_frame(arbitration_id, data, arrival_s))
+
+    def on_tick(self, now_s):
+        return self._pair.check_events(super().on_tick(now_s))
+
+
 class _Pair:
     """A drive and a controller session in real time on simulated time, instrumented."""
 
     def __init__(self, rng: random.Random, codec, st_ctl: _Stats, st_drv: _Stats, period_s: float = 1e-3) -> None:
         from sim_target.node import DriveNode
 
-        from . import scenarios
-        from .params import SystemParams
-        from .protocol import DRIVE_SENDS
-        from .session import ControllerSession
+        from ehs_hil import scenarios
+        from ehs_hil.links import LinkConfig
+        from ehs_hil.physics.params import SystemParams
+        from ehs_hil.protocol import DRIVE_SENDS
+        from ehs_hil.session import ControllerSession, SessionLimits
 
         self.rng = rng
         self.codec = codec
         self.period_s = period_s
         kind = rng.choice(("compensated", "uncompensated", "pid"))
         scenario = scenarios.step(duration_s=rng.choice((0.05, 0.2, 0.5)))
-        self.session = ControllerSession(SystemParams(), kind, scenario, period_s, "realtime", codec)
+        lim = SessionLimits()
+        # the session's drive link, given to it (its constructor's seam): the link `ehs` it
+        # builds by default, checking every event it hands the session
+        link = _CheckedEhsLink(self, LinkConfig(period_s, "realtime", lim.max_invalid_frames, lim.max_delta_counter),
+                               codec)
+        self.session = ControllerSession(SystemParams(), kind, scenario, period_s, "realtime", limits=lim, link=link)
         self.node = DriveNode(SystemParams(), period_s, "realtime", codec)
         self.t = 0.0
         self.st_ctl, self.st_drv = st_ctl, st_drv
@@ -297,24 +323,6 @@ class _Pair:
 
         s.e2e.decode = checked_ctl_decode
         n.e2e.decode = checked_drv_decode
-        on_sample, on_status = s._on_sample, s._on_status
-
-        def checked_on_sample(sample, now_s):  # a DriveSample of link ehs: raw = (position, pressure) records
-            pair.st_ctl.acted_on += 1
-            for record in sample.raw:
-                if id(record) not in pair.ctl_approved:
-                    pair.st_ctl.invalid_acted_on += 1
-                    pair.st_ctl.problem(f"controller acted on an unapproved {record!r}")
-            return on_sample(sample, now_s)
-
-        def checked_on_status(st, now_s):  # a StatusEvent: raw = the DriveStatus record
-            pair.st_ctl.acted_on += 1
-            if id(st.raw) not in pair.ctl_approved:
-                pair.st_ctl.invalid_acted_on += 1
-                pair.st_ctl.problem(f"controller acted on an unapproved {st.raw!r}")
-            return on_status(st, now_s)
-
-        s._on_sample, s._on_status = checked_on_sample, checked_on_status
         machine_on_command = n.machine.on_command
 
         def checked_on_command(word, valve):
@@ -327,16 +335,38 @@ class _Pair:
             return machine_on_command(word, valve)
 
         n.machine.on_command = checked_on_command
-        open_session = n._open_session
-
-        def checked_open_session(session_id):
-            pair.drv_oracle[cmd_id].reset()  # a new session forgets the command counter reference
-            return open_session(session_id)
-
-        n._open_session = checked_open_session
-        cmd_id = self.codec.frame_id("DriveCommand")
+        self._sessions_opened = n.sessions_opened
         self._keep: list = []
         self.answers: list = []
+
+    def check_events(self, events: list) -> list:
+        """What the controller acts on: every DriveSample and StatusEvent its link hands the
+        session must be made of records the controller's E2E accepted on frames the oracle
+        accepts (`raw`: the decoded records of link ehs)."""
+        from ehs_hil.links import DriveSample, StatusEvent
+
+        st = self.st_ctl
+        for event in events:
+            if isinstance(event, DriveSample):
+                records = event.raw
+            elif isinstance(event, StatusEvent):
+                records = (event.raw,)
+            else:
+                continue
+            st.acted_on += 1
+            for record in records:
+                if id(record) not in self.ctl_approved:
+                    st.invalid_acted_on += 1
+                    st.problem(f"controller acted on an unapproved {record!r}")
+        return events
+
+    def drive_ticked(self) -> None:
+        """After the drive handled a frame or a tick: a new session (public counter
+        `sessions_opened`) forgets the oracle's command counter reference, as the drive's
+        own checker does."""
+        if self.node.sessions_opened != self._sessions_opened:
+            self._sessions_opened = self.node.sessions_opened
+            self.drv_oracle[self.codec.frame_id("DriveCommand")].reset()
 
     def deliver_to_controller(self, aid: int, data) -> list:
         st = self.st_ctl
@@ -369,6 +399,7 @@ class _Pair:
             return []
         finally:
             self._current_ok = False
+            self.drive_ticked()
 
     @property
     def finished(self) -> bool:
@@ -381,7 +412,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
 
     `frames` counts the frames delivered to both nodes together (about 3.5 to the
     controller for each one to the drive, as on the bus)."""
-    from .protocol import Codec
+    from ehs_hil.protocol import Codec
 
     codec = codec or Codec()
     rng = random.Random(seed)
@@ -403,6 +434,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
         # one period: drive tick, frames to the controller (mutated / junk), commands back
         pair.t += period
         to_ctl = pair.answers + pair.node.on_tick(pair.t)  # the drive's answers to last period's frames first
+        pair.drive_ticked()
         pair.answers = []
         to_drv = []
         for aid, data in to_ctl:
@@ -436,7 +468,7 @@ def fuzz_nodes(frames: int, seed: int = 0, codec=None, mutate_rate: float = 0.05
 
 def fuzz_all(frames: int = 1_000_000, seed: int = 0, codec_share: float = 0.3) -> dict[str, Any]:
     """`frames` in total: `codec_share` through the codec, the rest through the two nodes."""
-    from .protocol import Codec
+    from ehs_hil.protocol import Codec
 
     codec = Codec()
     t0 = time.perf_counter()
@@ -472,9 +504,7 @@ def _log_messages(rng: random.Random, codec, n_cycles: int = 120) -> list:
     """Frames of a short run (every message, both directions), 5 % of them mutated."""
     import can
 
-    from .protocol import (ControllerDiagAdaptation, ControllerDiagObserver, ControllerDiagTiming,
-                           ControllerDiagTracking, DriveCommand, DriveState, DriveStatus, E2ESession,
-                           PositionFeedback, PressureFeedback)
+    from ehs_hil.protocol import ControllerDiagAdaptation, ControllerDiagObserver, ControllerDiagTiming, ControllerDiagTracking, DriveCommand, DriveState, DriveStatus, E2ESession, PositionFeedback, PressureFeedback
 
     ctl, drv = E2ESession.controller(codec), E2ESession.drive(codec)
     ids = [codec.frame_id(n) for n in codec.message_names]
@@ -561,8 +591,8 @@ def fuzz_logs(files: int, seed: int = 0, codec=None, formats=LOG_FORMATS) -> dic
 
     import can
 
-    from .logdecode import LogError, decode_log
-    from .protocol import Codec
+    from ehs_hil.logs.decode import LogError, decode_log
+    from ehs_hil.protocol import Codec
 
     codec = codec or Codec()
     rng = random.Random(seed)

@@ -72,7 +72,7 @@ class CylinderParams:
     # so it is off by default (a user can switch it on to study the drift it causes).
     internal_leakage_m3_per_s_pa: float = 0.0
     # End stops are inelastic: the piston stops at +-stroke_half_m without rebound
-    # (sim_target/plant.py), so chamber volumes never reach zero.
+    # (ehs_hil/physics/plant.py), so chamber volumes never reach zero.
     external_load_n: float = 0.0  # paper: FL = 0
 
     @property
@@ -216,7 +216,7 @@ class ControllerParams:
     """Gains of the dual-observer adaptive compensator and its baselines (docs/controller.md)."""
 
     # Paper: h = 100, k = 50. With m = 52 kg, h = 100 gives m/h = 0.5 s, far slower than the
-    # paper's own figures (ehs_hil/paper.py), so we choose our own: the error dynamics
+    # paper's own figures (ehs_hil/report/paper.py), so we choose our own: the error dynamics
     # e1'' + (k + h/m) e1' + k (h/m) e1 = 0 get a double pole at -k when h = m*k.
     h_ns_per_m: float = 52.0 * 300.0
     k_per_s: float = 300.0
@@ -254,12 +254,11 @@ class ControllerParams:
     pid_kp_v_per_m: float = 7.0
     pid_ki_v_per_m_s: float = 0.0
     pid_kd_v_s_per_m: float = 0.0
-    pid_derivative_filter_s: float = 0.001
     # true: PID gains from controller.design_pid (the plant's hydraulic resonance); false:
     # the pid_* gains above as given.
     pid_auto_tune: bool = True
     # --- Robust cascade (compensated, uncompensated, static_ff; docs/controller.md) ---
-    # Every gain below is a design rule; ehs_hil.controller.design_cascade turns the rules
+    # Every gain below is a design rule; ehs_hil.control.controller.design_cascade turns the rules
     # and the parameter file (valve lag, transport delay, encoder quantum, mass) into gains.
     # Inner force loop: the largest kf (capped by force_loop_rad_per_s) with this phase
     # margin on kf/s * exp(-s (T/2 + delay)) / (alpha tau s + 1).
@@ -292,7 +291,7 @@ class ControllerParams:
     # z1 injection rate min(|v|/g, z1_injection_gain_ratio * h / sigma1_hat): the feedback
     # gain it adds through -sigma1_hat |v|/g z1_hat is then at most this fraction of h.
     z1_injection_gain_ratio: float = 1.0
-    # Outer gain search on the linearised sampled-data loop (ehs_hil.loop_design): stable
+    # Outer gain search on the linearised sampled-data loop (ehs_hil.control.loop_design): stable
     # with this gain margin on every model of the robustness set; 0 switches the search off.
     # The search goes no lower than outer_gain_min_fraction * the cap.
     outer_gain_margin: float = 1.5
@@ -347,7 +346,6 @@ class ControllerParams:
             "z_bound_factor",
             "velocity_observer_rad_per_s",
             "prefilter_rad_per_s",
-            "pid_derivative_filter_s",
             "force_loop_phase_margin_deg",
             "spool_lead_ratio",
             "outer_bandwidth_ratio",
@@ -440,10 +438,20 @@ _SECTIONS = {
 }
 
 
+# Keys that were parameters once and are read (from old parameter files and the `params`
+# of old log sidecars and result files) but have no effect: dropped when read.
+REMOVED_KEYS = {
+    # the PID's derivative acts on the velocity observer's estimate (bandwidth
+    # velocity_observer_rad_per_s); this filter constant was validated but never used
+    ("controller", "pid_derivative_filter_s"),
+}
+
+
 def params_from_dict(data: dict[str, Any], base: SystemParams | None = None, source: str = "<dict>") -> SystemParams:
     """Build a SystemParams from nested dicts, overriding `base` (default: the paper's set).
 
-    Unknown sections or keys and values of the wrong type raise ParameterError naming them.
+    Unknown sections or keys and values of the wrong type raise ParameterError naming them;
+    the REMOVED_KEYS are dropped.
     """
     base = base or SystemParams()
     sections: dict[str, Any] = {}
@@ -456,6 +464,8 @@ def params_from_dict(data: dict[str, Any], base: SystemParams | None = None, sou
         known = {f.name: f for f in fields(cls)}
         clean: dict[str, Any] = {}
         for key, value in values.items():
+            if (sec_name, key) in REMOVED_KEYS:
+                continue
             if key not in known:
                 raise ParameterError(f"{source}: unknown key {sec_name}.{key} (known: {', '.join(known)})")
             default = getattr(getattr(base, sec_name), key)

@@ -1,4 +1,5 @@
-"""Real-time transport-delay estimation (shared by the controller shell and replay)."""
+"""Real-time transport-delay estimation from the drive's reports (shared by the controller
+shell, ehs_hil.bridge, and replay, ehs_hil.logs.replay; pure, below both)."""
 
 from __future__ import annotations
 
