@@ -529,6 +529,13 @@ class ControllerSession:
             self._enter(Phase.DISARMING, now_s)
         return frames
 
+    def bus_fault(self, kind: str, detail: str, now_s: float) -> list[Frame]:
+        """A fault of the bus itself, seen by the shell (bus-off, sends failing): FAULT with the
+        safe-state command (it may not get through: the drive's command timeout is the backstop)."""
+        if self.finished:
+            return []
+        return self._fault(kind, detail, now_s)
+
     # -- link events --------------------------------------------------------------
 
     def _events(self, events, now_s: float) -> list[Frame]:

@@ -85,6 +85,10 @@ class ShellStats(Mapping):
         return len(self.to_dict())
 
 
+CAN_ERR_BUSOFF = 0x40  # error class of a SocketCAN error frame (linux/can/error.h): the controller went bus-off
+SEND_FAILURES_TO_FAULT = 3  # consecutive failed sends: this node cannot reach the bus (bus-off, interface down)
+
+
 def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: float = 0.0,
                 auto_delay: bool = False, progress=None) -> ShellStats:
     """Drive `session` over `bus` until it finishes; returns shell statistics.
@@ -122,6 +126,10 @@ def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: f
 
     def send(frames) -> None:
         sender(frames)
+        if sender.consecutive_errors >= SEND_FAILURES_TO_FAULT and not session.finished:
+            # the safe-state frames are tried once; the drive's command timeout is the backstop
+            sender(session.bus_fault("SEND_FAILED", f"{sender.consecutive_errors} sends in a row failed "
+                                     f"({sender.last_error}): bus-off or interface down", clock()))
         stats.send_errors, stats.frames_sent = sender.errors, sender.sent
 
     # Frames queued while this process was starting are old news (their arrival times
@@ -170,7 +178,10 @@ def run_session(session, bus, recorder=None, stop: Stop | None = None, spin_s: f
                 stats.frames_received += 1
                 if recorder is not None:
                     recorder.record(msg)
-                if not (msg.is_error_frame or msg.is_remote_frame):
+                if msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF:
+                    send(session.bus_fault("BUS_OFF", f"error frame 0x{msg.arbitration_id:X}: the CAN "
+                                           f"controller went bus-off", clock()))
+                elif not (msg.is_error_frame or msg.is_remote_frame):
                     now = clock()
                     arrival = msg.timestamp if abs(msg.timestamp - now) < TIMESTAMP_SANITY_S else now
                     if tracker is not None:

@@ -84,6 +84,8 @@ class FrameSender:
         self._can = can
         self.bus, self.recorder, self.clock, self.on_sent = bus, recorder, clock, on_sent
         self.errors = 0
+        self.consecutive_errors = 0  # failed sends since the last good one (bus-off, interface down)
+        self.last_error = ""
         self.sent = 0
 
     def __call__(self, frames: Iterable[tuple[int, bytes]]) -> None:
@@ -95,9 +97,12 @@ class FrameSender:
                 self.bus.send(msg)
             except can.CanError as exc:
                 self.errors += 1
+                self.consecutive_errors += 1
+                self.last_error = str(exc)
                 if self.errors == 1:
                     log.warning("send failed: %s", exc)
                 continue
+            self.consecutive_errors = 0
             if self.on_sent is not None:
                 self.on_sent(arbitration_id)
             self.sent += 1
