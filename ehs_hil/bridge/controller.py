@@ -218,32 +218,26 @@ def name_host_stall(session, shell: Mapping) -> dict | None:
             "named_host_stall": named, "loop_max_gap_s": shell.get("loop_max_gap_s")}
 
 
-def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, **more: Any) -> dict[str, Any]:
-    """The start of a controller log's sidecar (`<log>.json`, docs/logs.md): what replay
-    needs to build the same ControllerSession, and where the log came from."""
-    import dataclasses
+def log_sidecar(session, bus_text: str, bus_kwargs: dict, params_file=None, auto_delay: bool = False):
+    """The start of a controller log's sidecar (`<log>.json`, docs/logs.md), typed
+    (`logs.sidecar.ControllerSidecarStart`): what replay needs to build the same
+    ControllerSession, and where the log came from. The recorder writes it as JSON."""
+    from ..logs.sidecar import ControllerSidecarStart, SidecarHeader
 
-    from ..logs.recording import sidecar_base
+    return ControllerSidecarStart(
+        header=SidecarHeader.now("controller"), scenario=session.scenario.describe(),
+        controller=session.controller_kind, period_s=session.period_s, mode=session.mode,
+        params=session.params.to_dict(), params_file=params_file, limits=dataclasses.asdict(session.limits),
+        link=session.link.describe(), bus=bus_text, bus_config={k: v for k, v in bus_kwargs.items() if v is not None},
+        auto_delay=auto_delay)
 
-    return sidecar_base(
-        "controller", scenario=session.scenario.describe(), controller=session.controller_kind,
-        period_s=session.period_s, mode=session.mode, params=session.params.to_dict(), params_file=params_file,
-        limits=dataclasses.asdict(session.limits), **session.link.describe(), bus=bus_text,
-        bus_config={k: v for k, v in bus_kwargs.items() if v is not None}, t0_sample_index=None, **more)
 
+def log_sidecar_final(session, shell: Mapping):
+    """What `FrameRecorder.close` adds to the sidecar when the run ends (every exit path),
+    typed (`logs.sidecar.ControllerSidecarEnd`)."""
+    from ..logs.sidecar import ControllerSidecarEnd
 
-def log_sidecar_final(session, shell: Mapping) -> dict[str, Any]:
-    """What `FrameRecorder.close` adds to the sidecar when the run ends (every exit path)."""
-    res = session.result()
-    return {
-        "t0_sample_index": res["t0_sample_index"], "start_position_m": res["start_position_m"],
-        "rx_frames_before_start": shell.get("rx_frames_before_start"), "stop": shell.get("stop"),
-        "exit": {k: res[k] for k in ("status", "exit_status", "fault", "stop_signal", "samples_run",
-                                     "samples_planned", "warnings", "drive_fault_at_connect")},
-        "metrics": res["metrics"], "timing": res["timing"], "e2e": res["e2e"], "counters": res["counters"],
-        "session": res.get("session"),  # link ehs only (other links have no session handshake)
-        "shell": {k: v for k, v in shell.items() if k != "stop"},
-    }
+    return ControllerSidecarEnd.from_run(session.result(), shell)
 
 
 def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=None, plot_path=None,
@@ -314,7 +308,9 @@ def execute_run(session, params, bus_kwargs: dict, *, log_path=None, json_path=N
             try:
                 final = log_sidecar_final(session, shell)
             except Exception as exc:  # the log itself must still be closed
-                final = {"exit": {"status": "unknown", "error": f"{type(exc).__name__}: {exc}"}}
+                from ..logs.sidecar import SidecarEndError
+
+                final = SidecarEndError(f"{type(exc).__name__}: {exc}")
             recorder.close(final=final)
         bus.shutdown()
         restore_signals(previous)

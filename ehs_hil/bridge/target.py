@@ -67,7 +67,8 @@ def run_target_node(node, bus_kwargs: dict, run: TargetRun | None = None,
     Raises TransportError / RecorderError before anything was sent."""
     import can
 
-    from ..logs.recording import FrameRecorder, sidecar_base
+    from ..logs.recording import FrameRecorder
+    from ..logs.sidecar import SidecarHeader, TargetSidecarStart
     from ..transport import id_filters, log_channel, open_bus
 
     run = run or TargetRun()
@@ -77,8 +78,9 @@ def run_target_node(node, bus_kwargs: dict, run: TargetRun | None = None,
     try:
         recorder = FrameRecorder(  # writes after a command arrives, while both loops wait (recording.py)
             run.log_path, max_bytes=run.log_max_bytes, wake_on="rx", channel=log_channel(bus_kwargs),
-            sidecar=sidecar_base("target", **node.describe(), params_file=run.params_file, bus=bus.channel_info,
-                                 bus_config={k: v for k, v in bus_kwargs.items() if v is not None})
+            sidecar=TargetSidecarStart(header=SidecarHeader.now("target"), node=node.describe(),
+                                       params_file=run.params_file, bus=bus.channel_info,
+                                       bus_config={k: v for k, v in bus_kwargs.items() if v is not None})
         ) if run.log_path else None
     except Exception:
         bus.shutdown()

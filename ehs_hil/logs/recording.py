@@ -23,7 +23,7 @@ loses at most that much). `close()` (idempotent, also on `with` exit) drains the
 flushes and closes the file. When `max_queue` frames are waiting (the disk cannot keep
 up) frames are dropped and counted in `dropped`, never stalling the loop.
 
-Sidecar: with `sidecar` (a dict), `<path>.json` (`run.blf.json`, where
+Sidecar: with `sidecar` (a typed record of `ehs_hil.logs.sidecar` with `to_doc()`, or a dict), `<path>.json` (`run.blf.json`, where
 `ehs_hil.logs.sidecar.read_sidecar` looks) is written when recording starts, with the
 caller's keys plus a `log` section (`complete: false`), and rewritten by `close(final)`
 with `final`'s keys, the frame counters, the files and `complete: true`. Both writes are
@@ -46,9 +46,9 @@ from typing import Any
 import can
 from can.io.generic import TextIOMessageWriter
 
-from .sidecar import SIDECAR_SCHEMA, sidecar_path
+from .sidecar import SIDECAR_SCHEMA, sidecar_doc, sidecar_path
 
-__all__ = ["FrameRecorder", "RecorderError", "SIDECAR_SCHEMA", "ROTATING_SUFFIXES", "sidecar_base", "write_json_atomic"]
+__all__ = ["FrameRecorder", "RecorderError", "SIDECAR_SCHEMA", "ROTATING_SUFFIXES", "write_json_atomic"]
 
 log = logging.getLogger(__name__)
 
@@ -98,18 +98,6 @@ def write_json_atomic(path: str | Path, doc: dict) -> None:
     os.replace(tmp, path)
 
 
-def sidecar_base(role: str, **keys: Any) -> dict[str, Any]:
-    """What every sidecar starts with: schema, role, versions, time, command line."""
-    import sys
-
-    from ..provenance import library_versions, utc_now_iso
-
-    doc: dict[str, Any] = {"schema": SIDECAR_SCHEMA, "role": role, "created_utc": utc_now_iso(),
-                           "versions": library_versions(), "argv": list(sys.argv[1:])}
-    doc.update(keys)
-    return doc
-
-
 def _suffix(path: Path) -> str:
     suffixes = [s.lower() for s in path.suffixes]
     return "".join(suffixes[-2:]) if suffixes and suffixes[-1] == ".gz" else (suffixes[-1] if suffixes else "")
@@ -117,7 +105,7 @@ def _suffix(path: Path) -> str:
 
 class FrameRecorder:
     def __init__(self, path: str | Path, max_queue: int = 200_000, *, max_bytes: int = 0,
-                 sidecar: dict[str, Any] | None = None, flush_interval_s: float = 0.5,
+                 sidecar: Any = None, flush_interval_s: float = 0.5,
                  wake_on: str = "tx", channel: str | None = None) -> None:
         # python-can's writers name a frame without a channel "vcan0" (candump) or 1: give
         # ours the bus's real channel (transport.log_channel), as received frames carry it
@@ -158,7 +146,7 @@ class FrameRecorder:
         self._closed = False
         self._sidecar: dict[str, Any] | None = None
         if sidecar is not None:
-            self._sidecar = dict(sidecar)
+            self._sidecar = sidecar_doc(sidecar)  # the JSON edge
             self._sidecar["log"] = self._log_section(started=True)
             try:
                 write_json_atomic(self.sidecar_path, self._sidecar)
@@ -274,9 +262,9 @@ class FrameRecorder:
 
     # -- closing -----------------------------------------------------------------------
 
-    def close(self, timeout_s: float = 10.0, final: dict[str, Any] | None = None) -> None:
+    def close(self, timeout_s: float = 10.0, final: Any = None) -> None:
         """Write what is queued, flush and close the file, complete the sidecar with
-        `final`'s keys. Safe to call twice (the second call does nothing)."""
+        `final`'s keys (a typed record with `to_doc()`, or a dict). Safe to call twice (the second call does nothing)."""
         if self._closed:
             return
         self._closed = True
@@ -296,7 +284,7 @@ class FrameRecorder:
         if self._sidecar is not None:
             doc = self._sidecar
             if final:
-                doc.update(final)
+                doc.update(sidecar_doc(final))
             doc["log"] = self._log_section(started=False)
             try:
                 write_json_atomic(self.sidecar_path, doc)

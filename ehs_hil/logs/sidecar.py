@@ -7,6 +7,10 @@ description (role, scenario, controller, mode, period, parameters, limits, bus, 
 the start and stop frames) and what the recorder says of the file (`SidecarLog`) and of
 the run's end (`SidecarExit`). A key is looked up at the top level or inside the
 `run`/`session`/`result` section (older sidecars nest them).
+
+Writers build typed records too (`SidecarHeader`, `ControllerSidecarStart`,
+`TargetSidecarStart`, `ControllerSidecarEnd`, `SidecarEndError`); `FrameRecorder` turns
+them into the JSON document (`to_doc()`) only when it writes the file.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from .reader import LogError
 
 SIDECAR_SCHEMA = "ehs-hil/log-sidecar/1"
 
-__all__ = ["SIDECAR_SCHEMA", "Sidecar", "SidecarExit", "SidecarLog", "as_sidecar", "read_sidecar", "sidecar_path"]
+__all__ = ["SIDECAR_SCHEMA", "ControllerSidecarEnd", "ControllerSidecarStart", "Sidecar", "SidecarEndError",
+           "SidecarHeader", "TargetSidecarStart", "sidecar_doc", "SidecarExit", "SidecarLog", "as_sidecar", "read_sidecar", "sidecar_path"]
 
 
 def sidecar_path(log_path: str | Path) -> Path:
@@ -140,6 +145,131 @@ class Sidecar:
             auto_delay=bool(look("auto_delay")), log=SidecarLog.from_doc(doc.get("log")),
             exit=SidecarExit.from_doc(doc.get("exit")),
         )
+
+
+# -- the writer's side: typed records, a dict only at the JSON edge (`to_doc`) ---------------
+
+
+@dataclass(frozen=True)
+class SidecarHeader:
+    """What every sidecar starts with: schema, role, time, library versions, command line."""
+
+    role: str
+    created_utc: str
+    versions: Mapping[str, Any]
+    argv: tuple[str, ...] = ()
+    schema: str = SIDECAR_SCHEMA
+
+    @classmethod
+    def now(cls, role: str) -> "SidecarHeader":
+        """The header of a sidecar written now by this process."""
+        import sys
+
+        from ..provenance import library_versions, utc_now_iso
+
+        return cls(role=role, created_utc=utc_now_iso(), versions=library_versions(), argv=tuple(sys.argv[1:]))
+
+    def to_doc(self) -> dict[str, Any]:
+        return {"schema": self.schema, "role": self.role, "created_utc": self.created_utc,
+                "versions": dict(self.versions), "argv": list(self.argv)}
+
+
+@dataclass(frozen=True)
+class ControllerSidecarStart:
+    """The start of a controller log's sidecar: what replay needs to build the same
+    ControllerSession, and where the log came from. `link`: the link's `describe()`
+    (`{"link": name, "protocol": ..., ...}`, its keys at the top level of the JSON)."""
+
+    header: SidecarHeader
+    scenario: Any
+    controller: str
+    period_s: float
+    mode: str
+    params: Mapping[str, Any]
+    limits: Mapping[str, Any]
+    link: Mapping[str, Any]
+    bus: str
+    bus_config: Mapping[str, Any]
+    params_file: str | None = None
+    auto_delay: bool = False
+
+    def to_doc(self) -> dict[str, Any]:
+        doc = self.header.to_doc()
+        doc.update(scenario=self.scenario, controller=self.controller, period_s=self.period_s, mode=self.mode,
+                   params=dict(self.params), params_file=self.params_file, limits=dict(self.limits))
+        doc.update(self.link)
+        doc.update(bus=self.bus, bus_config=dict(self.bus_config), t0_sample_index=None, auto_delay=self.auto_delay)
+        return doc
+
+
+@dataclass(frozen=True)
+class TargetSidecarStart:
+    """The start of a virtual drive's log sidecar. `node`: the drive's `describe()` (link,
+    mode, period, parameters, ...; its keys at the top level of the JSON)."""
+
+    header: SidecarHeader
+    node: Mapping[str, Any]
+    bus: str
+    bus_config: Mapping[str, Any]
+    params_file: str | None = None
+
+    def to_doc(self) -> dict[str, Any]:
+        doc = self.header.to_doc()
+        doc.update(self.node)
+        doc.update(params_file=self.params_file, bus=self.bus, bus_config=dict(self.bus_config))
+        return doc
+
+
+EXIT_KEYS = ("status", "exit_status", "fault", "stop_signal", "samples_run", "samples_planned", "warnings",
+             "drive_fault_at_connect")
+
+
+@dataclass(frozen=True)
+class ControllerSidecarEnd:
+    """What the controller adds to its sidecar when the run ends (every exit path)."""
+
+    t0_sample_index: int | None
+    start_position_m: float | None
+    rx_frames_before_start: int | None
+    stop: Mapping[str, Any] | None
+    exit: Mapping[str, Any]  # EXIT_KEYS of the session's result
+    metrics: Any
+    timing: Any
+    e2e: Any
+    counters: Any
+    session: Any  # link ehs only (other links have no session handshake)
+    shell: Mapping[str, Any]
+
+    @classmethod
+    def from_run(cls, result: Mapping[str, Any], shell: Mapping[str, Any]) -> "ControllerSidecarEnd":
+        """From the session's result (JSON edge of the session) and the shell's stats."""
+        return cls(t0_sample_index=result["t0_sample_index"], start_position_m=result["start_position_m"],
+                   rx_frames_before_start=shell.get("rx_frames_before_start"), stop=shell.get("stop"),
+                   exit={k: result[k] for k in EXIT_KEYS}, metrics=result["metrics"], timing=result["timing"],
+                   e2e=result["e2e"], counters=result["counters"], session=result.get("session"),
+                   shell={k: v for k, v in shell.items() if k != "stop"})
+
+    def to_doc(self) -> dict[str, Any]:
+        return {"t0_sample_index": self.t0_sample_index, "start_position_m": self.start_position_m,
+                "rx_frames_before_start": self.rx_frames_before_start, "stop": self.stop, "exit": dict(self.exit),
+                "metrics": self.metrics, "timing": self.timing, "e2e": self.e2e, "counters": self.counters,
+                "session": self.session, "shell": dict(self.shell)}
+
+
+@dataclass(frozen=True)
+class SidecarEndError:
+    """The end of a sidecar when the run's end could not be described (the log is still closed)."""
+
+    error: str
+
+    def to_doc(self) -> dict[str, Any]:
+        return {"exit": {"status": "unknown", "error": self.error}}
+
+
+def sidecar_doc(record: Any) -> dict[str, Any]:
+    """The JSON document of a writer's record (`to_doc()`), or of a plain mapping (copied)."""
+    to_doc = getattr(record, "to_doc", None)
+    return to_doc() if callable(to_doc) else dict(record)
 
 
 def as_sidecar(side: "Sidecar | Mapping[str, Any] | None") -> Sidecar | None:
