@@ -299,3 +299,24 @@ def test_bad_numbers_and_conflicting_options(tmp_path, capsys):
     _one_line_error(capsys, ["simulate", "--scenario", "step", "--json", str(tmp_path / "x.txt")], ".json")
     out = _simulate(tmp_path, "step", "pid", STEP_S)
     _one_line_error(capsys, ["report", str(out), "--realistic-sensors", "--out", str(tmp_path / "r")], "--realistic-sensors")
+
+
+def test_simulate_takes_the_period_from_the_params_file(tmp_path, capsys):
+    """`[loop] period_s` of --params is the period when --period-s is not given; given, the
+    option wins; a period out of range in the file is refused (one line, exit 2)."""
+    params = tmp_path / "p.toml"
+    params.write_text("[loop]\nperiod_s = 0.002\n")
+    out = tmp_path / "file.json"
+    argv = ["simulate", "--scenario", "step", "--controller", "pid", "--duration-s", "0.2", "--params", str(params), "-q"]
+    assert main([*argv, "--json", str(out)]) == 0
+    doc = _strict_json(out)
+    assert doc["period_s"] == 0.002
+    assert read_result(out).trace["time_s"].size == 101  # 0.2 s at 2 ms, both ends
+    given = tmp_path / "given.json"
+    assert main([*argv, "--period-s", "0.0005", "--json", str(given)]) == 0
+    assert _strict_json(given)["period_s"] == 0.0005
+    default = tmp_path / "default.json"
+    assert main(argv[:-3] + ["-q", "--json", str(default)]) == 0  # no --params: the one default
+    assert _strict_json(default)["period_s"] == 1e-3
+    params.write_text("[loop]\nperiod_s = 5.0\n")
+    _one_line_error(capsys, argv, "period_s")

@@ -179,10 +179,13 @@ def _cmd(args: argparse.Namespace) -> int:
         return _from_log(args)
     from ..physics.params import check_period_s
 
+    params = load_params(args.params)
+    if args.period_s is None:  # not given: the parameter file's [loop] period_s (checked when read)
+        args.period_s = params.loop.period_s
     check_period_s(args.period_s)  # the bound and the words of every command
     if args.period_s > 0.01:  # identification's own, tighter limit
-        raise CliError(f"--period-s of identify must be at most 0.01 s (100 Hz), got {args.period_s!r}")
-    params = load_params(args.params)
+        raise CliError(f"the period of identify (--period-s, else [loop] period_s) must be at most 0.01 s (100 Hz), "
+                       f"got {args.period_s!r}")
     try:
         plan = build_plan(_limits(args), args.period_s)
     except PlanError as exc:
@@ -269,7 +272,8 @@ def register(subparsers) -> None:
     add_bus_arguments(p)
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
                    help="timing mode (default realtime); the drive must use the same")
-    p.add_argument("--period-s", type=float, default=1e-3, metavar="S", help="control period (default 0.001)")
+    p.add_argument("--period-s", type=float, default=None, metavar="S",
+                   help="control period (default: the --params file's [loop] period_s, 0.001)")
     p.add_argument("--params", metavar="START.toml",
                    help="start parameters (areas, volumes, supply, valve range; default the paper's set): what the "
                         "experiments' loops use and what the file keeps where nothing is identified")

@@ -57,8 +57,8 @@ def _cmd(args: argparse.Namespace) -> int:
             except (ResultError, LogError) as exc:
                 raise CliError(str(exc)) from None
     else:
-        period_s = check_period(args.period_s if args.period_s is not None else 1e-3)
         params = build_params(args)
+        period_s = check_period(args.period_s if args.period_s is not None else params.loop.period_s)
         extra = {"realistic_sensors": bool(args.realistic_sensors), "params_file": args.params}
         out_dir.mkdir(parents=True, exist_ok=True)
         results = simulate_default_runs(out_dir, params, period_s, extra, quiet=args.quiet)
@@ -107,9 +107,7 @@ def register(subparsers) -> None:
     p.add_argument("--controller", default=None, help="for logs without a sidecar JSON: a registered controller (ehs-hil simulate --controller list)")
     p.add_argument("--dbc", default=None, metavar="FILE", help="DBC for decoding logs (default: the project's)")
     p.add_argument("--out", default=DEFAULT_OUT_DIR, metavar="DIR", help=f"output directory (default {DEFAULT_OUT_DIR})")
-    add_common_options(p)
-    # None = not given, so giving it together with RESULT files can be refused.
-    p.set_defaults(period_s=None)
+    add_common_options(p)  # --period-s None = not given: refused with RESULT files, else the file's [loop]
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs (no matplotlib needed)")
     p.add_argument("--allow-incomplete", action="store_true",
                    help="exit 0 when a log is INCOMPLETE (cut, never closed, ends mid-run) instead of 3; the report "

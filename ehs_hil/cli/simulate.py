@@ -60,9 +60,10 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--period-s",
         type=float,
-        default=DEFAULT_PERIOD_S,
+        default=None,
         metavar="S",
-        help=f"control period in seconds (default {DEFAULT_PERIOD_S:g} = 1 kHz, a rate a CAN loop can keep)",
+        help=f"control period in seconds (default: the parameter file's [loop] period_s, {DEFAULT_PERIOD_S:g} = "
+        "1 kHz, a rate a CAN loop can keep)",
     )
     p.add_argument(
         "--params",
@@ -199,7 +200,8 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.scenario is None:
         raise CliError("--scenario is required (step, ramp or FILE.csv)")
     controller = check_controller(args.controller)
-    period_s = check_period(args.period_s)
+    params = build_params(args)  # ParameterError (exit 2) before the period: the period may come from the file
+    period_s = check_period(args.period_s if args.period_s is not None else params.loop.period_s)
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise CliError(f"--duration-s must be > 0, got {args.duration_s!r}")
     for opt, path in (("--json", args.json), ("--plot", args.plot)):
@@ -208,7 +210,6 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.json and not args.json.endswith(".json"):
         raise CliError(f"--json {args.json}: the file name must end in .json (the trace goes next to it as .trace.csv)")
     check_plot_path("--plot", args.plot)
-    params = build_params(args)
     plant_params = build_plant_params(args, params)
     scenario = check_limits(by_name(args.scenario, args.duration_s), params)
     samples = check_work(scenario.duration_s, period_s)

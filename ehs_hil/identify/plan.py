@@ -22,7 +22,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from ..physics.params import ParameterError
+from ..physics.params import DEFAULT_PERIOD_S, ParameterError
 
 KINDS = ("hold", "pulse", "ramp", "move", "sine", "force")
 
@@ -122,7 +122,7 @@ _PULSE_SPEED_M_PER_S_V = 3.5
 class Plan:
     experiments: tuple[Experiment, ...]
     limits: IdentifyLimits
-    period_s: float = 1e-3
+    period_s: float = DEFAULT_PERIOD_S
     speeds_m_per_s: tuple[float, ...] = field(default=())
 
     @property
@@ -192,7 +192,7 @@ def stribeck_speeds(limits: IdentifyLimits) -> tuple[float, ...]:
     return tuple(lo * (hi / lo) ** (i / (n - 1)) for i in range(n))
 
 
-def build_plan(limits: IdentifyLimits | None = None, period_s: float = 1e-3) -> Plan:
+def build_plan(limits: IdentifyLimits | None = None, period_s: float = DEFAULT_PERIOD_S) -> Plan:
     """The default sequence: valve pulses, Stribeck grid, mass sines, presliding, return."""
     limits = limits or IdentifyLimits()
     limits.check()

@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from ..physics.params import SystemParams
+from ..physics.params import DEFAULT_PERIOD_S, SystemParams
 from ..scenarios import Scenario
 from ..session import ControllerSession, Phase, SessionLimits
 from .plan import IdentifyLimits, Plan, build_plan
@@ -73,7 +73,7 @@ def plan_from_sidecar(side) -> tuple[Plan, SystemParams, str]:
     if not isinstance(doc, dict):
         raise ReplayError("the log's sidecar does not describe an identification run (ehs-hil identify --log)")
     limits = IdentifyLimits.from_dict(doc.get("limits") or {})
-    plan = build_plan(limits, float(doc.get("period_s", 1e-3)))
+    plan = build_plan(limits, float(doc.get("period_s", DEFAULT_PERIOD_S)))
     return plan, _params_from(side.params), str(side.mode or "lockstep")
 
 

@@ -36,7 +36,7 @@ import cantools
 
 from ..busload import load_pct
 from . import LinkError
-from ..physics.params import SystemParams
+from ..physics.params import DEFAULT_PERIOD_S, SystemParams
 from ..protocol.messages import DriveState
 
 try:
@@ -644,7 +644,7 @@ class _Loader:
             period = self._number(data, "period_s", "the file")
         else:
             msg = self.db.get_message_by_name(inputs["position"].message)
-            period = msg.cycle_time / 1000.0 if msg.cycle_time else 1e-3
+            period = msg.cycle_time / 1000.0 if msg.cycle_time else DEFAULT_PERIOD_S
         if not 1e-4 <= period <= 0.1:
             raise self.fail(f"period_s {period:g} s is outside [0.0001, 0.1] s")
         return period

@@ -45,6 +45,7 @@ from ..protocol import (
     describe_wire_identity,
     sample_echo_for,
 )
+from ..physics.params import DEFAULT_PERIOD_S
 from . import register_link
 from .base import (
     AxisState,
@@ -176,7 +177,7 @@ class EhsLink:
         self.command_id = codec.frame_id("DriveCommand")
         # Receive timeouts from the DBC's cycle times (GenMsgCycleTime), which describe the
         # 1 ms design: at another loop period every frame's cycle scales with it.
-        base = codec.cycle_time_s("DriveCommand") or 1e-3
+        base = codec.cycle_time_s("DriveCommand") or DEFAULT_PERIOD_S
         scale = self.period_s / base
         self.sample_cycle_s = (codec.cycle_time_s("PositionFeedback") or base) * scale
         self.status_cycle_s = (codec.cycle_time_s("DriveStatus") or 10 * base) * scale

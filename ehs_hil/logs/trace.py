@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from ..physics.params import DEFAULT_PERIOD_S
 from ..protocol.cia408 import Command, control_word
 from ..protocol.messages import DIAG_SAMPLE_INDEX_MODULO, SAMPLE_INDEX_MODULO, DriveState
 from .decode import NAN, DecodedLog, LogError, MessageLog
@@ -92,7 +93,7 @@ def trace_from_log(
     if missing:
         raise LogError(f"a trace needs {', '.join(missing)} decoded")
     if period_s is None:
-        period_s = decoded.cycle_times_s.get("PositionFeedback") or 1e-3
+        period_s = decoded.cycle_times_s.get("PositionFeedback") or DEFAULT_PERIOD_S
     msgs = decoded.messages
     get = lambda name, col: msgs[name].columns[col]  # noqa: E731
     pos_ts, pos_x, pos_i = get("PositionFeedback", "timestamp"), get("PositionFeedback", "Position"), get("PositionFeedback", "SampleIndex")

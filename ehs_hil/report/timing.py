@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..logs.decode import DecodedLog, decode_log
+from ..physics.params import DEFAULT_PERIOD_S
 from .from_log import result_from_log
 from .plotting import _figure
 
@@ -61,7 +62,7 @@ def timing_figure(decoded: DecodedLog, result=None, period_s: float | None = Non
     (ax_p, ax_l), (ax_ph, ax_lh) = axes
     t0 = decoded.first_timestamp or 0.0
     tm = decoded.messages.get("ControllerDiagTiming")
-    period_us = (period_s or decoded.cycle_times_s.get("PositionFeedback") or 1e-3) * 1e6
+    period_us = (period_s or decoded.cycle_times_s.get("PositionFeedback") or DEFAULT_PERIOD_S) * 1e6
     notes = []
     have_diag = False
     if tm is not None and len(tm):
