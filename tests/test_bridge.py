@@ -31,7 +31,7 @@ import pytest
 can = pytest.importorskip("can")
 
 from ehs_hil import scenarios  # noqa: E402
-from ehs_hil.cli.run import run_session  # noqa: E402
+from ehs_hil.bridge.controller import run_session  # noqa: E402
 from ehs_hil.control.controller import Measurement, make_controller  # noqa: E402
 from ehs_hil.physics.params import SystemParams  # noqa: E402
 from ehs_hil.protocol import (  # noqa: E402
@@ -116,7 +116,7 @@ def run_controller(bus_kwargs: dict, scenario, kind: str, mode: str, limits: Ses
                    spin_s: float = 0.0) -> ControllerSession:
     """The controller in this process over a real bus (what `ehs-hil run` does, with its
     default transport-delay correction in real time)."""
-    from ehs_hil.cli.run import controller_params_for_mode
+    from ehs_hil.bridge.controller import controller_params_for_mode
 
     params, auto_delay = controller_params_for_mode(SystemParams(), mode, T, None)
     session = ControllerSession(params, kind, scenario, T, mode, CODEC, limits)

@@ -126,7 +126,7 @@ def _session(kind: str):
 
 
 def test_a_sensor_timeout_during_a_stall_of_this_process_is_named_a_host_stall():
-    from ehs_hil.cli.run import name_host_stall
+    from ehs_hil.bridge.controller import name_host_stall
 
     s = _session("SENSOR_TIMEOUT")
     info = name_host_stall(s, {"fault_wall_s": 10.0, "loop_gaps": [[9.0, 0.004], [10.0, 0.017]], "loop_max_gap_s": 0.017})
@@ -166,7 +166,7 @@ class _StallingBus:
 
 def test_run_session_records_its_own_gaps_in_real_time():
     from ehs_hil import scenarios
-    from ehs_hil.cli.run import run_session
+    from ehs_hil.bridge.controller import run_session
     from ehs_hil.physics.params import SystemParams
     from ehs_hil.protocol import Codec
     from ehs_hil.session import ControllerSession, SessionLimits
@@ -331,7 +331,7 @@ def test_a_sensor_timeout_in_a_host_stall_is_named_in_the_result(monkeypatch, tm
     run faults SENSOR_TIMEOUT, and the result names the host stall as its cause."""
     import ehs_hil.transport as transport
     from ehs_hil import scenarios
-    from ehs_hil.cli.run import execute_run
+    from ehs_hil.bridge.controller import execute_run
     from ehs_hil.physics.params import SystemParams
     from ehs_hil.protocol import Codec
     from ehs_hil.report.results import read_result
@@ -359,7 +359,7 @@ def test_without_a_stall_the_same_run_completes(monkeypatch, tmp_path):
     """The control for the test above: the in-process drive itself is sound."""
     import ehs_hil.transport as transport
     from ehs_hil import scenarios
-    from ehs_hil.cli.run import execute_run
+    from ehs_hil.bridge.controller import execute_run
     from ehs_hil.physics.params import SystemParams
     from ehs_hil.protocol import Codec
     from ehs_hil.session import ControllerSession, SessionLimits

@@ -14,7 +14,7 @@ from test_bridge import ROOT, env, start_target, stop_process, unique_group
 
 
 def test_a_clean_result_says_clean_and_each_problem_is_named():
-    from ehs_hil.cli.run import link_line, link_problems
+    from ehs_hil.bridge.console import link_line, link_problems
 
     clean = {"e2e": {"lost_frames": 0, "violations": {"OK_SOME_LOST": 0, "WRONG_CRC": 0}},
              "counters": {"lost_samples": 0, "stale_samples": 0}, "timing": {"mode": "realtime", "missed_deadlines": 0,

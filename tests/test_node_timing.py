@@ -65,7 +65,7 @@ def test_drive_reports_when_the_command_arrived():
 
 
 def test_delay_estimator_takes_the_median_and_ignores_late_reports():
-    from ehs_hil.cli.run import TransportDelayEstimator
+    from ehs_hil.links.delay import TransportDelayEstimator
     from ehs_hil.protocol.messages import COMMAND_DELAY_MAX_S
 
     est = TransportDelayEstimator(T, window=50, every=10)

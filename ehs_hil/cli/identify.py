@@ -22,7 +22,8 @@ from pathlib import Path
 
 from ..transport import add_bus_arguments
 from .main import CliError
-from .run import add_realtime_arguments, set_realtime_priority
+from ..bridge.shell import set_realtime_priority
+from .run import add_realtime_arguments
 
 
 def _limits(args: argparse.Namespace):

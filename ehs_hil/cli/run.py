@@ -22,19 +22,8 @@ from pathlib import Path
 
 from ..bridge import BridgeError
 from ..bridge.console import link_line, link_problems, timing_line
-from ..bridge.controller import (  # the library; re-exported under their old names here
-    DEFAULT_REALTIME_COMMAND_DELAY_S,
-    HOST_STALL_FAULTS,
-    TIMING_FAULTS,
-    TransportDelayEstimator,
-    execute_run,
-    log_sidecar,
-    log_sidecar_final,
-    name_host_stall,
-    run_session,
-)
+from ..bridge.controller import DEFAULT_REALTIME_COMMAND_DELAY_S, TIMING_FAULTS, execute_run
 from ..bridge.controller import controller_params_for_mode as _controller_params_for_mode
-from ..bridge.shell import Stop as _Stop
 from ..bridge.shell import set_realtime_priority
 from ..control.registry import controller_names
 from ..transport import add_bus_arguments
@@ -42,10 +31,9 @@ from .args import add_session_arguments, link_choice, loop_params
 from .main import CliError
 from .simulate import EXIT_POOR_QUALITY, add_quality_option
 
+# argument groups and the command only: the library it calls lives in ehs_hil.bridge
 __all__ = ["register", "add_log_arguments", "add_realtime_arguments", "add_command_delay_argument",
-           "controller_params_for_mode", "execute_run", "run_session", "name_host_stall", "set_realtime_priority",
-           "TransportDelayEstimator", "timing_line", "link_line", "link_problems", "log_sidecar",
-           "log_sidecar_final", "DEFAULT_REALTIME_COMMAND_DELAY_S", "HOST_STALL_FAULTS", "TIMING_FAULTS", "_Stop"]
+           "controller_params_for_mode"]
 
 log = logging.getLogger(__name__)
 
