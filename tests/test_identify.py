@@ -377,3 +377,17 @@ def test_random_plant_files_round_trip_through_the_loader(tmp_path):
     a, b = random_plant(7, 0), random_plant(7, 1)
     assert a != b and random_plant(7, 0) == a  # seeded
     assert a.sensors.position_quantum_m == 1e-9 and b.sensors.position_quantum_m == 1e-6
+
+
+def test_identify_takes_the_period_from_the_params_file(tmp_path, capsys):
+    """Without --period-s the plan runs at the --params file's [loop] period_s: a file period
+    above identification's own limit (10 ms) is refused (one line, exit 2), --period-s wins."""
+    from ehs_hil.cli.main import main
+
+    f = tmp_path / "p.toml"
+    f.write_text("[loop]\nperiod_s = 0.05\n")
+    assert main(["identify", "--dry-run", "--params", str(f)]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and "at most 0.01 s" in err[0] and "0.05" in err[0]
+    assert main(["identify", "--dry-run", "--params", str(f), "--period-s", "0.002"]) == 0
+    assert "dry run: no frame sent" in capsys.readouterr().out
