@@ -60,8 +60,8 @@ ignored and counted (`commands_wrong_session`, `e2e.violations["WRONG_SESSION"]`
 Shell: `DriveNode` is the target side of link `ehs` (an `ehs_hil.links.TargetNode`,
 registered by `sim_target.links`); `ehs_hil.bridge.target.run_target_node` runs it on a
 bus (fixed-rate real-time clock or lock step, recording, signals) and on SIGINT/SIGTERM or
-`--duration-s` nulls the valve, sends a DISABLED status and exits 0. `run_target(args)`
-does both from `ehs-hil target`'s parsed arguments.
+`--duration-s` nulls the valve, sends a DISABLED status and exits 0 (`ehs-hil target`,
+ehs_hil.cli.target, builds both from its arguments).
 """
 
 from __future__ import annotations
@@ -97,7 +97,7 @@ from .drive import DriveStateMachine
 from .axis import VirtualAxis
 from ehs_hil.physics.plant import CylinderPlant
 
-__all__ = ["MODES", "DEFAULT_COMMAND_TIMEOUT_S", "DEFAULT_COMMAND_TIMEOUT_CYCLES", "DriveNode", "run_target"]
+__all__ = ["MODES", "DEFAULT_COMMAND_TIMEOUT_S", "DEFAULT_COMMAND_TIMEOUT_CYCLES", "DriveNode"]
 
 log = logging.getLogger(__name__)
 
@@ -488,39 +488,9 @@ class DriveNode:
 
 
 # ---------------------------------------------------------------------------------------
-# Shell: `ehs-hil target` builds the node by link name (sim_target.links) and runs it with
-# ehs_hil.bridge.target.run_target_node; run_target(args) does both for callers that have
-# parsed arguments.
+# Shell: `ehs-hil target` (ehs_hil.cli.target) builds the node by link name (sim_target.links)
+# and runs it with ehs_hil.bridge.target.run_target_node; here only what its stats file needs.
 # ---------------------------------------------------------------------------------------
-
-
-def target_run_from_args(args: Any):
-    """The bridge's TargetRun from `ehs-hil target`'s parsed arguments."""
-    from ehs_hil.bridge.target import TargetRun
-
-    return TargetRun(log_path=args.log, log_max_bytes=getattr(args, "log_max_bytes", 0) or 0,
-                     params_file=args.params, duration_s=args.duration_s,
-                     spin_s=getattr(args, "spin_us", SPIN_S * 1e6) * 1e-6,
-                     rt_priority=getattr(args, "rt_priority", 0), cpu=getattr(args, "cpu", None),
-                     stats_json=getattr(args, "stats_json", None))
-
-
-def node_from_args(args: Any) -> DriveNode:
-    """The ehs DriveNode of `ehs-hil target`'s parsed arguments."""
-    from ehs_hil.physics.params import load_params
-
-    return DriveNode(load_params(args.params), args.period_s, args.mode, Codec(getattr(args, "dbc", None)),
-                     args.command_timeout_s, max_late_commands=getattr(args, "max_late_commands", None) or 25,
-                     keep_plant_state=bool(getattr(args, "keep_plant_state", False)))
-
-
-def run_target(args: Any) -> int:
-    """`ehs-hil target` with link ehs: the virtual drive until SIGINT/SIGTERM or --duration-s."""
-    from ehs_hil.bridge.target import run_target_node
-    from ehs_hil.transport import bus_kwargs_from_args
-
-    return run_target_node(node_from_args(args), bus_kwargs_from_args(args), target_run_from_args(args),
-                           write_stats=write_stats)
 
 
 def drive_stats(node: DriveNode, stats: dict | None = None, stop: str | None = None) -> dict[str, Any]:

@@ -215,9 +215,9 @@ def test_run_realtime_refuses_before_anything_is_sent(monkeypatch, capsys):
 
 def test_target_realtime_refuses_before_the_bus_opens(monkeypatch, capsys):
     monkeypatch.setattr(hostcheck, "check", _fake_check(1.5 * T))
-    import sim_target.node
+    import ehs_hil.bridge.target
 
-    monkeypatch.setattr(sim_target.node, "run_target", lambda args: pytest.fail("the drive started"))
+    monkeypatch.setattr(ehs_hil.bridge.target, "run_target_node", lambda *a, **k: pytest.fail("the drive started"))
     rc = main(["target", "--mode", "realtime", "--host-check-s", "0.1"])
     assert rc == 2 and "host check" in capsys.readouterr().err
 

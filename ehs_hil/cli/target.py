@@ -23,7 +23,7 @@ from .run import add_log_arguments, add_realtime_arguments
 
 def _cmd(args: argparse.Namespace) -> int:
     import sim_target.links  # noqa: F401  composition point: the CLI wires sim_target in
-    from sim_target.node import target_run_from_args, write_stats
+    from sim_target.node import write_stats
 
     from ..bridge.target import run_target_node
     from ..links import LinkError, TargetConfig, make_target_link
@@ -55,10 +55,19 @@ def _cmd(args: argparse.Namespace) -> int:
             raise CliError(str(exc)) from None
         for text in getattr(node, "startup_warnings", ()):  # what the link's configuration costs (dbcmap)
             print(f"ehs-hil target: warning: {text}", file=sys.stderr)
-        return run_target_node(node, bus_kwargs_from_args(args), target_run_from_args(args),
+        return run_target_node(node, bus_kwargs_from_args(args), _target_run(args),
                                write_stats=write_stats if link_name == "ehs" else None)
     except (TransportError, RecorderError) as exc:
         raise CliError(str(exc)) from None
+
+
+def _target_run(args: argparse.Namespace):
+    """The bridge's typed TargetRun from the parsed arguments (the library takes no Namespace)."""
+    from ..bridge.target import TargetRun
+
+    return TargetRun(log_path=args.log, log_max_bytes=args.log_max_bytes or 0, params_file=args.params,
+                     duration_s=args.duration_s, spin_s=args.spin_us * 1e-6, rt_priority=args.rt_priority,
+                     cpu=args.cpu, stats_json=args.stats_json)
 
 
 def _host_check(args: argparse.Namespace) -> None:
@@ -75,7 +84,7 @@ def _host_check(args: argparse.Namespace) -> None:
     load_params(args.params)
     Codec(args.dbc)
     open_bus(**bus_kwargs_from_args(args)).shutdown()
-    set_realtime_priority(args.rt_priority, args.cpu)  # run_target warns if refused
+    set_realtime_priority(args.rt_priority, args.cpu)  # the bridge warns again if refused
     timeout = args.command_timeout_s or DEFAULT_COMMAND_TIMEOUT_CYCLES * args.period_s
     startup_check("target", args.period_s, {"command timeout": timeout}, args.spin_us * 1e-6,
                   args.host_check_s, args.ignore_host_check)
