@@ -110,3 +110,18 @@ def link_choice(args: argparse.Namespace, target: bool = False) -> tuple[str, di
                 raise CliError(f"{opt.flag} is an option of link {other}, not of link {name}")
             options[opt.dest] = value
     return name, options
+
+
+def adapt_to_link(tool: str, link, params, auto_delay: bool, command_delay_s: float | None):
+    """`run` and `demo`: the controller's model as the link needs it (ehs_hil.links.params_for_link)
+    and the link's startup warnings (what its configuration costs) on stderr.
+    Returns (params, auto_delay): a link's fixed delay turns the delay measurement off."""
+    import sys
+
+    from ..links import params_for_link
+
+    params, fixed = params_for_link(link, params, command_delay_given=command_delay_s is not None)
+    for text in getattr(link, "startup_warnings", ()):
+        print(f"ehs-hil {tool}: warning: {text}", file=sys.stderr)
+    return params, (False if fixed else auto_delay)
+

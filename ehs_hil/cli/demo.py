@@ -110,7 +110,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} exists and is not a directory")
     from ..physics.params import check_period_s
-    from .args import link_choice, loop_params
+    from .args import adapt_to_link, link_choice, loop_params
 
     loop_base = loop_params(args, load_params(args.params))  # the period: --period-s, else the file's [loop]
     check_period_s(args.period_s)
@@ -148,14 +148,7 @@ def _cmd(args: argparse.Namespace) -> int:
                                                                                    **link_opts})
     except LinkError as exc:
         raise CliError(str(exc)) from None
-    fixed_delay = getattr(first_link, "controller_command_delay_s", None)  # link canopen: RPDO at the next SYNC
-    if fixed_delay is not None and args.command_delay_s is None:
-        params, auto_delay = params.replace(controller__command_delay_s=fixed_delay), False
-    for text in getattr(first_link, "startup_warnings", ()):  # what the link's configuration costs (dbcmap)
-        print(f"ehs-hil demo: warning: {text}", file=sys.stderr)
-    design = getattr(first_link, "design_params", None)  # a link with its own scalings (dbcmap): the sensor quanta
-    if design is not None:
-        params = design(params)
+    params, auto_delay = adapt_to_link("demo", first_link, params, auto_delay, args.command_delay_s)
     out.mkdir(parents=True, exist_ok=True)  # only once the configuration is known to be good
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
     warning = set_realtime_priority(args.rt_priority, args.cpu)

@@ -27,7 +27,7 @@ from ..bridge.controller import controller_params_for_mode as _controller_params
 from ..bridge.shell import set_realtime_priority
 from ..control.registry import controller_names
 from ..transport import add_bus_arguments
-from .args import add_session_arguments, link_choice, loop_params
+from .args import adapt_to_link, add_session_arguments, link_choice, loop_params
 from .main import CliError
 from .simulate import EXIT_POOR_QUALITY, add_quality_option
 
@@ -93,14 +93,7 @@ def _cmd(args: argparse.Namespace) -> int:
         link = controller_link(link_name, args.period_s, args.mode, limits, {"dbc": args.dbc, "params": params, **options})
     except LinkError as exc:
         raise CliError(str(exc)) from None
-    fixed_delay = getattr(link, "controller_command_delay_s", None)  # link canopen: RPDO acts at the next SYNC
-    if fixed_delay is not None and args.command_delay_s is None:
-        params, auto_delay = params.replace(controller__command_delay_s=fixed_delay), False
-    for text in getattr(link, "startup_warnings", ()):  # what the link's configuration costs (dbcmap)
-        print(f"ehs-hil run: warning: {text}", file=sys.stderr)
-    design = getattr(link, "design_params", None)  # a link with its own scalings (dbcmap): the sensor quanta
-    if design is not None:
-        params = design(params)
+    params, auto_delay = adapt_to_link("run", link, params, auto_delay, args.command_delay_s)
     session = ControllerSession(params, args.controller, scenario, args.period_s, args.mode, limits=limits, link=link)
     codec = getattr(link, "codec", None)
     if args.fault and codec is None:

@@ -143,6 +143,21 @@ def controller_link(name: str, period_s: float, mode: str, limits: Any = None,
     return make_link(name, config)
 
 
+def params_for_link(link: ControllerLink, params: Any, *, command_delay_given: bool) -> tuple[Any, bool]:
+    """The controller's model as `link` needs it: the link's fixed command delay
+    (`controller_command_delay_s`; canopen: the RPDO acts at the next SYNC) unless the user
+    gave a delay, and the sensor quanta its own scalings carry (`design_params`; dbcmap).
+    Returns (params, True when the link's fixed delay replaced the measured one)."""
+    fixed = getattr(link, "controller_command_delay_s", None)
+    use_fixed = fixed is not None and not command_delay_given
+    if use_fixed:
+        params = params.replace(controller__command_delay_s=fixed)
+    design = getattr(link, "design_params", None)
+    if design is not None:
+        params = design(params)
+    return params, use_fixed
+
+
 def make_target_link(name: str, params: Any, config: TargetConfig | None = None) -> TargetNode:
     return _lookup(_TARGET, name, "target side").factory(params, config or TargetConfig())
 
