@@ -39,6 +39,8 @@ from ..protocol import (
     E2ESession,
     FaultCode,
     PlantState,
+    PositionFeedback,
+    PressureFeedback,
     SessionRequest,
     SessionResult,
     control_word,
@@ -46,6 +48,7 @@ from ..protocol import (
     sample_echo_for,
 )
 from . import register_link
+from .pairing import SamplePairer
 from .base import (
     AxisState,
     ControlDiag,
@@ -196,7 +199,7 @@ class EhsLink:
         self._drive_seen_s: float | None = None  # the drive's first DriveStatus
         self._bound = False  # a DriveStatus of our session arrived: its feedback is ours
         self._wrong_session_run = 0
-        self._pending_pos = None  # (PositionFeedback, arrival_s)
+        self._pairer: SamplePairer[PositionFeedback, PressureFeedback] = SamplePairer(SAMPLE_MODULO)
         self._invalid_run: dict[int, int] = {}  # consecutive E2E failures per received message
         self._last_word = _DISABLE
         self._last_command: DriveCommand | None = None
@@ -227,21 +230,19 @@ class EhsLink:
             if decoded.record is None:
                 return [self._rejected(decoded, arbitration_id, arrival_s)]
             self._invalid_run[arbitration_id] = 0
-            if self._pending_pos is not None:
-                self._counters["unpaired_frames"] += 1
-            self._pending_pos = (decoded.record, arrival_s)
+            self._pairer.position(decoded.record, arrival_s)
             return []
         if arbitration_id == self._press_id:
-            pending, self._pending_pos = self._pending_pos, None
             if decoded.record is None:  # the sample is not received
+                self._pairer.pressure_rejected()
                 return [self._rejected(decoded, arbitration_id, arrival_s)]
             self._invalid_run[arbitration_id] = 0
-            if pending is None:
-                self._counters["unpaired_frames"] += 1
+            paired = self._pairer.pressure(decoded.record, arrival_s)
+            if paired is None:
                 return []
-            pos, press = pending[0], decoded.record
+            pos, press = paired.position, paired.pressure
             return [DriveSample(pos.sample_index, pos.position_m, press.p1_pa, press.p2_pa, press.ps_pa,
-                                pending[1], arrival_s, None, pos.command_delay_s, (pos, press))]
+                                paired.position_arrival_s, arrival_s, None, pos.command_delay_s, (pos, press))]
         if arbitration_id == self._status_id:
             if decoded.record is None:
                 return [self._rejected(decoded, arbitration_id, arrival_s)]
@@ -296,7 +297,7 @@ class EhsLink:
         return None if record is None else record.command_delay_s
 
     def missing_text(self) -> str:
-        return "PressureFeedback" if self._pending_pos is not None else "PositionFeedback"
+        return "PressureFeedback" if self._pairer.waiting else "PositionFeedback"
 
     def connect_timeout_text(self, timeout_s: float) -> str:
         if self._request_s is not None:
@@ -306,7 +307,9 @@ class EhsLink:
                 f"channel and --mode)?")
 
     def counters(self) -> dict[str, int]:
-        return dict(self._counters)
+        out = dict(self._counters)
+        out["unpaired_frames"] = self._pairer.unpaired_frames  # the stale/lost rule is the session's
+        return out
 
     def result_sections(self) -> dict[str, Any]:
         return {
