@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from ..links.pairing import SamplePairer
 from ..protocol.cia408 import Command, control_word
 from ..protocol.messages import DIAG_SAMPLE_INDEX_MODULO, SAMPLE_INDEX_MODULO, DriveState
 from .decode import NAN, DecodedLog, LogError, MessageLog
@@ -107,8 +108,7 @@ def trace_from_log(
     counters = {"stale_samples": 0, "lost_samples": 0, "unpaired_frames": 0, "missing_commands": 0,
                 "unmatched_diag_frames": 0}
     warnings: list[str] = []
-    pending = None
-    last_index = None
+    pairer: SamplePairer[int, int] = SamplePairer(_SAMPLE_MODULO)  # the link's pairing, on row numbers
     status_frames = 0
     last_session = None
     active_seen = False
@@ -133,23 +133,15 @@ def trace_from_log(
         if done:
             break
         if name == "PositionFeedback":
-            if pending is not None:
-                counters["unpaired_frames"] += 1
-            pending = i
+            pairer.position(i)
         elif name == "PressureFeedback":
-            p, pending = pending, None
-            if p is None:
-                counters["unpaired_frames"] += 1
+            paired = pairer.pressure(i)
+            if paired is None:
                 continue
+            p = paired.position
             idx = int(pos_i[p])
-            if last_index is not None:
-                delta = (idx - last_index) % _SAMPLE_MODULO
-                if delta == 0 or delta > _SAMPLE_MODULO // 2:
-                    counters["stale_samples"] += 1
-                    continue
-                if running and delta > 1:
-                    counters["lost_samples"] += delta - 1
-            last_index = idx
+            if pairer.advance(idx, count_lost=running) is None:
+                continue  # stale: the drive's re-send
             if not running:
                 if t0_sample_index is not None:
                     if idx != t0_sample_index % _SAMPLE_MODULO:
@@ -189,7 +181,8 @@ def trace_from_log(
             session = st["SessionId"][i] if "SessionId" in st else 0
             if not running and session != last_session:
                 # a new session (the drive reset: SampleIndex starts again), as ControllerSession
-                last_session, last_index, pending = session, None, None
+                last_session = session
+                pairer.reset()
             drive_state = st["DriveState"][i]
             valve_actual = st["ValveActual"][i]
             if status_frames > 1 and int(drive_state) == _ACTIVE_STATE:
@@ -240,6 +233,9 @@ def trace_from_log(
                 d["loop_period_us"] = c["LoopPeriod"][i]
                 d["latency_us"] = c["Latency"][i]
                 d["missed_deadlines"] = c["MissedDeadlines"][i]
+    counters["stale_samples"] = pairer.stale_samples
+    counters["lost_samples"] = pairer.lost_samples
+    counters["unpaired_frames"] = pairer.unpaired_frames
     if awaiting_command:  # the log ends between a sample and its command
         k -= 1
         _drop_last_row(cols, k)
