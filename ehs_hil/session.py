@@ -92,6 +92,7 @@ from .links.base import (
     StatusEvent,
     Transmit,
 )
+from .links.pairing import index_advance
 from .metrics import scenario_metrics
 from .physics.params import SystemParams
 from .protocol import Codec
@@ -598,9 +599,8 @@ class ControllerSession:
     def _on_sample(self, sample: DriveSample, now_s: float) -> list[Frame]:
         idx = sample.index
         if self._last_index is not None:
-            modulo = self._sample_modulo
-            delta = (idx - self._last_index) % modulo
-            if delta == 0 or delta > modulo // 2:
+            delta = index_advance(self._last_index, idx, self._sample_modulo)  # the link's new-index rule
+            if delta is None:  # stale: a repeat or older
                 self._counters["stale_samples"] += 1
                 if (self.lockstep and self._commanded and self.phase is not Phase.CONNECTING
                         and now_s - (self._last_command_s or now_s) >= 0.75 * self.limits.lockstep_resend_s):
