@@ -48,8 +48,9 @@ SEQUENCE = [_pos(1), _press(1), _pos(2), _press(2), _pos(3), _press(3), _pos(3),
 EXPECTED = [1, 2, 3, 5, 7, 8]
 
 
-def _frames():
-    """(arbitration id, data, t, is_rx) as the controller's log holds them, and the link."""
+def _frames(sequence=SEQUENCE, corrupt=()):
+    """(arbitration id, data, t, is_rx) as the controller's log holds them, and the link;
+    the frames of `sequence` at the positions in `corrupt` with a wrong CRC."""
     codec = Codec()
     link = EhsLink(LinkConfig(1e-3, "lockstep", session_id=SESSION), codec)
     drive = E2ESession.drive(codec)
@@ -60,9 +61,11 @@ def _frames():
     head = [SessionAnswer(SESSION, SessionResult.ACCEPTED, PlantState.FRESH, fingerprint, kind), status]
     out = []
     t = T0
-    for rec in head + SEQUENCE:
+    for n, rec in enumerate(head + list(sequence)):
         t += 1e-4
         aid, data = drive.encode(rec)
+        if n - len(head) in corrupt:
+            data = bytes([data[0] ^ 0xFF]) + data[1:]
         out.append((aid, data, t, True))
         if isinstance(rec, PressureFeedback):  # the controller answers every sample
             t += 1e-4
@@ -71,18 +74,22 @@ def _frames():
     return link, out
 
 
-def test_the_link_and_the_log_pair_the_same_samples():
-    link, frames = _frames()
-    # link path: the link's DriveSamples, then the session's new-index rule
+def _both_paths(frames, link):
+    """The link path (the link's DriveSamples, then the session's new-index rule) and the
+    log path (the same frames in a log, decoded, traced)."""
     samples = [ev for aid, data, t, rx in frames if rx for ev in link.on_frame(aid, data, t)
                if isinstance(ev, DriveSample)]
-    assert len(samples) == 7  # the re-send is paired too; the session calls it stale
     sequence = SamplePairer()
     new = [s for s in samples if sequence.advance(s.index) is not None]
-    # log path: the same frames in a log, decoded, traced
     msgs = [can.Message(timestamp=t, arbitration_id=aid, data=data, is_extended_id=False, is_rx=rx,
                         channel="vcan0") for aid, data, t, rx in frames]
-    tr = trace_from_log(decode_frames(msgs), t0_sample_index=1)
+    return samples, sequence, new, trace_from_log(decode_frames(msgs), t0_sample_index=1)
+
+
+def test_the_link_and_the_log_pair_the_same_samples():
+    link, frames = _frames()
+    samples, sequence, new, tr = _both_paths(frames, link)
+    assert len(samples) == 7  # the re-send is paired too; the session calls it stale
 
     assert [s.index for s in new] == EXPECTED
     assert [int(i) for i in tr.columns["sample_index"]] == EXPECTED
@@ -92,6 +99,17 @@ def test_the_link_and_the_log_pair_the_same_samples():
     assert link.counters()["unpaired_frames"] == tr.counters["unpaired_frames"] == 3
     assert (sequence.stale_samples, sequence.lost_samples) == (tr.counters["stale_samples"],
                                                                tr.counters["lost_samples"]) == (1, 2)
+
+
+def test_a_rejected_pressure_feedback_drops_the_waiting_position_on_both_paths():
+    seq = [_pos(1), _press(1), _pos(2), _press(2), _pos(3), _press(3), _pos(4), _press(4)]
+    link, frames = _frames(seq, corrupt={3})  # sample 2's PressureFeedback fails its CRC
+    samples, sequence, new, tr = _both_paths(frames, link)
+    assert [s.index for s in new] == [int(i) for i in tr.columns["sample_index"]] == [1, 3, 4]
+    assert link.counters()["rejected_frames"] == 1
+    # position 2 was dropped with its pressure, not left waiting to be counted unpaired
+    assert link.counters()["unpaired_frames"] == tr.counters["unpaired_frames"] == 0
+    assert sequence.lost_samples == tr.counters["lost_samples"] == 1
 
 
 def test_pairer_rules():

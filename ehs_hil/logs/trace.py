@@ -32,6 +32,7 @@ _SAMPLE_MODULO = SAMPLE_INDEX_MODULO
 _DIAG_MODULO = DIAG_SAMPLE_INDEX_MODULO
 _ACTIVE_WORD = control_word(Command.ENABLE_ACTIVE)
 _ACTIVE_STATE = int(DriveState.ACTIVE)
+_REJECTED_PRESSURE = "PressureFeedback (rejected)"
 
 
 @dataclass
@@ -52,14 +53,22 @@ class LogTrace:
 
 
 def _events(decoded: DecodedLog, names: Iterable[str]) -> Iterator[tuple[int, str, int]]:
-    """(frame, message, row) of the accepted frames of `names`, in log order."""
+    """(frame, message, row) of the accepted frames of `names`, in log order, and the
+    rejected PressureFeedback frames as `_REJECTED_PRESSURE` (they drop a waiting
+    PositionFeedback, as in the link)."""
     iters = [_accepted_iter(decoded.messages[n]) for n in names if n in decoded.messages]
+    iters.append(_rejected_iter(decoded.messages["PressureFeedback"], _REJECTED_PRESSURE))
     return heapq.merge(*iters)
 
 
 def _accepted_iter(m: MessageLog) -> Iterator[tuple[int, str, int]]:
     fr, acc, name = m.columns["frame"], m.columns["accepted"], m.name
     return ((fr[i], name, i) for i in range(len(fr)) if acc[i] == 1.0)
+
+
+def _rejected_iter(m: MessageLog, name: str) -> Iterator[tuple[int, str, int]]:
+    fr, acc = m.columns["frame"], m.columns["accepted"]
+    return ((fr[i], name, i) for i in range(len(fr)) if acc[i] != 1.0)
 
 
 def trace_from_log(
@@ -176,6 +185,8 @@ def trace_from_log(
             row_of_diag[k % _DIAG_MODULO] = k
             awaiting_command = True
             k += 1
+        elif name == _REJECTED_PRESSURE:
+            pairer.pressure_rejected()  # the sample is not received (link ehs)
         elif name == "DriveStatus":
             status_frames += 1
             session = st["SessionId"][i] if "SessionId" in st else 0
