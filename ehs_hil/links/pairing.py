@@ -28,7 +28,7 @@ P = TypeVar("P")
 Q = TypeVar("Q")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: a frozen init costs ~0.4 us per sample on the hot path
 class PairedSample(Generic[P, Q]):
     """A PositionFeedback item completed by a PressureFeedback item, with their arrivals."""
 
