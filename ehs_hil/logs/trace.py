@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from ..physics.params import DEFAULT_PERIOD_S
+from ..links.pairing import SamplePairer
 from ..protocol.cia408 import Command, control_word
 from ..protocol.messages import DIAG_SAMPLE_INDEX_MODULO, SAMPLE_INDEX_MODULO, DriveState
 from .decode import NAN, DecodedLog, LogError, MessageLog
@@ -32,6 +33,7 @@ _SAMPLE_MODULO = SAMPLE_INDEX_MODULO
 _DIAG_MODULO = DIAG_SAMPLE_INDEX_MODULO
 _ACTIVE_WORD = control_word(Command.ENABLE_ACTIVE)
 _ACTIVE_STATE = int(DriveState.ACTIVE)
+_REJECTED_PRESSURE = "PressureFeedback (rejected)"
 
 
 @dataclass
@@ -52,14 +54,22 @@ class LogTrace:
 
 
 def _events(decoded: DecodedLog, names: Iterable[str]) -> Iterator[tuple[int, str, int]]:
-    """(frame, message, row) of the accepted frames of `names`, in log order."""
+    """(frame, message, row) of the accepted frames of `names`, in log order, and the
+    rejected PressureFeedback frames as `_REJECTED_PRESSURE` (they drop a waiting
+    PositionFeedback, as in the link)."""
     iters = [_accepted_iter(decoded.messages[n]) for n in names if n in decoded.messages]
+    iters.append(_rejected_iter(decoded.messages["PressureFeedback"], _REJECTED_PRESSURE))
     return heapq.merge(*iters)
 
 
 def _accepted_iter(m: MessageLog) -> Iterator[tuple[int, str, int]]:
     fr, acc, name = m.columns["frame"], m.columns["accepted"], m.name
     return ((fr[i], name, i) for i in range(len(fr)) if acc[i] == 1.0)
+
+
+def _rejected_iter(m: MessageLog, name: str) -> Iterator[tuple[int, str, int]]:
+    fr, acc = m.columns["frame"], m.columns["accepted"]
+    return ((fr[i], name, i) for i in range(len(fr)) if acc[i] != 1.0)
 
 
 def trace_from_log(
@@ -108,8 +118,7 @@ def trace_from_log(
     counters = {"stale_samples": 0, "lost_samples": 0, "unpaired_frames": 0, "missing_commands": 0,
                 "unmatched_diag_frames": 0}
     warnings: list[str] = []
-    pending = None
-    last_index = None
+    pairer: SamplePairer[int, int] = SamplePairer(_SAMPLE_MODULO)  # the link's pairing, on row numbers
     status_frames = 0
     last_session = None
     active_seen = False
@@ -134,23 +143,15 @@ def trace_from_log(
         if done:
             break
         if name == "PositionFeedback":
-            if pending is not None:
-                counters["unpaired_frames"] += 1
-            pending = i
+            pairer.position(i)
         elif name == "PressureFeedback":
-            p, pending = pending, None
-            if p is None:
-                counters["unpaired_frames"] += 1
+            paired = pairer.pressure(i)
+            if paired is None:
                 continue
+            p = paired.position
             idx = int(pos_i[p])
-            if last_index is not None:
-                delta = (idx - last_index) % _SAMPLE_MODULO
-                if delta == 0 or delta > _SAMPLE_MODULO // 2:
-                    counters["stale_samples"] += 1
-                    continue
-                if running and delta > 1:
-                    counters["lost_samples"] += delta - 1
-            last_index = idx
+            if pairer.advance(idx, count_lost=running) is None:
+                continue  # stale: the drive's re-send
             if not running:
                 if t0_sample_index is not None:
                     if idx != t0_sample_index % _SAMPLE_MODULO:
@@ -185,12 +186,15 @@ def trace_from_log(
             row_of_diag[k % _DIAG_MODULO] = k
             awaiting_command = True
             k += 1
+        elif name == _REJECTED_PRESSURE:
+            pairer.pressure_rejected()  # the sample is not received (link ehs)
         elif name == "DriveStatus":
             status_frames += 1
             session = st["SessionId"][i] if "SessionId" in st else 0
             if not running and session != last_session:
                 # a new session (the drive reset: SampleIndex starts again), as ControllerSession
-                last_session, last_index, pending = session, None, None
+                last_session = session
+                pairer.reset()
             drive_state = st["DriveState"][i]
             valve_actual = st["ValveActual"][i]
             if status_frames > 1 and int(drive_state) == _ACTIVE_STATE:
@@ -241,6 +245,9 @@ def trace_from_log(
                 d["loop_period_us"] = c["LoopPeriod"][i]
                 d["latency_us"] = c["Latency"][i]
                 d["missed_deadlines"] = c["MissedDeadlines"][i]
+    counters["stale_samples"] = pairer.stale_samples
+    counters["lost_samples"] = pairer.lost_samples
+    counters["unpaired_frames"] = pairer.unpaired_frames
     if awaiting_command:  # the log ends between a sample and its command
         k -= 1
         _drop_last_row(cols, k)
