@@ -30,7 +30,7 @@ def _lockstep_step_and_decode(tmp_path, bus: list[str]) -> None:
     try:
         run = subprocess.run([sys.executable, "-m", "ehs_hil", "run", *bus, "--mode", "lockstep", "--link",
                               "canopen", "--scenario", "step", "--controller", "compensated", "--json",
-                              str(tmp_path / "run.json"), "-q"], capture_output=True, text=True, env=env(), cwd=ROOT,
+                              str(tmp_path / "run.json"), "--log", str(tmp_path / "run.log"), "-q"], capture_output=True, text=True, env=env(), cwd=ROOT,
                              timeout=120)
     finally:
         assert stop_process(target) == 0, stderr.read_text()
@@ -55,3 +55,21 @@ def _lockstep_step_and_decode(tmp_path, bus: list[str]) -> None:
     assert "EncoderTPDO1(" in decoded and "Position:" in decoded and "SYNC(" in decoded
     assert "ValveRPDO1(" in decoded and "StatusWord: 15" in decoded  # ACTIVE = 1111
     assert "Heartbeat_node1(" in decoded
+    # `ehs-hil decode` reads the controller's CANopen log with the DBC generated from the
+    # axis file its sidecar names: the same physical values as plain cantools with that DBC
+    csv_path = tmp_path / "run.csv"
+    dec = subprocess.run([sys.executable, "-m", "ehs_hil", "decode", str(tmp_path / "run.log"), "-o", str(csv_path)],
+                         capture_output=True, text=True, env=env(), cwd=ROOT, timeout=120)
+    assert dec.returncode == 0, dec.stderr
+    import can
+    import cantools
+    import csv
+
+    db = cantools.database.load_file(str(dbc))
+    theirs = [db.decode_message(m.arbitration_id, m.data)["Position"] for m in can.LogReader(str(tmp_path / "run.log"))
+              if m.arbitration_id == db.get_message_by_name("EncoderTPDO1").frame_id]
+    with csv_path.open() as fh:
+        ours = [float(r["EncoderTPDO1.Position"]) for r in csv.DictReader(fh) if r["message"] == "EncoderTPDO1"]
+    assert len(ours) == len(theirs) > 400 and ours == pytest.approx(theirs, abs=1e-12)
+    assert max(ours) - min(ours) == pytest.approx(1e-3, rel=0.1)  # the 1 mm step is in it
+

@@ -165,6 +165,9 @@ def _cmd(args: argparse.Namespace) -> int:
     mapped = _decode_mapped(args, out, messages)  # a log of link dbcmap (docs/dbcmap.md)
     if mapped is not None:
         return mapped
+    canopen = _decode_canopen(args, out, messages)  # a log of link canopen (docs/canopen.md)
+    if canopen is not None:
+        return canopen
     from ..progress import Progress
 
     bar = Progress(0, f"decode {Path(args.log).name}", quiet=args.quiet or args.json, keep=False)
@@ -249,6 +252,41 @@ def _decode_mapped(args: argparse.Namespace, out: Path | None, messages) -> int 
         print(log.summary_text())
         if out is not None:
             print(f"wrote {out}: {len(log.rows)} rows (one row per frame, SI quantities of the mapping)")
+    return 0
+
+
+def _decode_canopen(args: argparse.Namespace, out: Path | None, messages) -> int | None:
+    """A log whose sidecar names link canopen: decoded with the DBC generated from the axis
+    file the sidecar names (ehs_hil.logs.canopen_log); None for any other log."""
+    from ..logs.canopen_log import decode_canopen_log, is_canopen
+    from ..logs.sidecar import read_sidecar
+
+    try:
+        side = read_sidecar(args.log)
+    except LogError:
+        return None  # reported by the ordinary path
+    if not is_canopen(side):
+        return None
+    if args.dbc or args.split or args.resample_s is not None or messages or (out and out.suffix.lower() != ".csv"):
+        raise CliError("a log of link canopen is decoded with the DBC generated from its axis file: -o OUT.csv and "
+                       "--json only (no --dbc, --messages, --split, --resample-s or parquet yet)")
+    try:
+        log = decode_canopen_log(args.log, side)
+    except (LogError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    if out is not None:
+        with out.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(log.columns)
+            w.writerows(log.rows)
+    if args.json:
+        doc = log.summary()
+        doc["written"] = [] if out is None else [{"file": str(out), "rows": len(log.rows)}]
+        print(json.dumps(doc, indent=2))
+    elif not args.quiet:
+        print(log.summary_text())
+        if out is not None:
+            print(f"wrote {out}: {len(log.rows)} rows (one row per frame, the generated DBC's signals)")
     return 0
 
 

@@ -308,5 +308,5 @@ def refuse_other_link(path: str | Path) -> None:
     doc = side.doc
     what = f" (mapping {Path(doc['map']).name}, DBC {Path(doc['dbc']).name})" if doc.get("map") and doc.get("dbc") else ""
     raise LogError(f"{path} is a log of link {side.link}{what}, not of our DBC: plot, report and replay read logs of "
-                   f"link ehs only so far (`ehs-hil decode` reads a log of link dbcmap with its mapping)")
+                   f"link ehs only so far (`ehs-hil decode` reads a log of link dbcmap with its mapping and one of link canopen with the DBC generated from its axis file)")
 
