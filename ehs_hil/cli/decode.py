@@ -162,12 +162,9 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError("--split and --resample-s need an output file (-o OUT.csv)")
     if out is not None and out.suffix.lower() == ".parquet":
         require_pyarrow()  # fail before the decoding work
-    mapped = _decode_mapped(args, out, messages)  # a log of link dbcmap (docs/dbcmap.md)
-    if mapped is not None:
-        return mapped
-    canopen = _decode_canopen(args, out, messages)  # a log of link canopen (docs/canopen.md)
-    if canopen is not None:
-        return canopen
+    other = _decode_other_link(args, out, messages)  # links dbcmap, canopen (docs/dbcmap.md, docs/canopen.md)
+    if other is not None:
+        return other
     from ..progress import Progress
 
     bar = Progress(0, f"decode {Path(args.log).name}", quiet=args.quiet or args.json, keep=False)
@@ -218,61 +215,36 @@ def _cmd(args: argparse.Namespace) -> int:
     return 0
 
 
-def _decode_mapped(args: argparse.Namespace, out: Path | None, messages) -> int | None:
-    """A log whose sidecar names link dbcmap: decoded with the mapping (one row per frame,
-    SI columns, ehs_hil.links.dbcmap_log); None for any other log."""
+def _decode_other_link(args: argparse.Namespace, out: Path | None, messages) -> int | None:
+    """A log whose sidecar names link dbcmap (decoded with the mapping it names,
+    ehs_hil.links.dbcmap_log) or link canopen (with the DBC generated from the axis file it
+    names, ehs_hil.logs.canopen_log): one row per frame; None for any other log."""
     from ..links.dbcmap_config import MappingError
-    from ..links.dbcmap_log import COLUMNS, decode_mapped_log, is_mapped
     from ..logs.sidecar import read_sidecar
 
     try:
         side = read_sidecar(args.log)
     except LogError:
         return None  # reported by the ordinary path
-    side = side.doc if side is not None else None  # the mapped-log reader takes the JSON document
-    if not is_mapped(side):
+    link = side.link if side is not None else None
+    if link == "dbcmap":
+        from ..links.dbcmap_log import decode_mapped_log as decode_log_of_link
+
+        how, rows_are = "with the mapping its sidecar names", "SI quantities of the mapping"
+        side_arg = side.doc  # the mapped-log reader takes the JSON document
+    elif link == "canopen":
+        from ..logs.canopen_log import decode_canopen_log as decode_log_of_link
+
+        how, rows_are = "with the DBC generated from its axis file", "the generated DBC's signals"
+        side_arg = side
+    else:
         return None
     if args.dbc or args.split or args.resample_s is not None or messages or (out and out.suffix.lower() != ".csv"):
-        raise CliError("a log of link dbcmap is decoded with the mapping its sidecar names: -o OUT.csv and --json "
-                       "only (no --dbc, --messages, --split, --resample-s or parquet yet)")
+        raise CliError(f"a log of link {link} is decoded {how}: -o OUT.csv and --json only (no --dbc, --messages, "
+                       f"--split, --resample-s or parquet yet)")
     try:
-        log = decode_mapped_log(args.log, side)
-    except (MappingError, OSError) as exc:
-        raise CliError(str(exc)) from None
-    if out is not None:
-        with out.open("w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(COLUMNS)
-            w.writerows(log.rows)
-    if args.json:
-        doc = log.summary()
-        doc["written"] = [] if out is None else [{"file": str(out), "rows": len(log.rows)}]
-        print(json.dumps(doc, indent=2))
-    elif not args.quiet:
-        print(log.summary_text())
-        if out is not None:
-            print(f"wrote {out}: {len(log.rows)} rows (one row per frame, SI quantities of the mapping)")
-    return 0
-
-
-def _decode_canopen(args: argparse.Namespace, out: Path | None, messages) -> int | None:
-    """A log whose sidecar names link canopen: decoded with the DBC generated from the axis
-    file the sidecar names (ehs_hil.logs.canopen_log); None for any other log."""
-    from ..logs.canopen_log import decode_canopen_log, is_canopen
-    from ..logs.sidecar import read_sidecar
-
-    try:
-        side = read_sidecar(args.log)
-    except LogError:
-        return None  # reported by the ordinary path
-    if not is_canopen(side):
-        return None
-    if args.dbc or args.split or args.resample_s is not None or messages or (out and out.suffix.lower() != ".csv"):
-        raise CliError("a log of link canopen is decoded with the DBC generated from its axis file: -o OUT.csv and "
-                       "--json only (no --dbc, --messages, --split, --resample-s or parquet yet)")
-    try:
-        log = decode_canopen_log(args.log, side)
-    except (LogError, OSError) as exc:
+        log = decode_log_of_link(args.log, side_arg)
+    except (MappingError, LogError, OSError) as exc:
         raise CliError(str(exc)) from None
     if out is not None:
         with out.open("w", newline="") as fh:
@@ -286,7 +258,7 @@ def _decode_canopen(args: argparse.Namespace, out: Path | None, messages) -> int
     elif not args.quiet:
         print(log.summary_text())
         if out is not None:
-            print(f"wrote {out}: {len(log.rows)} rows (one row per frame, the generated DBC's signals)")
+            print(f"wrote {out}: {len(log.rows)} rows (one row per frame, {rows_are})")
     return 0
 
 

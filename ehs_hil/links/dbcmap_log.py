@@ -23,15 +23,11 @@ from .dbcmap import mapping_identity
 from .dbcmap_codec import FLAG_BITS, ControllerCodec, DriveCodec
 from .dbcmap_config import MappingError, load_mapping
 
-__all__ = ["MappedLog", "COLUMNS", "decode_mapped_log", "is_mapped"]
+__all__ = ["MappedLog", "COLUMNS", "decode_mapped_log"]
 
 COLUMNS = ("time_s", "timestamp", "message", "frame_id", "direction", "status", "accepted",
            "position_m", "p1_pa", "p2_pa", "ps_pa", "valve_actual_v", "drive_state", "fault_code",
            "valve_command_v", "enable", "hold", "active", "fault_reset")
-
-
-def is_mapped(side: dict | None) -> bool:
-    return bool(side) and side.get("link") == "dbcmap"
 
 
 @dataclass
@@ -43,6 +39,10 @@ class MappedLog:
     by_message: dict[str, dict[str, int]] = field(default_factory=dict)
     unknown_ids: dict[str, int] = field(default_factory=dict)
     duration_s: float = 0.0
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return COLUMNS
 
     def summary(self) -> dict[str, Any]:
         return {"log": str(self.path), "link": "dbcmap", "map": str(self.mapping.path), "frames": self.frames,

@@ -18,13 +18,9 @@ from typing import Any
 from .reader import LogError
 from .sidecar import Sidecar
 
-__all__ = ["CanopenLog", "decode_canopen_log", "is_canopen"]
+__all__ = ["CanopenLog", "decode_canopen_log"]
 
 FIXED_COLUMNS = ("time_s", "id", "message")
-
-
-def is_canopen(side: Sidecar | None) -> bool:
-    return side is not None and side.link == "canopen"
 
 
 @dataclass
