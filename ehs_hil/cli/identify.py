@@ -85,23 +85,19 @@ def _finish(rec, params, plan_lines: list[str], args: argparse.Namespace, source
     return 0
 
 
-def _from_log(args: argparse.Namespace) -> int:
-    from ..identify.session import IdentifySession, feed_log, plan_from_sidecar
-    from ..logs.sidecar import read_sidecar
-    from ..protocol import Codec
-    from ..logs.replay import ReplayError, _limits_from
-    from ..logs.replay import read_log_frames
+def _session_from_log(path: str | Path, dbc: str | None):
+    """ehs_hil.identify.session.session_from_log, its sidecar errors as one CLI line."""
+    from ..identify.session import session_from_log
+    from ..logs.replay import ReplayError
 
-    frames = read_log_frames(args.from_log)
-    side = read_sidecar(args.from_log)
-    if side is None:
-        raise CliError(f"{args.from_log}: no sidecar ({args.from_log}.json): the plan of the run is unknown")
     try:
-        plan, params, mode = plan_from_sidecar(side)
+        return session_from_log(str(path), dbc)
     except ReplayError as exc:
-        raise CliError(f"{args.from_log}: {exc}") from None
-    session = IdentifySession(params, plan, mode, Codec(args.dbc), _limits_from(side.limits))
-    feed_log(frames, session, side.rx_frames_before_start)
+        raise CliError(f"{path}: {exc}") from None
+
+
+def _from_log(args: argparse.Namespace) -> int:
+    session, params, plan, mode = _session_from_log(args.from_log, args.dbc)
     rec = session.controller.recording()
     if rec.aborted or session.fault is not None:
         what = rec.aborted or session.fault.message
@@ -110,51 +106,11 @@ def _from_log(args: argparse.Namespace) -> int:
     return _finish(rec, params, plan.describe(), args, source=Path(args.from_log).name, mode=mode)
 
 
-def _side(side, key: str):
-    """A sidecar field, from its JSON document (dict) or a typed sidecar record."""
-    return side.get(key) if isinstance(side, dict) else getattr(side, key, None)
-
-
-def is_identify_log(path: str | Path) -> bool:
-    """True when the log's sidecar names an identification run (`ehs-hil identify --log`)."""
-    from ..logs.decode import LogError
-    from ..logs.sidecar import read_sidecar
-
-    try:
-        side = read_sidecar(path)
-    except (LogError, OSError):
-        return False
-    sc = _side(side, "scenario") if side is not None else None
-    return isinstance(sc, dict) and sc.get("name") == "identify" and isinstance(sc.get("identify"), dict)
-
-
-def recording_from_log(path: str | Path, dbc: str | None = None):
-    """(recording, start params, plan) of a recorded identification log, its frames fed to
-    a fresh session in log order (what `--from-log` fits; here for `plot` and `report`)."""
-    from ..identify.session import IdentifySession, feed_log, plan_from_sidecar
-    from ..logs.sidecar import read_sidecar
-    from ..protocol import Codec
-    from ..logs.replay import ReplayError, _limits_from
-    from ..logs.replay import read_log_frames
-
-    side = read_sidecar(path)
-    if side is None:
-        raise CliError(f"{path}: no sidecar ({path}.json): the plan of the run is unknown")
-    try:
-        plan, params, mode = plan_from_sidecar(side)
-    except ReplayError as exc:
-        raise CliError(f"{path}: {exc}") from None
-    session = IdentifySession(params, plan, mode, Codec(dbc), _limits_from(_side(side, "limits")))
-    start = _side(side, "rx_frames_before_start")
-    feed_log(read_log_frames(str(path)), session, start if isinstance(start, int) else None)
-    return session.controller.recording(), params, plan
-
-
 def plot_log(path: str | Path, out_png: str | Path | None = None, dbc: str | None = None) -> str:
     """`ehs-hil plot` of an identification log: the experiment traces (one PNG)."""
     from ..identify.plots import plot_traces
 
-    rec, _, _ = recording_from_log(path, dbc)
+    rec = _session_from_log(path, dbc)[0].controller.recording()
     if rec.n < 2:
         raise CliError(f"{path}: the identification log has no samples of the plan")
     out = Path(out_png) if out_png else Path(path).with_suffix(".png")

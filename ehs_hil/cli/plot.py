@@ -25,9 +25,10 @@ def _cmd(args: argparse.Namespace) -> int:
         raise CliError(f"-o {args.out}: the figure is a PNG, use a .png file name")
     if args.json and not args.json.lower().endswith(".json"):
         raise CliError(f"--json {args.json}: use a .json file name")
+    from ..identify.session import is_identify_log
     from . import identify as _identify
 
-    if _identify.is_identify_log(args.log):  # an `ehs-hil identify --log`: its experiment traces
+    if is_identify_log(args.log):  # an `ehs-hil identify --log`: its experiment traces
         png = _identify.plot_log(args.log, args.out, dbc=args.dbc)
         if not args.quiet:
             print(f"wrote {png} (identification run: the experiment traces; the fits: ehs-hil report {args.log})")

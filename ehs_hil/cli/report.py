@@ -28,9 +28,10 @@ def _cmd(args: argparse.Namespace) -> int:
         except ImportError:
             raise CliError("plots need matplotlib: pip install ehs-hil[plot] (or pass --no-plots)") from None
     if args.results:  # `ehs-hil identify --log` logs: the fits' report, one directory each
+        from ..identify.session import is_identify_log
         from . import identify as _identify
 
-        ident = [p for p in args.results if _identify.is_identify_log(p)]
+        ident = [p for p in args.results if is_identify_log(p)]
         if ident:
             if len(ident) != len(args.results):
                 raise CliError("an identification log cannot be compared with runs: report it on its own "

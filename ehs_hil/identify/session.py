@@ -77,6 +77,37 @@ def plan_from_sidecar(side) -> tuple[Plan, SystemParams, str]:
     return plan, _params_from(side.params), str(side.mode or "lockstep")
 
 
+def is_identify_log(path) -> bool:
+    """True when the log's sidecar names an identification run (`ehs-hil identify --log`)."""
+    from ..logs.reader import LogError
+    from ..logs.sidecar import read_sidecar
+
+    try:
+        side = read_sidecar(path)
+    except (LogError, OSError):
+        return False
+    sc = side.scenario if side is not None else None
+    return isinstance(sc, dict) and sc.get("name") == "identify" and isinstance(sc.get("identify"), dict)
+
+
+def session_from_log(path, dbc=None) -> tuple["IdentifySession", SystemParams, Plan, str]:
+    """(session, start parameters, plan, mode) of a recorded identification log: a fresh
+    session fed the log's frames in log order (what `identify --from-log` fits and `plot`
+    draws). LogError for an unreadable log, ReplayError for a missing or foreign sidecar."""
+    from ..logs.replay import ReplayError, _limits_from, read_log_frames
+    from ..logs.sidecar import read_sidecar
+    from ..protocol import Codec
+
+    frames = read_log_frames(path)
+    side = read_sidecar(path)
+    if side is None:
+        raise ReplayError(f"no sidecar ({path}.json): the plan of the run is unknown")
+    plan, params, mode = plan_from_sidecar(side)
+    session = IdentifySession(params, plan, mode, Codec(dbc), _limits_from(side.limits))
+    feed_log(frames, session, side.rx_frames_before_start)
+    return session, params, plan, mode
+
+
 def feed_log(frames: Sequence, session: IdentifySession, start_frame: int | None = None) -> IdentifySession:
     """Feed a recorded log's input frames to `session` (LogFrame-like: timestamp,
     arbitration_id, data, is_extended_id, is_special) in log order; a recorded output the
