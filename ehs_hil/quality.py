@@ -16,6 +16,12 @@ Over the final `window_s` (0.2 s) of the record, i.e. after the move has settled
   the window;
 - diverged: the error in the window exceeds 1.5 times the largest excursion the reference
   asks for (and at least 100 quanta);
+- off setpoint: the setpoint is held through the window (a step after its move), the
+  position is outside the settling band (2 % of the move, at least 4 quanta) over the
+  whole window and not closing in (the error's mean magnitude over the last quarter of the
+  window is not below 0.7 times that over the first quarter): the loop stopped short of
+  the setpoint or walks away from it, which the other checks miss (no oscillation, no
+  saturation, less than the divergence bound);
 - not finite: any NaN or infinite sample (then nothing else is judged and no metric may be
   reported from the trace).
 
@@ -35,7 +41,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .metrics import stick_slip_events, stick_slip_window_s
+from .metrics import SETTLING_BAND, stick_slip_events, stick_slip_window_s
 
 WINDOW_S = 0.2
 LIMIT_CYCLE_PP_QUANTA = 4.0
@@ -48,7 +54,9 @@ DIVERGENCE_MIN_QUANTA = 100.0
 DECAY_RATIO = 0.7  # second half of the window below 0.7x the first half's p-p: ringing that dies out
 DEFAULT_QUANTUM_M = 1e-9  # the wire's position resolution (docs/protocol.md)
 
-PROBLEMS = ("not_finite", "diverged", "limit_cycle", "sustained_saturation")
+APPROACH_RATIO = 0.7  # off setpoint only when the error is not shrinking by this much over the window
+
+PROBLEMS = ("not_finite", "diverged", "limit_cycle", "sustained_saturation", "off_setpoint")
 
 
 @dataclass(frozen=True)
@@ -62,6 +70,7 @@ class QualityReport:
     limit_cycle: bool = False
     sustained_saturation: bool = False
     diverged: bool = False
+    off_setpoint: bool = False
     hunting: bool = False
     window_s: float = WINDOW_S
     window_start_s: float = math.nan
@@ -75,6 +84,8 @@ class QualityReport:
     saturated_fraction: float = math.nan
     max_error_m: float = math.nan
     divergence_limit_m: float = math.nan
+    settling_band_m: float = math.nan
+    final_error_m: float = math.nan
     stop_go_events: int | None = None
     notes: tuple[str, ...] = field(default=())
 
@@ -101,6 +112,9 @@ class QualityReport:
                 parts.append(f"sustained saturation ({100 * self.saturated_fraction:.0f} % of the last {self.window_s:g} s)")
             elif p == "diverged":
                 parts.append(f"diverged (|e| {self.max_error_m:.3g} m)")
+            elif p == "off_setpoint":
+                parts.append(f"off setpoint (error {self.final_error_m:.3g} m at the end, band {self.settling_band_m:.3g} m, "
+                             f"not closing in)")
             else:
                 parts.append(p.replace("_", " "))
         return "; ".join(parts)
@@ -210,6 +224,12 @@ def assess(
     limit_cycle = (pp > pp_limit and swings >= 2 and not decaying) or u_rms > LIMIT_CYCLE_COMMAND_RMS_V
     saturated = sat_frac > SATURATION_FRACTION
     diverged = max_err > div_limit
+    # A held setpoint the position neither reaches nor approaches: not a sound end of a move.
+    band = max(SETTLING_BAND * excursion, LIMIT_CYCLE_PP_QUANTA * q)
+    quarter = max(1, e.size // 4)
+    held = float(np.ptp(rw)) == 0.0 and excursion > 0.0
+    off_setpoint = (held and not diverged and float(np.min(np.abs(e))) > band
+                    and float(np.mean(np.abs(e[-quarter:]))) >= APPROACH_RATIO * float(np.mean(np.abs(e[:quarter]))))
     hunting = (not limit_cycle) and _reversals(xw) >= 2 and float(np.ptp(xw - rw)) <= pp_limit
     stop_go = None
     if ramp_rate_m_per_s:
@@ -217,7 +237,8 @@ def assess(
     notes = ((f"ringing that dies out: p-p {pp_first:.3g} m then {pp_second:.3g} m over the two halves of the "
               f"window (not a limit cycle)",) if pp > pp_limit and swings >= 2 and decaying else ())
     problems = tuple(
-        name for name, flag in (("diverged", diverged), ("limit_cycle", limit_cycle), ("sustained_saturation", saturated)) if flag
+        name for name, flag in (("diverged", diverged), ("limit_cycle", limit_cycle), ("sustained_saturation", saturated),
+                                ("off_setpoint", off_setpoint)) if flag
     )
     return QualityReport(
         ok=not problems,
@@ -226,6 +247,7 @@ def assess(
         limit_cycle=limit_cycle,
         sustained_saturation=saturated,
         diverged=diverged,
+        off_setpoint=off_setpoint,
         hunting=hunting,
         window_s=window_s,
         window_start_s=float(tw[0]),
@@ -238,6 +260,8 @@ def assess(
         saturated_fraction=sat_frac,
         max_error_m=max_err,
         divergence_limit_m=div_limit,
+        settling_band_m=band,
+        final_error_m=float(e[-1]),
         stop_go_events=stop_go,
         notes=notes,
     )

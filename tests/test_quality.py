@@ -373,3 +373,29 @@ def test_ringing_that_dies_out_is_not_a_limit_cycle_but_a_steady_one_is():
     assert dying.ok and not dying.limit_cycle and "ringing" in dying.summary
     steady = assess(t, start * (r + ring), r, u, saturation_v=10.0, quantum_m=1e-9)
     assert steady.limit_cycle and not steady.ok
+
+
+def test_a_step_that_stops_short_or_walks_away_is_off_setpoint():
+    # stopped 10 % short (stiction holding it there): sound in every other sense, not a good end
+    short = _judge(_settled_step() - np.where(T > 0.05, 0.1 * AMP, 0.0))
+    assert not short.ok and short.problems == ("off_setpoint",) and short.off_setpoint
+    assert short.stable  # no oscillation, saturation or divergence: `stable` keeps its meaning
+    assert short.final_error_m == pytest.approx(-0.1 * AMP, rel=1e-6)
+    assert "off setpoint" in short.summary
+    # walking away from the setpoint after reaching it (a friction estimate holding it wrong)
+    away = _judge(_settled_step() - np.where(T > 0.1, 0.5e-3 * (T - 0.1), 0.0))
+    assert away.off_setpoint and not away.diverged
+
+
+def test_a_step_still_closing_in_or_inside_the_band_is_not_off_setpoint():
+    # a slow tail (0.3 s time constant): 13 % off at the window's start, 7 % at its end,
+    # outside the band all along but converging
+    closing = _judge(_settled_step() - np.where(T > 0.05, 0.3 * AMP * np.exp(-(T - 0.05) / 0.3), 0.0))
+    assert closing.final_error_m < -0.05 * AMP
+    assert not closing.off_setpoint and closing.ok
+    # 1 % off and staying: inside the 2 % settling band
+    assert _judge(_settled_step() - np.where(T > 0.05, 0.01 * AMP, 0.0)).ok
+    # a ramp lagging its reference by a constant: a tracking metric, not an unfinished move
+    ref = 1e-5 * T
+    lag = assess(T, ref - 5e-6, ref, np.zeros_like(T), saturation_v=10.0, quantum_m=1e-9, ramp_rate_m_per_s=1e-5)
+    assert not lag.off_setpoint
