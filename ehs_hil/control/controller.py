@@ -437,6 +437,9 @@ class CascadeDesign:
     # k was (the fallback fraction of the cap is used, unchecked); None: not searched (k_max given
     # or outer_gain_margin <= 0)
     outer_gain_verified: bool | None = None
+    # change 19: the fraction of a force change that the velocity observer leaves out while a
+    # coarse encoder's axis is stuck (0: none; stuck_observer_fraction)
+    observer_stuck_fraction: float = 0.0
 
 
 # The command's own recursion (spool lead x delay correction, loop_design.command_recursion_radius)
@@ -547,7 +550,11 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
     h = m * k
     n_i = integral_ratio(params, k)
     ki = h * k * k / n_i if n_i > 0.0 else 0.0
-    return CascadeDesign(T, delay, tau, alpha, eff_delay, kf, pm, k, h, ki, cp.integral_limit_n, wv, q, gamma, verified)
+    cs = 0.0
+    if observer_without_integral(params) and k_max is None and verified:
+        cs = stuck_observer_fraction(params, T, d, kf, k, wv, alpha, gamma)
+    return CascadeDesign(T, delay, tau, alpha, eff_delay, kf, pm, k, h, ki, cp.integral_limit_n, wv, q, gamma, verified,
+                         cs)
 
 
 # change 17: the fraction of the integral's force (added since the reference stopped) that
@@ -561,6 +568,65 @@ def observer_without_integral(params: SystemParams) -> bool:
     """The velocity observer's force input leaves out the integral's force on a coarse
     encoder (q above velocity_reference_quantum_m; docs/controller.md, change 17)."""
     return params.sensors.position_quantum_m > params.controller.velocity_reference_quantum_m
+
+
+import os as _os
+STUCK_SCALE = float(_os.environ.get("STUCK_SCALE", "1"))
+# change 19: the stuck regime holds while the reference has stopped and the readings moved at
+# most STUCK_QUANTA quanta over the last STUCK_WINDOW periods; the fraction's candidates step
+# down by STUCK_FRACTION_STEP
+STUCK_WINDOW = int(_os.environ.get("STUCK_WINDOW", "10"))
+STUCK_QUANTA = float(_os.environ.get("STUCK_QUANTA", "1"))
+STUCK_FRACTION_STEP = 0.8
+OBS_FF = bool(int(_os.environ.get("OBS_FF", "1")))
+OBS_FF_V = float(_os.environ.get("OBS_FF_V", "1e-9"))
+
+
+def stuck_presliding_fraction(params: SystemParams, velocity_rad_per_s: float) -> float:
+    """sigma0 / (sigma0 + m w_v^2): the part of a force change that a stuck axis' presliding
+    spring takes at the velocity observer's bandwidth (the free mass answers a force F at w_v
+    with x = F / (m w_v^2), the stuck mass with F / (m w_v^2 + sigma0))."""
+    s0 = params.friction.sigma0_n_per_m
+    mw2 = params.cylinder.mass_kg * velocity_rad_per_s**2
+    return s0 / (s0 + mw2) if s0 > 0.0 else 0.0
+
+
+@functools.lru_cache(maxsize=256)
+def stuck_observer_fraction(params: SystemParams, T: float, d: float, kf: float, k: float, wv: float, alpha: float,
+                            gamma: float) -> float:
+    """Change 19: the largest c on `c0 * STUCK_FRACTION_STEP^i` (c0 = stuck_presliding_fraction,
+    i < 12) for which the law's stuck regime (observer force input (1 - c)(Fg - c_i Fi),
+    linearised) keeps the designed k stable with the design's gain margin on the robustness set
+    of _stable_k (bristles stuck at sigma0 x1, x2, /2, sliding, modelled spool +-20 %, delay
+    +-delay_error_s); 0 if none does."""
+    from .loop_design import LinearController, LinearPlant, force_constants, stable_outer_gain
+
+    cp, f = params.controller, params.friction
+    if cp.outer_gain_margin <= 0.0:
+        return 0.0
+    m = params.cylinder.mass_kg
+    kq, kh = force_constants(params)
+    tau = params.valve.spool_time_constant_s
+    taus = (tau,) if tau <= 0.0 else (0.8 * tau, 1.2 * tau)
+    e = cp.delay_error_s
+    delays = (d,) if d <= 0.0 else tuple(sorted({max(0.0, d - e), d, min(0.95 * T, d + e)}))
+    frictions = [(s0, f.sigma1_ns_per_m + f.sigma2_ns_per_m) for s0 in (f.sigma0_n_per_m, 2.0 * f.sigma0_n_per_m,
+                                                                        0.5 * f.sigma0_n_per_m)]
+    frictions.append((0.0, f.sigma2_ns_per_m))
+    plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
+    n_i = integral_ratio(params, k)
+    ki = m * k**3 / n_i if n_i > 0.0 else 0.0
+    base = LinearController(T, m, k, kf, ki, wv, tau, alpha, kq, kh, d, gamma,
+                            observer_integral_fraction=OBSERVER_INTEGRAL_FRACTION)
+    c = stuck_presliding_fraction(params, wv)
+    for _ in range(12):
+        if c < 1e-3:
+            break
+        trial = dataclasses.replace(base, observer_stuck_fraction=c)
+        if stable_outer_gain(plants, lambda kk: trial, k, 0.999 * k, cp.outer_gain_margin) > 0.0:
+            return c
+        c *= STUCK_FRACTION_STEP
+    return 0.0
 
 
 def integral_ratio(params: SystemParams, k: float) -> float:
@@ -660,6 +726,16 @@ class _Cascade(_Base):
         self._q = dsg.position_quantum_m
         self._obs_wo_i = self.has_integral and observer_without_integral(params)
         self._i_latched = 0.0
+        # change 19: the stuck regime (observer_stuck_fraction of the force change since the axis
+        # stuck is left out of the observer's input); readings of the last STUCK_WINDOW periods
+        self._stuck_c = STUCK_SCALE * dsg.observer_stuck_fraction if self._obs_wo_i else 0.0
+        self._xs = [0.0] * (STUCK_WINDOW + 1)
+        self._xi = 0
+        self._stuck_f0: float | None = None
+        self._stuck_left = 0.0
+        self._ff_prev = 0.0
+        self._still_band = (STUCK_QUANTA * self._q * (1.0 + 1e-9)
+                            + 6.0 * params.sensors.position_noise_std_m)
         self.integral_n = 0.0
         self._u_prev = 0.0
         # The force estimate of the inner loop (change 15): the band is the pressure sensors'
@@ -698,6 +774,10 @@ class _Cascade(_Base):
         self._lead.reset()
         self.integral_n = 0.0
         self._i_latched = 0.0
+        self._xs = [float(position_m)] * (STUCK_WINDOW + 1)
+        self._xi = 0
+        self._stuck_f0 = None
+        self._ff_prev = 0.0
         self._u_prev = 0.0
         self._f_pred = None
         self._fbias = 0.0
@@ -795,9 +875,16 @@ class _Cascade(_Base):
             # change 17: once the reference has stopped (|vd| k <= q/10, last period's vd) the
             # observer leaves out OBSERVER_INTEGRAL_FRACTION of what the integral has added to
             # the force since
-            if abs(self.prefilter.vd) * self._k > 0.1 * self._q:
+            stopped = abs(self.prefilter.vd) * self._k <= 0.1 * self._q
+            if not stopped:
                 self._i_latched = self.integral_n
-            v = self.velocity.update(x, fg - OBSERVER_INTEGRAL_FRACTION * (self.integral_n - self._i_latched))
+            f_obs = fg - OBSERVER_INTEGRAL_FRACTION * (self.integral_n - self._i_latched)
+            if OBS_FF:
+                f_obs -= self._ff_prev
+            if self._stuck_c > 0.0:
+                # change 19: less of the force change while the axis is stuck
+                f_obs = self._stuck_input(x, f_obs, stopped)
+            v = self.velocity.update(x, f_obs)
         else:
             v = self.velocity.update(x, fg)
         xd, vd, ad = self.prefilter.update(setpoint_m)
@@ -805,6 +892,7 @@ class _Cascade(_Base):
         de1 = v - vd
         e2 = de1 + self._k * e1
         ff_hat = self._friction(v, vd, e1, e2)
+        self._ff_prev = ff_hat
         h, k, m = self._h, self._k, self._m
         fd = -h * e2 + ff_hat + m * (ad - k * de1) + self.integral_n
         jd = self.prefilter.jd
@@ -843,6 +931,33 @@ class _Cascade(_Base):
         )
         self.last_output = out
         return out
+
+    def _stuck_input(self, x: float, f_obs: float, stopped: bool) -> float:
+        """Change 19: the observer's force input in the stuck regime. While the reference has
+        stopped and the readings moved at most STUCK_QUANTA quanta over STUCK_WINDOW periods,
+        the input is `f - c (f - f0)`, f0 the input when the regime began, c the design's
+        observer_stuck_fraction (the part of a force change a stuck axis' presliding spring
+        takes). When the regime ends, the left-out force is handed to the observer's
+        disturbance state (the same prediction, so the switch is bumpless) and the input is
+        f again."""
+        xs, i = self._xs, self._xi
+        j = i + 1 if i < STUCK_WINDOW else 0
+        xs[i] = x
+        self._xi = j
+        f0 = self._stuck_f0
+        if stopped and abs(x - xs[j]) <= self._still_band:
+            if f0 is None:
+                self._stuck_f0 = f_obs
+                self._stuck_left = 0.0
+                return f_obs
+            self._stuck_left = left = self._stuck_c * (f_obs - f0)
+            return f_obs - left
+        if f0 is not None:
+            self._stuck_f0 = None
+            # the observer predicted with f - left last period: the same prediction is f with
+            # the disturbance moved by -left/m
+            self.velocity.d -= self._stuck_left / self._m
+        return f_obs
 
     def _z0(self) -> float:
         return 0.0

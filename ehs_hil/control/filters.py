@@ -290,3 +290,4 @@ class SpoolLead:
     def sent(self, u: float) -> None:
         if not self.ideal:
             self.sp0 = u + (self.sp0 - u) * self._e
+

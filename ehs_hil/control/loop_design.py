@@ -59,6 +59,9 @@ class LinearController:
     # ramps the force on a stuck axis, which the constant-disturbance model reads as velocity
     # (docs/controller.md, change 17)
     observer_integral_fraction: float = 0.0
+    # ... and then this fraction of what is left of the force (change 19: (1 - c)(Fg - c_i Fi);
+    # on a stuck axis the presliding spring takes that part of a force change)
+    observer_stuck_fraction: float = 0.0
 
 
 def force_constants(params) -> tuple[float, float]:
@@ -118,6 +121,8 @@ def loop_matrix(plant: LinearPlant, ctl: LinearController, gain: float = 1.0) ->
     est = X[4:7] + np.outer(lg, x - X[4])
     vnow = est[1]
     f_obs = fg - ctl.observer_integral_fraction * X[7] if ctl.observer_integral_fraction else fg
+    if ctl.observer_stuck_fraction:
+        f_obs = (1.0 - ctl.observer_stuck_fraction) * f_obs
     est_next = phi @ est + np.outer(gam, f_obs / ctl.mass_kg)
     k, mm = ctl.k_per_s, ctl.mass_kg
     h = mm * k
