@@ -953,3 +953,142 @@ def test_coarse_encoder_outer_gain_holds_with_and_without_the_integral_in_the_ob
             assert spectral_radius(plant, ctl, P.controller.outer_gain_margin) < 1.0
     assert AdaptiveLuGreController(p, 1e-3)._obs_wo_i
     assert not AdaptiveLuGreController(P.replace(sensors__position_quantum_m=1e-9), 1e-3)._obs_wo_i
+
+
+# --- change 19: coarse encoders, the observer's friction input and its stuck regime ---------
+
+
+def test_stuck_presliding_fraction_is_the_spring_share_of_a_force_change_at_the_observer_bandwidth():
+    # a force F at w on a free mass moves it F / (m w^2), on a stuck one F / (m w^2 + sigma0):
+    # the observer that models a free mass must leave out sigma0 / (sigma0 + m w^2) of F
+    from ehs_hil.control.controller import stuck_presliding_fraction
+
+    m, w = P.cylinder.mass_kg, 150.0
+    last = 0.0
+    for s0 in (1.2e5, 1e6, 1e7, 1e8):
+        c = stuck_presliding_fraction(P.replace(friction__sigma0_n_per_m=s0), w)
+        assert 0.0 < c < 1.0 and c > last
+        free, stuck = 1.0 / (m * w * w), 1.0 / (m * w * w + s0)
+        assert (1.0 - c) * free == pytest.approx(stuck, rel=1e-12)
+        last = c
+
+
+@pytest.mark.parametrize("sigma0", [1.2e5, 1e7, 1e8])
+def test_stuck_observer_fraction_is_the_largest_grid_value_that_keeps_the_design_stable_with_margin(sigma0):
+    import dataclasses as dc
+
+    from ehs_hil.control.controller import (OBSERVER_INTEGRAL_FRACTION, STUCK_FRACTION_STEP, integral_ratio,
+                                            stuck_presliding_fraction)
+    from ehs_hil.control.loop_design import LinearController, LinearPlant, force_constants, spectral_radius
+
+    p = P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5),
+                  sensors__position_quantum_m=1e-6)
+    d = design_cascade(p, 1e-3)
+    c = d.observer_stuck_fraction
+    c0 = stuck_presliding_fraction(p, d.velocity_rad_per_s)
+    assert 0.0 < c <= c0 + 1e-15
+    kq, kh = force_constants(p)
+    m, f, k = p.cylinder.mass_kg, p.friction, d.k_per_s
+    base = LinearController(1e-3, m, k, d.kf_rad_per_s, m * k**3 / integral_ratio(p, k), d.velocity_rad_per_s,
+                            0.0, 1.0, kq, kh, observer_integral_fraction=OBSERVER_INTEGRAL_FRACTION)
+    plants = [LinearPlant(m, s, f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, 0.0, 0.0)
+              for s in (sigma0, 2.0 * sigma0, 0.5 * sigma0)] + [LinearPlant(m, 0.0, f.sigma2_ns_per_m, kq, kh, 0.0, 0.0)]
+
+    def holds(cc):
+        ctl = dc.replace(base, observer_stuck_fraction=cc)
+        return all(spectral_radius(pl, ctl) < 1.0 and spectral_radius(pl, ctl, P.controller.outer_gain_margin) < 1.0
+                   for pl in plants)
+
+    assert holds(c)
+    if c < c0 * (1.0 - 1e-9):
+        assert not holds(c / STUCK_FRACTION_STEP)  # the grid's next value up fails
+    # no regime at 1 nm and 0.1 um: the design leaves the observer alone
+    for q in (1e-9, 1e-7):
+        assert design_cascade(p.replace(sensors__position_quantum_m=q), 1e-3).observer_stuck_fraction == 0.0
+
+
+def test_handing_the_left_out_force_to_the_disturbance_state_gives_the_same_prediction():
+    # the stuck regime ends by d <- d - left/m and the full force: the observer then predicts
+    # exactly what it would have with the input f - left, so the switch is bumpless
+    import random
+
+    rng = random.Random(3)
+    a, b = VelocityObserver(150.0, 1e-3, 52.0), VelocityObserver(150.0, 1e-3, 52.0)
+    left = 37.0
+    b.d -= left / 52.0
+    for k in range(200):
+        x, f = rng.uniform(-1e-6, 1e-6) + 1e-5 * k * 1e-3, rng.uniform(-500.0, 500.0)
+        assert a.update(x, f - left) == pytest.approx(b.update(x, f), abs=1e-12)
+
+
+def _coarse_stuck_run(controller, n, fg_of_k, x=0.0):
+    """The law held at rest (setpoint = the reading) on a stuck axis whose measured force follows
+    fg_of_k; returns the velocity estimates."""
+    ap, ah = P.cylinder.area_cap_m2, P.cylinder.area_rod_m2
+    p2 = 5e6
+    out = []
+    for k in range(n):
+        p1 = (fg_of_k(k) + ah * p2) / ap
+        out.append(controller.update(Measurement(x, p1, p2), x).velocity_estimate_m_per_s)
+    return out
+
+
+@pytest.mark.parametrize("sigma0", [1e6, 1e8])
+def test_on_a_stuck_coarse_axis_a_force_ramp_reads_as_less_velocity_in_the_stuck_regime(sigma0):
+    # reference stopped, readings not moving: the observer's input leaves out c of the force change
+    # since the regime began, so a ramp of the force (friction cancelling it) reads as (1 - c) of the
+    # velocity it read before; with the readings moving the regime is off
+    p = P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5),
+                  sensors__position_quantum_m=1e-6)
+    with_regime = AdaptiveLuGreController(p, 1e-3)
+    without = AdaptiveLuGreController(p, 1e-3)
+    without._stuck_c = 0.0
+    c = with_regime._stuck_c
+    assert c == with_regime.design.observer_stuck_fraction > 0.0
+    ramp = lambda k: 100.0 + 2000.0 * 1e-3 * k  # noqa: E731  (2 kN/s)
+    va = _coarse_stuck_run(with_regime, 400, ramp)
+    vb = _coarse_stuck_run(without, 400, ramp)
+    assert abs(vb[-1]) > 1e-5
+    assert abs(va[-1]) < (1.0 - c) * abs(vb[-1]) * 1.3
+    assert abs(va[-1]) > (1.0 - c) * abs(vb[-1]) * 0.7
+    assert with_regime._stuck_f0 is not None
+    # a reading that moves more than a quantum over the window ends the regime (bumpless)
+    d_before = with_regime.velocity.d
+    left = with_regime._stuck_left
+    with_regime.update(Measurement(3e-6, 5e6, 5e6), 3e-6)
+    assert with_regime._stuck_f0 is None
+    assert with_regime.velocity.d != d_before and left != 0.0
+
+
+def test_the_coarse_observer_takes_the_friction_feedforward_as_a_known_force_and_finer_encoders_do_not():
+    # with a 1 um encoder the observer's input is Fg minus the law's (last period's) friction
+    # estimate; 1 nm and 0.1 um keep Fg (their updates are those of before, bit for bit)
+    coarse = AdaptiveLuGreController(P.replace(sensors__position_quantum_m=1e-6), 1e-3)
+    assert coarse._obs_ff
+    for q in (1e-9, 1e-7):
+        fine = AdaptiveLuGreController(P.replace(sensors__position_quantum_m=q), 1e-3)
+        assert not fine._obs_ff and fine._stuck_c == 0.0
+    # the observer sees Fg - Ff^: feed a force equal to the feedforward on a ramp and the input
+    # the observer got is (nearly) zero net force
+    seen = []
+
+    class Spy:
+        def __init__(self, obs):
+            self.obs = obs
+
+        def update(self, x, f):
+            seen.append(f)
+            return self.obs.update(x, f)
+
+        def __getattr__(self, name):
+            return getattr(self.obs, name)
+
+    coarse.velocity = Spy(coarse.velocity)
+    ap, ah = P.cylinder.area_cap_m2, P.cylinder.area_rod_m2
+    fprev = 0.0
+    for k in range(300):
+        r = 1e-3 * k * 1e-3
+        out = coarse.update(Measurement(r, (fprev + ah * 5e6) / ap, 5e6), r)
+        fprev = out.friction_estimate_n
+    assert abs(fprev) > 20.0  # the feedforward carries the (presliding) friction of the 1 mm/s ramp
+    assert abs(seen[-1]) < 1e-6 * abs(fprev) + 1e-6

@@ -551,7 +551,7 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
     n_i = integral_ratio(params, k)
     ki = h * k * k / n_i if n_i > 0.0 else 0.0
     cs = 0.0
-    if observer_without_integral(params) and k_max is None and verified:
+    if coarse_velocity_observer(params) and k_max is None and verified:
         cs = stuck_observer_fraction(params, T, d, kf, k, wv, alpha, gamma)
     return CascadeDesign(T, delay, tau, alpha, eff_delay, kf, pm, k, h, ki, cp.integral_limit_n, wv, q, gamma, verified,
                          cs)
@@ -570,16 +570,25 @@ def observer_without_integral(params: SystemParams) -> bool:
     return params.sensors.position_quantum_m > params.controller.velocity_reference_quantum_m
 
 
-import os as _os
-STUCK_SCALE = float(_os.environ.get("STUCK_SCALE", "1"))
-# change 19: the stuck regime holds while the reference has stopped and the readings moved at
-# most STUCK_QUANTA quanta over the last STUCK_WINDOW periods; the fraction's candidates step
-# down by STUCK_FRACTION_STEP
-STUCK_WINDOW = int(_os.environ.get("STUCK_WINDOW", "10"))
-STUCK_QUANTA = float(_os.environ.get("STUCK_QUANTA", "1"))
+# change 19, for encoders whose velocity observer runs at most COARSE_OBSERVER_RATIO of its
+# nominal bandwidth (q >= 25 velocity_reference_quantum_m: 0.25 um; measured: at 0.1 um, 474
+# rad/s, the friction input slowed the 1e8 / 600-900 N 1 mm step 0.036 -> 0.065 s):
+# - the observer's force input is Fg minus the law's friction feedforward;
+# - the stuck regime holds while the reference has stopped and the readings moved at most
+#   STUCK_QUANTA quanta over the last STUCK_WINDOW periods; the candidates of its fraction step
+#   down by STUCK_FRACTION_STEP (stuck_observer_fraction).
+COARSE_OBSERVER_RATIO = 0.2
+STUCK_WINDOW = 10
+STUCK_QUANTA = 1.0
 STUCK_FRACTION_STEP = 0.8
-OBS_FF = bool(int(_os.environ.get("OBS_FF", "1")))
-OBS_FF_V = float(_os.environ.get("OBS_FF_V", "1e-9"))
+
+
+def coarse_velocity_observer(params: SystemParams) -> bool:
+    """Change 19 applies: the encoder is so coarse that the velocity observer runs at most
+    COARSE_OBSERVER_RATIO of velocity_observer_rad_per_s (q >= 0.25 um with the defaults)."""
+    cp = params.controller
+    q = params.sensors.position_quantum_m
+    return q > cp.velocity_reference_quantum_m and math.sqrt(cp.velocity_reference_quantum_m / q) <= COARSE_OBSERVER_RATIO
 
 
 def stuck_presliding_fraction(params: SystemParams, velocity_rad_per_s: float) -> float:
@@ -728,7 +737,8 @@ class _Cascade(_Base):
         self._i_latched = 0.0
         # change 19: the stuck regime (observer_stuck_fraction of the force change since the axis
         # stuck is left out of the observer's input); readings of the last STUCK_WINDOW periods
-        self._stuck_c = STUCK_SCALE * dsg.observer_stuck_fraction if self._obs_wo_i else 0.0
+        self._obs_ff = self._obs_wo_i and coarse_velocity_observer(params)
+        self._stuck_c = dsg.observer_stuck_fraction if self._obs_ff else 0.0
         self._xs = [0.0] * (STUCK_WINDOW + 1)
         self._xi = 0
         self._stuck_f0: float | None = None
@@ -879,7 +889,8 @@ class _Cascade(_Base):
             if not stopped:
                 self._i_latched = self.integral_n
             f_obs = fg - OBSERVER_INTEGRAL_FRACTION * (self.integral_n - self._i_latched)
-            if OBS_FF:
+            if self._obs_ff:
+                # change 19: the friction the law feeds forward (last period's) is a known force
                 f_obs -= self._ff_prev
             if self._stuck_c > 0.0:
                 # change 19: less of the force change while the axis is stuck
