@@ -1092,3 +1092,13 @@ def test_the_coarse_observer_takes_the_friction_feedforward_as_a_known_force_and
         fprev = out.friction_estimate_n
     assert abs(fprev) > 20.0  # the feedforward carries the (presliding) friction of the 1 mm/s ramp
     assert abs(seen[-1]) < 1e-6 * abs(fprev) + 1e-6
+
+
+def test_only_the_compensated_law_feeds_its_friction_model_to_the_coarse_observer():
+    # change 19: the baselines keep Fg (uncompensated has no friction model; static_ff's
+    # sign-switching feedforward is no force model for the observer) but get the stuck regime
+    p = P.replace(sensors__position_quantum_m=1e-6)
+    assert AdaptiveLuGreController(p, 1e-3)._obs_ff
+    for cls in (UncompensatedController, StaticFrictionController):
+        c = cls(p, 1e-3)
+        assert not c._obs_ff and c._stuck_c == c.design.observer_stuck_fraction > 0.0

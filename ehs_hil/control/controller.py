@@ -718,6 +718,10 @@ class _Cascade(_Base):
 
     kind = "cascade"
     has_integral = True
+    # change 19: the law's friction feedforward is a known force for the velocity observer (coarse
+    # encoders); only a law with a dynamic friction model (compensated) -- static_ff's
+    # sign-switching feedforward made its slow ramps worse (measured, docs/controller.md)
+    friction_in_observer = False
 
     def __init__(self, params: SystemParams, period_s: float) -> None:
         self.design = dsg = design_cascade(params, period_s)
@@ -737,8 +741,9 @@ class _Cascade(_Base):
         self._i_latched = 0.0
         # change 19: the stuck regime (observer_stuck_fraction of the force change since the axis
         # stuck is left out of the observer's input); readings of the last STUCK_WINDOW periods
-        self._obs_ff = self._obs_wo_i and coarse_velocity_observer(params)
-        self._stuck_c = dsg.observer_stuck_fraction if self._obs_ff else 0.0
+        coarse = self._obs_wo_i and coarse_velocity_observer(params)
+        self._obs_ff = coarse and self.friction_in_observer
+        self._stuck_c = dsg.observer_stuck_fraction if coarse else 0.0
         self._xs = [0.0] * (STUCK_WINDOW + 1)
         self._xi = 0
         self._stuck_f0: float | None = None
@@ -1024,6 +1029,7 @@ class AdaptiveLuGreController(_Cascade):
 
     kind = "compensated"
     has_integral = True  # the paper's z0 injection (integral gain sigma0 k) -> designed Ki
+    friction_in_observer = True  # change 19
 
     def __new__(cls, params: SystemParams, period_s: float, compensate: bool = True):
         if not compensate and cls is AdaptiveLuGreController:
