@@ -473,7 +473,9 @@ def force_loop_phase_deg(w: float, loop_delay_s: float, lag_s: float) -> float:
 
 def design_cascade(params: SystemParams, period_s: float, command_delay_s: float | None = None,
                    sliding_e2_gain_ratio: float = 0.0, k_max: float | None = None,
-                   margin_break: str = "command", gain_margin: float | None = None) -> CascadeDesign:
+                   margin_break: str = "command", gain_margin: float | None = None,
+                   partial_stick: tuple[float, ...] | None = None, partial_margin: float | None = None,
+                   partial_kf_steps: int = 6, kf_max: float | None = None) -> CascadeDesign:
     """The tuning procedure, run per plant from the parameter file (docs/controller.md).
 
     `sliding_e2_gain_ratio`: extra e2 feedback (units of h) put into the sliding design
@@ -516,6 +518,12 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
         else:
             hi = mid
     kf = min(cp.force_loop_rad_per_s, lo)
+    if kf_max is not None:
+        kf = min(kf, kf_max)  # the real-time re-design keeps the searched inner loop's ceiling
+    if partial_stick is None:
+        partial_stick = ()
+    if partial_margin is None:
+        partial_margin = PARTIAL_STICK_GAIN_MARGIN
     pm = 180.0 + force_loop_phase_deg(kf, eff_delay, lag)
     ratio = cp.outer_bandwidth_ratio if tau <= 0.0 else cp.outer_bandwidth_ratio_spool
     k_cap = min(cp.k_per_s, kf / ratio)
@@ -543,11 +551,60 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
         else:
             k = cp.outer_gain_min_fraction * min(k_cap, kf / ratio)
             verified = False
+        if verified and partial_stick:
+            # change 19: the loop must also be stable with the bristles partly stuck (tangent
+            # stiffness and damping s sigma0, s sigma1: presliding on the way to breakaway); a
+            # slower inner loop is tried (kf x 0.85) and the pair with the largest k kept
+            best_k, best_kf = 0.0, kf
+            kf_i = kf
+            for _ in range(partial_kf_steps + 1):
+                cap_i = min(k_cap, kf_i / ratio)
+                if cap_i <= best_k:
+                    break  # a slower inner loop cannot give a larger k
+                k_i = _stable_k(params, T, d, kf_i, cap_i, wv, alpha, sliding_e2_gain_ratio, gamma,
+                                margin_break, gain_margin, tuple(partial_stick), partial_margin)
+                if k_i > best_k:
+                    best_k, best_kf = k_i, kf_i
+                if k_i >= k * 0.999:
+                    break  # the partial models do not bind here
+                kf_i *= 0.85
+            if best_k > 0.0:
+                k, kf = best_k, best_kf
+            else:
+                verified = False
         pm = 180.0 + force_loop_phase_deg(kf, eff_delay, lag)
     h = m * k
     n_i = integral_ratio(params, k)
     ki = h * k * k / n_i if n_i > 0.0 else 0.0
     return CascadeDesign(T, delay, tau, alpha, eff_delay, kf, pm, k, h, ki, cp.integral_limit_n, wv, q, gamma, verified)
+
+
+# change 19: the partly stuck bristles the outer gain must also be stable on (tangent
+# stiffness s sigma0 and damping s sigma1 + sigma2 for these s; LuGre in presliding, between
+# stuck s = 1 and sliding s = 0), at loop gain PARTIAL_STICK_GAIN_MARGIN
+PARTIAL_STICK_FRACTIONS = (0.3, 0.5, 0.7)
+PARTIAL_STICK_GAIN_MARGIN = 1.0
+# change 19: a ramp is "slow" when it takes longer than this to cross the presliding range
+# Fs / sigma0: the axis then spends the ramp partly stuck, where the slow-ramp design applies
+SLOW_RAMP_PRESLIDING_S = 0.02
+# periods the slow-ramp design is kept after the setpoint last moved as a slow ramp
+SLOW_RAMP_HOLD_PERIODS = 20
+
+
+def design_slow_ramp(params: SystemParams, period_s: float, command_delay_s: float | None = None,
+                     k_max: float | None = None, kf_max: float | None = None) -> CascadeDesign:
+    """The cascade's design for slow ramps (change 19): design_cascade's, then k (and, if that
+    gives a larger k, a slower inner loop kf x 0.85^i) also stable on the partly stuck bristles
+    of PARTIAL_STICK_FRACTIONS. Equal to design_cascade's where those do not bind."""
+    return design_cascade(params, period_s, command_delay_s, k_max=k_max, kf_max=kf_max,
+                          partial_stick=PARTIAL_STICK_FRACTIONS)
+
+
+def slow_ramp_step_m(params: SystemParams, period_s: float) -> float:
+    """The largest setpoint change per period that counts as a slow ramp (change 19): the
+    presliding range Fs / sigma0 crossed in SLOW_RAMP_PRESLIDING_S or more."""
+    f = params.friction
+    return f.static_n / f.sigma0_n_per_m * period_s / SLOW_RAMP_PRESLIDING_S
 
 
 # change 17: the fraction of the integral's force (added since the reference stopped) that
@@ -584,7 +641,8 @@ def integral_ratio(params: SystemParams, k: float) -> float:
 @functools.lru_cache(maxsize=256)
 def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float, wv: float, alpha: float,
               sliding_e2_gain_ratio: float = 0.0, gamma: float | None = None, margin_break: str = "command",
-              gain_margin: float | None = None) -> float:
+              gain_margin: float | None = None, partial_stick: tuple[float, ...] = (),
+              partial_margin: float = 1.0) -> float:
     """The largest k <= k_cap stable on the linearised sampled-data loop (ehs_hil.control.loop_design)
     with gain margin outer_gain_margin, for the robustness set of plant models: bristles
     stuck (sigma0 x1, x2, /2) or sliding, modelled spool +-20 %, modelled delay +-delay_error_s."""
@@ -601,6 +659,8 @@ def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float,
                                                                         0.5 * f.sigma0_n_per_m)]
     frictions.append((0.0, f.sigma2_ns_per_m))
     plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
+    partial = tuple(LinearPlant(m, s * f.sigma0_n_per_m, s * f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, t, dd)
+                    for s in partial_stick for t in taus for dd in delays)
 
     def make(k: float) -> LinearController:
         n_i = integral_ratio(params, k)
@@ -618,7 +678,7 @@ def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float,
         raise ValueError(f"margin_break must be 'command', 'plant' or 'both', got {margin_break!r}")
     gm = cp.outer_gain_margin if gain_margin is None else float(gain_margin)
     return stable_outer_gain(plants, make, k_cap, cp.outer_gain_min_fraction * k_cap, gm,
-                             cp.sliding_damping_min, breaks)
+                             cp.sliding_damping_min, breaks, partial, partial_margin)
 
 
 
@@ -657,6 +717,18 @@ class _Cascade(_Base):
         self._lead = SpoolLead(dsg.spool_tau_s, dsg.lead_ratio, period_s)
         self._delay_s = params.controller.command_delay_s
         self._k_searched = dsg.k_per_s
+        self._kf_searched = dsg.kf_rad_per_s
+        # change 19: a second design for slow ramps (stable on partly stuck bristles); None
+        # where it equals the main one (the law is then the one before, bit for bit)
+        slow = design_slow_ramp(params, period_s)
+        same = slow.k_per_s == dsg.k_per_s and slow.kf_rad_per_s == dsg.kf_rad_per_s
+        self._design_main = dsg
+        self._design_slow = None if same else slow
+        self._slow_step = slow_ramp_step_m(params, period_s)
+        self._slow_on = False
+        self._slow_hold = 0
+        self._sp1: float | None = None
+        self._sp2: float | None = None
         self._q = dsg.position_quantum_m
         self._obs_wo_i = self.has_integral and observer_without_integral(params)
         self._i_latched = 0.0
@@ -701,6 +773,29 @@ class _Cascade(_Base):
         self._u_prev = 0.0
         self._f_pred = None
         self._fbias = 0.0
+        if getattr(self, "_slow_on", False):
+            self._apply_design(self._design_main)
+        self._slow_on = False
+        self._slow_hold = 0
+        self._sp1 = self._sp2 = None
+
+    def _schedule_slow_ramp(self, setpoint_m: float) -> None:
+        """Change 19: the slow-ramp design while the raw setpoint moves as a slow ramp (the
+        same change, within Prefilter.rate_tolerance, in each of the last two periods, at most
+        _slow_step per period), and for SLOW_RAMP_HOLD_PERIODS after; the main design otherwise
+        (steps, rest)."""
+        sp1, sp2 = self._sp1, self._sp2
+        if sp1 is not None and sp2 is not None:
+            d1, d0 = setpoint_m - sp1, sp1 - sp2
+            if d1 != 0.0 and abs(d1 - d0) <= Prefilter.rate_tolerance * abs(d1) and abs(d1) <= self._slow_step:
+                self._slow_hold = SLOW_RAMP_HOLD_PERIODS
+            elif self._slow_hold > 0:
+                self._slow_hold -= 1
+        self._sp2, self._sp1 = sp1, setpoint_m
+        want = self._slow_hold > 0
+        if want != self._slow_on:
+            self._slow_on = want
+            self._apply_design(self._design_slow if want else self._design_main)
 
     def set_command_delay(self, delay_s: float) -> None:
         """Re-run the design for a new transport-delay estimate; states carry over."""
@@ -712,7 +807,15 @@ class _Cascade(_Base):
         # No sampled-data search here: it takes tens of milliseconds and this runs inside the
         # real-time loop. kf follows the new delay (phase-margin rule); k stays at most the
         # value searched for the configured delay.
-        self._apply_design(design_cascade(self.params, self.period_s, delay_s, k_max=self._k_searched))
+        main = design_cascade(self.params, self.period_s, delay_s, k_max=self._k_searched, kf_max=self._kf_searched)
+        self._design_main = main
+        if self._design_slow is not None:
+            if not hasattr(self, "_k_slow_searched"):
+                self._k_slow_searched = self._design_slow.k_per_s
+                self._kf_slow_searched = self._design_slow.kf_rad_per_s
+            self._design_slow = design_cascade(self.params, self.period_s, delay_s, k_max=self._k_slow_searched,
+                                               kf_max=self._kf_slow_searched)
+        self._apply_design(self._design_slow if self._slow_on else main)
 
     @property
     def command_delay_s(self) -> float:
@@ -724,7 +827,10 @@ class _Cascade(_Base):
         d.update(outer_gain_verified=dsg.outer_gain_verified, delay_compensation=dsg.delay_compensation,
                  kf_rad_per_s=dsg.kf_rad_per_s, force_phase_margin_deg=dsg.force_phase_margin_deg,
                  k_per_s=dsg.k_per_s, h_ns_per_m=dsg.h_ns_per_m, ki_n_per_m_s=dsg.ki_n_per_m_s,
-                 spool_lead_gain=self._lead.gain, integral_n=self.integral_n)
+                 spool_lead_gain=self._lead.gain, integral_n=self.integral_n,
+                 slow_ramp_design=self._slow_on,
+                 slow_ramp_k_per_s=None if self._design_slow is None else self._design_slow.k_per_s,
+                 slow_ramp_kf_rad_per_s=None if self._design_slow is None else self._design_slow.kf_rad_per_s)
         return d
 
     # Friction feedforward and its per-period bookkeeping: overridden by the laws.
@@ -791,6 +897,8 @@ class _Cascade(_Base):
         ps = self._ps if meas.ps_pa is None else meas.ps_pa
         fg_meas = self._ap * p1 - self._ah * p2
         fg = self.force_estimate(fg_meas) if self._fband > 0.0 else fg_meas
+        if self._design_slow is not None:
+            self._schedule_slow_ramp(setpoint_m)
         if self._obs_wo_i:
             # change 17: once the reference has stopped (|vd| k <= q/10, last period's vd) the
             # observer leaves out OBSERVER_INTEGRAL_FRACTION of what the integral has added to
@@ -1216,6 +1324,8 @@ def _pid_gains(params: SystemParams, T: float, wv: float, wf: float = 0.0) -> tu
                  for s0 in (f.sigma0_n_per_m, 2.0 * f.sigma0_n_per_m, 0.5 * f.sigma0_n_per_m)]
     frictions.append((0.0, f.sigma2_ns_per_m))
     plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
+    partial = tuple(LinearPlant(m, s * f.sigma0_n_per_m, s * f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, t, dd)
+                    for s in partial_stick for t in taus for dd in delays)
     gm = max(1.0, cp.outer_gain_margin)
 
     def stable(w: float) -> tuple[float, float, float, float] | None:

@@ -173,12 +173,14 @@ def min_damping(plant: LinearPlant, ctl: LinearController, gain: float = 1.0, mi
 
 
 def stable_outer_gain(plants: list[LinearPlant], make_ctl, k_max: float, k_min: float, gain_margin: float,
-                      sliding_damping: float = 0.0, margin_breaks: tuple[str, ...] = ("command",)) -> float:
+                      sliding_damping: float = 0.0, margin_breaks: tuple[str, ...] = ("command",),
+                      partial_plants: tuple[LinearPlant, ...] = (), partial_margin: float = 1.0) -> float:
     """Largest k on the grid k_max * 0.96^i (>= k_min) with every plant stable at loop gain 1
     and at gain_margin under each loop break of `margin_breaks` (LinearController.margin_break),
     and the sliding plants (stiffness 0) damped at least `sliding_damping`; 0 if none is. A grid, not a bisection: stability need not be monotonic
     in k. make_ctl(k) -> LinearController, or a tuple of them (a law with several regimes:
-    every one must pass)."""
+    every one must pass). `partial_plants` (partially stuck bristles, change 19) must be stable
+    at loop gain `partial_margin` (1: at the nominal gain only)."""
     from dataclasses import replace
 
     def margin_ok(p: LinearPlant, c: LinearController) -> bool:
@@ -188,6 +190,8 @@ def stable_outer_gain(plants: list[LinearPlant], make_ctl, k_max: float, k_min: 
         if not all(spectral_radius(p, c, 1.0) < 1.0 for p in plants):
             return False
         if not all(margin_ok(p, c) for p in plants):
+            return False
+        if partial_plants and not all(spectral_radius(p, c, partial_margin) < 1.0 for p in partial_plants):
             return False
         return all(min_damping(p, c) >= sliding_damping for p in plants if p.stiffness_n_per_m == 0.0)
 
