@@ -953,3 +953,124 @@ def test_coarse_encoder_outer_gain_holds_with_and_without_the_integral_in_the_ob
             assert spectral_radius(plant, ctl, P.controller.outer_gain_margin) < 1.0
     assert AdaptiveLuGreController(p, 1e-3)._obs_wo_i
     assert not AdaptiveLuGreController(P.replace(sensors__position_quantum_m=1e-9), 1e-3)._obs_wo_i
+
+
+# --- change 19: the slow-ramp design (partly stuck bristles) -------------------------------
+
+
+def _stiff_spool_params(tau_s=2.5e-3, sigma0=1e8):
+    return P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5),
+                     valve__spool_time_constant_s=tau_s, sensors__position_quantum_m=1e-9,
+                     sensors__pressure_quantum_pa=125.0)
+
+
+def _partial_radius(p, dsg, s):
+    from ehs_hil.control.controller import integral_ratio
+    from ehs_hil.control.loop_design import LinearController, LinearPlant, force_constants, spectral_radius
+
+    kq, kh = force_constants(p)
+    m, f, k = p.cylinder.mass_kg, p.friction, dsg.k_per_s
+    tau = p.valve.spool_time_constant_s
+    c = LinearController(1e-3, m, k, dsg.kf_rad_per_s, m * k**3 / integral_ratio(p, k), dsg.velocity_rad_per_s,
+                         dsg.spool_tau_s, dsg.lead_ratio, kq, kh, p.controller.command_delay_s,
+                         dsg.delay_compensation)
+    return max(spectral_radius(LinearPlant(m, s * f.sigma0_n_per_m, s * f.sigma1_ns_per_m + f.sigma2_ns_per_m,
+                                           kq, kh, t, p.controller.command_delay_s), c)
+               for t in ((tau,) if tau <= 0.0 else (0.8 * tau, tau, 1.2 * tau)))
+
+
+@pytest.mark.parametrize("tau_s", [1e-3, 2.5e-3, 5e-3])
+def test_slow_ramp_design_is_stable_on_partly_stuck_bristles_where_the_main_design_is_not(tau_s):
+    # change 19's cause: LuGre's tangent stiffness and damping on the way to breakaway are
+    # s sigma0, s sigma1 (0 < s < 1); on the stiff seal with a spool lag the main design's loop
+    # has an unstable 150-200 Hz mode there (the robustness set had s = 1 and 0 only), the
+    # slow-ramp design has none, and it is still stable on the main set (stuck, sliding)
+    from ehs_hil.control.controller import PARTIAL_STICK_FRACTIONS, design_slow_ramp
+
+    p = _stiff_spool_params(tau_s)
+    main, slow = design_cascade(p, 1e-3), design_slow_ramp(p, 1e-3)
+    assert max(_partial_radius(p, main, s) for s in (0.4, 0.5, 0.6)) > 1.0
+    for s in PARTIAL_STICK_FRACTIONS + (0.4, 0.6):
+        assert _partial_radius(p, slow, s) < 1.0
+    for s in (1.0, 0.0):
+        assert _partial_radius(p, slow, s) < 1.0
+    assert slow.outer_gain_verified is True
+    assert slow.kf_rad_per_s <= main.kf_rad_per_s
+
+
+def test_slow_ramp_design_equals_the_main_one_where_partial_sticking_is_stable():
+    # on the paper's seal (and every matrix row below 1e8) the partial models do not bind: no
+    # second design, the law is the one before
+    from ehs_hil.control.controller import design_slow_ramp
+
+    for p in (P, _stiff_spool_params(2.5e-3, sigma0=1e6)):
+        a, b = design_cascade(p, 1e-3), design_slow_ramp(p, 1e-3)
+        assert (a.k_per_s, a.kf_rad_per_s) == (b.k_per_s, b.kf_rad_per_s)
+        assert AdaptiveLuGreController(p, 1e-3)._design_slow is None
+
+
+def _drive(ctl, setpoints, x=0.0):
+    flags = []
+    for r in setpoints:
+        ctl.update(Measurement(x, 5e6, 5e6, None), r)
+        flags.append((ctl._slow_on, ctl._k, ctl._kf))
+    return flags
+
+
+@pytest.mark.parametrize("kind", ["compensated", "uncompensated", "static_ff"])
+def test_slow_ramp_schedule_follows_the_setpoint_stream(kind):
+    # the slow-ramp design while the raw setpoint moves as a ramp of at most Fs/sigma0 per
+    # 20 ms, for SLOW_RAMP_HOLD_PERIODS after; a step, a fast ramp and rest keep the main one
+    from ehs_hil.control.controller import SLOW_RAMP_HOLD_PERIODS
+
+    p = _stiff_spool_params(2.5e-3)
+    ctl = make_controller(kind, p, 1e-3)
+    main, slow = ctl._design_main, ctl._design_slow
+    assert slow is not None and slow.k_per_s != main.k_per_s
+    ctl.reset(0.0)
+    # a 1 mm step, then rest: never the slow design
+    assert not any(f[0] for f in _drive(ctl, [1e-3] * 200))
+    # a fast ramp (1 mm/s > 0.225 mm/s on this seal): never
+    ctl.reset(0.0)
+    assert not any(f[0] for f in _drive(ctl, [1e-6 * i for i in range(200)]))
+    # 0.01 mm/s: from the third sample on, with the slow design's gains
+    ctl.reset(0.0)
+    flags = _drive(ctl, [1e-8 * i for i in range(100)])
+    assert not flags[1][0] and all(f[0] for f in flags[2:])
+    assert flags[-1][1:] == (slow.k_per_s, slow.kf_rad_per_s)
+    # the ramp stops: the slow design is kept for the hold, then the main one
+    flags = _drive(ctl, [1e-6] * (SLOW_RAMP_HOLD_PERIODS + 5))
+    assert all(f[0] for f in flags[:SLOW_RAMP_HOLD_PERIODS - 1])
+    assert not flags[-1][0] and flags[-1][1:] == (main.k_per_s, main.kf_rad_per_s)
+    assert ctl.diagnostics()["slow_ramp_k_per_s"] == slow.k_per_s
+    # reset returns to the main design
+    _drive(ctl, [1e-8 * i for i in range(10)])
+    ctl.reset(0.0)
+    assert not ctl._slow_on and ctl._k == main.k_per_s
+
+
+def test_slow_ramp_real_time_redesign_keeps_both_designs_ceilings():
+    # set_command_delay re-designs without a search: neither design's k nor kf may rise above
+    # what its search found (the slow design's lower kf is what makes it stable)
+    p = _stiff_spool_params(1e-3)
+    ctl = make_controller("compensated", p, 1e-3)
+    main, slow = ctl._design_main, ctl._design_slow
+    for d in (0.0, 2e-4, 5e-4, 9e-4):
+        ctl.set_command_delay(d)
+        assert ctl._design_main.k_per_s <= main.k_per_s + 1e-9
+        assert ctl._design_main.kf_rad_per_s <= main.kf_rad_per_s + 1e-9
+        assert ctl._design_slow.k_per_s <= slow.k_per_s + 1e-9
+        assert ctl._design_slow.kf_rad_per_s <= slow.kf_rad_per_s + 1e-9
+
+
+def test_slow_ramp_design_keeps_the_stiff_ramp_moving():
+    # closed loop, in process: 1e8 N/m, 2.5 ms spool, 1 nm / 125 Pa, 0.01 mm/s for 3 s. With
+    # the main design the ramp rode a 150-200 Hz presliding oscillation, ran 40 um ahead and
+    # stuck for seconds (matrix: 13.9 um RMS, 2 stop-go events); now it follows
+    from ehs_hil import scenarios
+    from ehs_hil.simulation import simulate
+
+    r = simulate(scenarios.ramp(1e-5, 3.0), "compensated", _stiff_spool_params(2.5e-3), period_s=1e-3)
+    assert r.metrics["stick_slip_events"] == 0
+    assert r.metrics["rms_tracking_error_m"] < 1e-6
+    assert r.quality["stable"]
