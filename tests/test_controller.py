@@ -1007,6 +1007,11 @@ def test_slow_ramp_design_equals_the_main_one_where_partial_sticking_is_stable()
         a, b = design_cascade(p, 1e-3), design_slow_ramp(p, 1e-3)
         assert (a.k_per_s, a.kf_rad_per_s) == (b.k_per_s, b.kf_rad_per_s)
         assert AdaptiveLuGreController(p, 1e-3)._design_slow is None
+    # coarse encoders (slow velocity observer) keep the main design on slow ramps too
+    stiff = _stiff_spool_params(2.5e-3)
+    assert AdaptiveLuGreController(stiff, 1e-3)._design_slow is not None
+    for q in (1e-7, 1e-6):
+        assert AdaptiveLuGreController(stiff.replace(sensors__position_quantum_m=q), 1e-3)._design_slow is None
 
 
 def _drive(ctl, setpoints, x=0.0):

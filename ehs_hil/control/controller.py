@@ -719,11 +719,15 @@ class _Cascade(_Base):
         self._k_searched = dsg.k_per_s
         self._kf_searched = dsg.kf_rad_per_s
         # change 19: a second design for slow ramps (stable on partly stuck bristles); None
-        # where it equals the main one (the law is then the one before, bit for bit)
-        slow = design_slow_ramp(params, period_s)
-        same = slow.k_per_s == dsg.k_per_s and slow.kf_rad_per_s == dsg.kf_rad_per_s
+        # where it equals the main one (the law is then the one before, bit for bit) and for
+        # encoders coarser than velocity_reference_quantum_m (their slow observer: measured,
+        # the 1 um 0.01 mm/s ramps on 1e8 went from 3 and 12 to 25 and 29 stop-go events)
         self._design_main = dsg
-        self._design_slow = None if same else slow
+        self._design_slow = None
+        if params.sensors.position_quantum_m <= cp.velocity_reference_quantum_m:
+            slow = design_slow_ramp(params, period_s)
+            if slow.k_per_s != dsg.k_per_s or slow.kf_rad_per_s != dsg.kf_rad_per_s:
+                self._design_slow = slow
         self._slow_step = slow_ramp_step_m(params, period_s)
         self._slow_on = False
         self._slow_hold = 0
