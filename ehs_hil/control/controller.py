@@ -1328,8 +1328,6 @@ def _pid_gains(params: SystemParams, T: float, wv: float, wf: float = 0.0) -> tu
                  for s0 in (f.sigma0_n_per_m, 2.0 * f.sigma0_n_per_m, 0.5 * f.sigma0_n_per_m)]
     frictions.append((0.0, f.sigma2_ns_per_m))
     plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
-    partial = tuple(LinearPlant(m, s * f.sigma0_n_per_m, s * f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, t, dd)
-                    for s in partial_stick for t in taus for dd in delays)
     gm = max(1.0, cp.outer_gain_margin)
 
     def stable(w: float) -> tuple[float, float, float, float] | None:
