@@ -582,7 +582,7 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
 # change 19: the partly stuck bristles the outer gain must also be stable on (tangent
 # stiffness s sigma0 and damping s sigma1 + sigma2 for these s; LuGre in presliding, between
 # stuck s = 1 and sliding s = 0), at loop gain PARTIAL_STICK_GAIN_MARGIN
-PARTIAL_STICK_FRACTIONS = (0.3, 0.5, 0.7)
+PARTIAL_STICK_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 PARTIAL_STICK_GAIN_MARGIN = 1.0
 # change 19: a ramp is "slow" when it takes longer than this to cross the presliding range
 # Fs / sigma0: the axis then spends the ramp partly stuck, where the slow-ramp design applies
