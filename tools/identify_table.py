@@ -158,6 +158,13 @@ def identify_one(i: int, seed: int, closed_loop: bool = True, lands: bool = True
     row["sigma2_per_direction"] = [[float(f.sigma2_pos.value), float(f.sigma2_pos.ci95)],
                                    [float(f.sigma2_neg.value), float(f.sigma2_neg.ci95)]]
     row["lands_in_file"] = [ident.valve.null_offset_v, ident.valve.dead_band_v]
+    # what the file carries for the two the table does not judge but the controller is
+    # sensitive to (docs/identify.md, "The closed loop"): sigma1 and the spool lag
+    row["sigma1"] = {"fitted": float(f.sigma1_ns_per_m.value), "ci95": float(f.sigma1_ns_per_m.ci95),
+                     "true": float(tf.sigma1_ns_per_m), "in_file": float(ident.friction.sigma1_ns_per_m),
+                     "note": notes[("friction", "sigma1_ns_per_m")]}
+    row["spool_in_file_s"] = float(ident.valve.spool_time_constant_s)
+    row["mass_in_file_kg"] = float(ident.cylinder.mass_kg)
     row["sigma2_in_file"] = notes[("friction", "sigma2_ns_per_m")].startswith("identified")
     row["negative_direction_factor"] = [float(f.negative_direction_factor.value), float(f.negative_direction_factor.ci95)]
     row["direction_factor_in_file"] = notes[("friction", "negative_direction_factor")].startswith("identified")

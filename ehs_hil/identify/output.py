@@ -23,6 +23,23 @@ MAX_REL_CI = 0.5
 ASYMMETRY_MIN = 0.05
 ASYMMETRY_CI_FACTOR = 2.0
 SECTIONS = ("cylinder", "friction", "valve", "sensors", "controller")
+# An untrusted sigma1 is not left at the start parameters' value when the file carries an
+# identified sigma0 or mass: the paper's 759.3 N s/m with a fitted sigma0 of 9e7 N/m and
+# 87 kg is a bristle damping ratio of 0.004, and the compensator's friction observer then
+# rings (set 1 plant 0 of tools/identify_table.py: no settling, 122 % overshoot, against
+# 33 ms / 0.9 % with the true file; the fit's sigma1 went to its bound 0 there: with stiff
+# bristles the presliding mode, 158 Hz, is far above the fit's 25 Hz filter). Written
+# instead: sigma1 = 2 zeta sqrt(sigma0 m) with this ratio and the file's sigma0 and mass.
+# 0.3, the middle of the random plants' 0.1-0.5: the compensated step with the true file
+# but sigma1 at a fixed ratio of 0.152 / 0.22 / 0.3 / 0.5 passed on 14 / 15 / 16 / 14 of
+# sets 1-3's 40 plants, with the true sigma1 on 15 (docs/identify.md, "The closed loop").
+SIGMA1_DEFAULT_DAMPING_RATIO = 0.3
+# A spool lag is written when its interval is within half its value (or 0.2 ms), or when
+# the interval excludes 0: the default is the ideal valve (0), and the controller designs
+# a different loop for a valve without lag (no spool lead, no +-20 % spool models), which
+# a real lag of 0.48 ms makes fail (set 1 plant 10: the fit's 0.479 +- 0.282 ms was left
+# out, no settling, 15 %; any lag of 0.1-2 ms in the file: 32-34 ms, about 1 %).
+SPOOL_MIN_CI_S = 2e-4
 
 
 def _fmt(value: Any) -> str:
@@ -108,9 +125,13 @@ def identified_params(fit: IdentifyFit, start: SystemParams) -> tuple[SystemPara
     put("valve", "ksv_m3_per_s_a", ksv, "m^3/(s A)", what=f" from the flow gain Ksv*Ka = {_g(gain.value)} m^3/(s V) "
         f"(+ {_g(v.flow_gain_pos.value)}, - {_g(v.flow_gain_neg.value)}) with Ka at its default")
     tau = v.spool_time_constant_s
-    if math.isfinite(tau.ci95) and (tau.ci95 <= max(MAX_REL_CI * tau.value, 2e-4)):
+    tight = math.isfinite(tau.ci95) and tau.ci95 <= max(MAX_REL_CI * tau.value, SPOOL_MIN_CI_S)
+    above_zero = math.isfinite(tau.value) and math.isfinite(tau.ci95) and tau.value > tau.ci95
+    if tight or above_zero:
         values["valve"]["spool_time_constant_s"] = float(tau.value)
-        notes[("valve", "spool_time_constant_s")] = f"identified: {_g(tau.value * 1e3)} +- {_g(tau.ci95 * 1e3)} ms (95 %)"
+        notes[("valve", "spool_time_constant_s")] = (f"identified: {_g(tau.value * 1e3)} +- {_g(tau.ci95 * 1e3)} ms "
+                                                     "(95 %)" + ("" if tight else ", wide but above 0: the ideal "
+                                                                 "valve of the default is further off"))
     else:
         notes[("valve", "spool_time_constant_s")] = (f"default: not identified (the fit gave {_g(tau.value * 1e3)} +- "
                                                      f"{_g(tau.ci95 * 1e3)} ms)")
@@ -123,6 +144,19 @@ def identified_params(fit: IdentifyFit, start: SystemParams) -> tuple[SystemPara
             notes[("valve", key)] = f"identified: {text}, {what}"
         else:
             notes[("valve", key)] = f"default: not identified (the fit gave {text}: 0 within its interval)"
+    # sigma1 not trusted but the bristles' sigma0 or the mass identified: the start
+    # parameters' damping ratio, not their sigma1 (SIGMA1_DEFAULT_DAMPING_RATIO)
+    fr_vals, cyl_vals = values["friction"], values["cylinder"]
+    if "sigma1_ns_per_m" not in fr_vals and ("sigma0_n_per_m" in fr_vals or "mass_kg" in cyl_vals):
+        s0 = fr_vals.get("sigma0_n_per_m", start.friction.sigma0_n_per_m)
+        mk = cyl_vals.get("mass_kg", start.cylinder.mass_kg)
+        s1 = 2.0 * SIGMA1_DEFAULT_DAMPING_RATIO * math.sqrt(s0 * mk)
+        fr_vals["sigma1_ns_per_m"] = float(s1)
+        e = f.sigma1_ns_per_m
+        notes[("friction", "sigma1_ns_per_m")] = (
+            f"default: not identified (the fit gave {_g(e.value)} +- {_g(e.ci95)} N s/m (95 %)); written from the "
+            f"bristle damping ratio {SIGMA1_DEFAULT_DAMPING_RATIO} at this file's sigma0 and mass, "
+            f"2 zeta sqrt(sigma0 m)")
     # Fs >= Fc must hold in the file even when only one of them is trusted
     fr = dataclasses.replace(start.friction, **values["friction"])
     if fr.static_n < fr.coulomb_n:
@@ -153,7 +187,8 @@ def params_toml(fit: IdentifyFit, start: SystemParams, source: str = "") -> str:
     header = [
         "ehs-hil identify: the axis's parameters, fitted" + (f" from {source}" if source else ""),
         f"axis time {fit.axis_time_s:.1f} s, stroke used {lo * 1e3:+.1f} .. {hi * 1e3:+.1f} mm from the start position",
-        "each key: `identified` (fitted, 95 % confidence interval) or `default` (the start parameters' value)",
+        "each key: `identified` (fitted, 95 % confidence interval) or `default` (the start parameters' value; "
+        "sigma1 from a damping ratio where sigma0 or the mass is identified, its comment says)",
         f"valve fit rms residual {fit.valve.rms_residual_m3:.3g} m^3 per window; friction fit rms residual "
         f"{fit.friction.rms_residual_n:.3g} N",
     ] + [f"warning: {w}" for w in fit.warnings]
@@ -204,7 +239,8 @@ def report_markdown(fit: IdentifyFit, start: SystemParams, plan_lines: list[str]
         note = "" if key is None else notes.get(key, "")
         where = "-" if key is None else ("identified" if note.startswith("identified") else
                                          "default (symmetric)" if note.startswith("default: symmetric") else
-                                         "default (not trusted)")
+                                         f"default (damping ratio {SIGMA1_DEFAULT_DAMPING_RATIO})"
+                                         if "bristle damping ratio" in note else "default (not trusted)")
         if name == "transport delay" and v.delay_fixed:
             out.append(f"| {name} | 0 | fixed: lock step | {unit} | - |" + (" - | - |" if truth else ""))
             continue
