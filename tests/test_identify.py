@@ -497,3 +497,61 @@ def test_the_breakaway_ramps_give_fs_per_direction_on_a_known_plant():
     assert f.static_n.value == pytest.approx(fs, rel=0.03)
     assert f.negative_direction_factor.value == pytest.approx(k, rel=0.03)
     assert f.coulomb_n.value == pytest.approx(LOW_VS.friction.coulomb_n, rel=0.03)
+
+
+# --- what the file writes where a fit is not trusted (docs/identify.md, "The closed loop") --
+
+def _with(fit, friction=None, valve=None):
+    import dataclasses
+
+    return dataclasses.replace(fit, friction=dataclasses.replace(fit.friction, **(friction or {})),
+                               valve=dataclasses.replace(fit.valve, **(valve or {})))
+
+
+def test_an_untrusted_sigma1_is_written_from_the_damping_ratio_at_the_files_sigma0_and_mass(short_fit):
+    from ehs_hil.identify.fit import Estimate
+    from ehs_hil.identify.output import SIGMA1_DEFAULT_DAMPING_RATIO, identified_params
+
+    _, fit = short_fit
+    start = SystemParams()
+    # set 1 plant 0's fit: sigma1 at its bound 0 with a wide interval, sigma0 and mass trusted
+    bad = _with(fit, friction={"sigma1_ns_per_m": Estimate(1.9e-5, 0.55), "sigma0_n_per_m": Estimate(8.8e7, 1.2e7),
+                               "mass_kg": Estimate(87.0, 2.0)})
+    params, notes, _ = identified_params(bad, start)
+    want = 2.0 * SIGMA1_DEFAULT_DAMPING_RATIO * math.sqrt(8.8e7 * 87.0)
+    assert params.friction.sigma1_ns_per_m == pytest.approx(want)
+    assert params.friction.sigma1_ns_per_m > 20 * start.friction.sigma1_ns_per_m  # not the paper's 759.3
+    note = notes[("friction", "sigma1_ns_per_m")]
+    assert note.startswith("default: not identified") and "damping ratio" in note
+    text = params_toml(bad, start)
+    assert load_params_text(text).friction.sigma1_ns_per_m == pytest.approx(want)
+    # an untrusted mass: the start mass goes into the ratio
+    bad_m = _with(bad, friction={"mass_kg": Estimate(87.0, 50.0)})
+    p2, _, _ = identified_params(bad_m, start)
+    assert p2.cylinder.mass_kg == start.cylinder.mass_kg
+    assert p2.friction.sigma1_ns_per_m == pytest.approx(2 * SIGMA1_DEFAULT_DAMPING_RATIO * math.sqrt(8.8e7 * 52.0))
+    # nothing about the bristles or the mass trusted: the start parameters' sigma1 stands
+    none = _with(bad, friction={"sigma0_n_per_m": Estimate(8.8e7, 9e7), "mass_kg": Estimate(87.0, 50.0)})
+    p3, _, _ = identified_params(none, start)
+    assert p3.friction.sigma1_ns_per_m == start.friction.sigma1_ns_per_m
+    # a trusted sigma1 is written as fitted
+    good = _with(bad, friction={"sigma1_ns_per_m": Estimate(6.0e4, 1e3)})
+    p4, n4, _ = identified_params(good, start)
+    assert p4.friction.sigma1_ns_per_m == pytest.approx(6.0e4) and n4[("friction", "sigma1_ns_per_m")].startswith("identified")
+
+
+@pytest.mark.parametrize("tau, ci, written", [(0.479e-3, 0.282e-3, True),   # set 1 plant 10: wide, above 0
+                                               (2.0e-3, 0.17e-3, True),     # tight
+                                               (0.1e-3, 0.3e-3, False),     # wide, 0 within it: ideal valve
+                                               (1.0e-3, 1.5e-3, False)])    # wide and 0 within it
+def test_a_spool_lag_whose_interval_excludes_zero_is_written(short_fit, tau, ci, written):
+    from ehs_hil.identify.fit import Estimate
+    from ehs_hil.identify.output import identified_params
+
+    _, fit = short_fit
+    params, notes, _ = identified_params(_with(fit, valve={"spool_time_constant_s": Estimate(tau, ci)}), SystemParams())
+    note = notes[("valve", "spool_time_constant_s")]
+    if written:
+        assert params.valve.spool_time_constant_s == pytest.approx(tau) and note.startswith("identified")
+    else:
+        assert params.valve.spool_time_constant_s == 0.0 and note.startswith("default")

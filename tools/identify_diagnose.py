@@ -5,6 +5,8 @@
     python3 tools/identify_diagnose.py --only 12 15 --speed-feedback 3  # the loop's speed feedback x3
     python3 tools/identify_diagnose.py --only 4 --timing                # the sequencer's CPU time per sample
     python3 tools/identify_diagnose.py --plants 10 --seed 2 --breakaways [--segment-max-s 1.2]
+    python3 tools/identify_diagnose.py --seed 1 --only 0 10 --swap     # which key of the file fails the step
+    python3 tools/identify_diagnose.py --seed 1 --only 10 --vary valve.spool_time_constant_s 0 1e-4 5e-4
 
 For each random plant of tools/random_plants.py it plays the default plan in process (as
 tools/identify_table.py does) and reports, without fitting:
@@ -15,6 +17,12 @@ tools/identify_table.py does) and reports, without fitting:
   does), as fit.py computes it and with the relaxation's |v| debiased for the position
   noise (sqrt(v^2 - sigma_v^2), sigma_v from the first hold), and with sigma2 x 0.7.
 --timing: thread CPU time of ExperimentSequencer.update per sample (p50, p99, p99.9, max, us).
+--swap: identify the plant (as tools/identify_table.py does), then the compensated 1 mm step
+  on the true plant with the identified file, the true file, and for every key in which
+  the two differ, the identified file with that one key from the true file and the true
+  file with that one key from the identified file: which difference makes the controller
+  fail (docs/identify.md, "The closed loop"). `--vary SECTION.KEY V [V ...]`: the step
+  with the identified and the true file, that key set to each value.
 --breakaways: in the Stribeck grid (the table's plants, with valve lands), the number of
   breakaways (10 ms speed from below 0.1 vs to above 0.5 vs), the time at 0.2-2 vs (the
   dip) and the time stuck (below 0.05 vs): what the whole-run fit has to read Fs and vs
@@ -157,6 +165,57 @@ def breakaways(i: int, seed: int, segment_max_s: float | None) -> dict:
             "axis_time_s": rec.n * T}
 
 
+def _identified_file(i: int, seed: int):
+    import identify_table as IT
+
+    from ehs_hil.identify.fit import fit_identification
+    from ehs_hil.identify.output import identified_params
+
+    truth, start = random_plant(seed, i, lands=True), SystemParams()
+    rec = run_in_process(truth, start, build_plan(), plant=IT.make_plant(truth))
+    ident, notes, _ = identified_params(fit_identification(rec, start, delay_s=0.0), start)
+    return truth, ident, notes
+
+
+def _step(params, truth) -> dict:
+    import identify_table as IT
+
+    cl = IT.closed_loop_step(params, truth)
+    limit = 0.08 if truth.valve.spool_time_constant_s > 2.5e-3 else 0.04
+    st = cl["settling_time_s"]
+    return {"settling_ms": None if st is None or not math.isfinite(st) else round(st * 1e3, 1),
+            "overshoot_pct": None if cl["overshoot_pct"] is None else round(float(cl["overshoot_pct"]), 2),
+            "ok": IT._step_ok(cl, limit)}
+
+
+def swap(i: int, seed: int) -> dict:
+    from ehs_hil.physics.params import params_from_dict
+
+    truth, ident, notes = _identified_file(i, seed)
+    di, dt = ident.to_dict(), truth.to_dict()
+    rows = []
+    for sec in di:
+        for key in di[sec]:
+            if di[sec][key] == dt[sec][key]:
+                continue
+            rows.append({"key": f"{sec}.{key}", "identified": di[sec][key], "true": dt[sec][key],
+                         "note": notes.get((sec, key), ""),
+                         "identified_with_true_key": _step(params_from_dict({sec: {key: dt[sec][key]}}, base=ident), truth),
+                         "true_with_identified_key": _step(params_from_dict({sec: {key: di[sec][key]}}, base=truth), truth)})
+    return {"plant": i, "seed": seed, "identified_file": _step(ident, truth), "true_file": _step(truth, truth),
+            "swaps": rows}
+
+
+def vary(i: int, seed: int, name: str, values: list[float]) -> dict:
+    from ehs_hil.physics.params import params_from_dict
+
+    sec, key = name.split(".", 1)
+    truth, ident, _ = _identified_file(i, seed)
+    return {"plant": i, "seed": seed, "key": name, "rows": [
+        {"value": v, "identified_file": _step(params_from_dict({sec: {key: v}}, base=ident), truth),
+         "true_file": _step(params_from_dict({sec: {key: v}}, base=truth), truth)} for v in values]}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plants", type=int, default=20)
@@ -169,13 +228,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timing", action="store_true", help="the sequencer's CPU time per sample instead")
     ap.add_argument("--breakaways", action="store_true", help="breakaways and time in the Stribeck dip instead")
     ap.add_argument("--segment-max-s", type=float, default=None, help="with --breakaways: the plan's segment_max_s")
+    ap.add_argument("--swap", action="store_true", help="the step with the identified file, one key swapped at a time")
+    ap.add_argument("--vary", nargs="+", metavar="ARG", help="SECTION.KEY V [V ...]: the step with that key at each value")
     args = ap.parse_args(argv)
     if args.speed_feedback is not None:
         S.LOOP_KV = args.speed_feedback  # a diagnostic knob: the module constant, for this process only
     if args.accel_damping is not None:
         S.ACCEL_DAMPING = args.accel_damping  # the same, for the acceleration feedback
     for i in (args.only if args.only else range(args.plants)):
-        if args.breakaways:
+        if args.swap:
+            row = swap(i, args.seed)
+        elif args.vary:
+            row = vary(i, args.seed, args.vary[0], [float(v) for v in args.vary[1:]])
+        elif args.breakaways:
             row = breakaways(i, args.seed, args.segment_max_s)
         else:
             row = timing(i, args.seed) if args.timing else diagnose(i, args.seed)
