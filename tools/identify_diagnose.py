@@ -7,6 +7,7 @@
     python3 tools/identify_diagnose.py --plants 10 --seed 2 --breakaways [--segment-max-s 1.2]
     python3 tools/identify_diagnose.py --seed 1 --only 0 10 --swap     # which key of the file fails the step
     python3 tools/identify_diagnose.py --seed 1 --only 10 --vary valve.spool_time_constant_s 0 1e-4 5e-4
+    python3 tools/identify_diagnose.py --plants 20 --seed 1 --sigma1-ratio 0.152 0.22 0.3 0.5
 
 For each random plant of tools/random_plants.py it plays the default plan in process (as
 tools/identify_table.py does) and reports, without fitting:
@@ -23,6 +24,9 @@ tools/identify_table.py does) and reports, without fitting:
   file with that one key from the identified file: which difference makes the controller
   fail (docs/identify.md, "The closed loop"). `--vary SECTION.KEY V [V ...]`: the step
   with the identified and the true file, that key set to each value.
+--sigma1-ratio Z [Z ...]: no identification; the step with the true file and with the true file
+  but sigma1 = 2 Z sqrt(sigma0 m) for each Z (what an untrusted sigma1 is written as:
+  ehs_hil.identify.output.SIGMA1_DEFAULT_DAMPING_RATIO), and the count that pass.
 --breakaways: in the Stribeck grid (the table's plants, with valve lands), the number of
   breakaways (10 ms speed from below 0.1 vs to above 0.5 vs), the time at 0.2-2 vs (the
   dip) and the time stuck (below 0.05 vs): what the whole-run fit has to read Fs and vs
@@ -216,6 +220,19 @@ def vary(i: int, seed: int, name: str, values: list[float]) -> dict:
          "true_file": _step(params_from_dict({sec: {key: v}}, base=truth), truth)} for v in values]}
 
 
+def sigma1_ratio(i: int, seed: int, ratios: list[float]) -> dict:
+    from ehs_hil.physics.params import params_from_dict
+
+    truth = random_plant(seed, i, lands=True)
+    f, m = truth.friction, truth.cylinder.mass_kg
+    row = {"plant": i, "seed": seed, "true_ratio": f.sigma1_ns_per_m / (2 * math.sqrt(f.sigma0_n_per_m * m)),
+           "true_file": _step(truth, truth)}
+    for z in ratios:
+        p = params_from_dict({"friction": {"sigma1_ns_per_m": 2 * z * math.sqrt(f.sigma0_n_per_m * m)}}, base=truth)
+        row[f"ratio_{z:g}"] = _step(p, truth)
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plants", type=int, default=20)
@@ -228,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timing", action="store_true", help="the sequencer's CPU time per sample instead")
     ap.add_argument("--breakaways", action="store_true", help="breakaways and time in the Stribeck dip instead")
     ap.add_argument("--segment-max-s", type=float, default=None, help="with --breakaways: the plan's segment_max_s")
+    ap.add_argument("--sigma1-ratio", type=float, nargs="+", metavar="Z",
+                    help="the step with the true file, sigma1 at these bristle damping ratios")
     ap.add_argument("--swap", action="store_true", help="the step with the identified file, one key swapped at a time")
     ap.add_argument("--vary", nargs="+", metavar="ARG", help="SECTION.KEY V [V ...]: the step with that key at each value")
     args = ap.parse_args(argv)
@@ -235,7 +254,15 @@ def main(argv: list[str] | None = None) -> int:
         S.LOOP_KV = args.speed_feedback  # a diagnostic knob: the module constant, for this process only
     if args.accel_damping is not None:
         S.ACCEL_DAMPING = args.accel_damping  # the same, for the acceleration feedback
+    counts: dict[str, int] = {}
     for i in (args.only if args.only else range(args.plants)):
+        if args.sigma1_ratio:
+            row = sigma1_ratio(i, args.seed, args.sigma1_ratio)
+            for k, v in row.items():
+                if isinstance(v, dict):
+                    counts[k] = counts.get(k, 0) + bool(v["ok"])
+            print(json.dumps(row), flush=True)
+            continue
         if args.swap:
             row = swap(i, args.seed)
         elif args.vary:
@@ -245,6 +272,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             row = timing(i, args.seed) if args.timing else diagnose(i, args.seed)
         print(json.dumps(row), flush=True)
+    if counts:
+        print(json.dumps({"passed": counts}), flush=True)
     return 0
 
 
