@@ -8,6 +8,7 @@
     python3 tools/identify_diagnose.py --seed 1 --only 0 10 --swap     # which key of the file fails the step
     python3 tools/identify_diagnose.py --seed 1 --only 10 --vary valve.spool_time_constant_s 0 1e-4 5e-4
     python3 tools/identify_diagnose.py --plants 20 --seed 1 --sigma1-ratio 0.152 0.22 0.3 0.5
+    python3 tools/identify_diagnose.py --seed 1 --only 1 3 5 --true-only --vary sensors.position_quantum_m 0
 
 For each random plant of tools/random_plants.py it plays the default plan in process (as
 tools/identify_table.py does) and reports, without fitting:
@@ -210,14 +211,22 @@ def swap(i: int, seed: int) -> dict:
             "swaps": rows}
 
 
-def vary(i: int, seed: int, name: str, values: list[float]) -> dict:
+def vary(i: int, seed: int, name: str, values: list[float], true_only: bool = False) -> dict:
     from ehs_hil.physics.params import params_from_dict
 
     sec, key = name.split(".", 1)
-    truth, ident, _ = _identified_file(i, seed)
-    return {"plant": i, "seed": seed, "key": name, "rows": [
-        {"value": v, "identified_file": _step(params_from_dict({sec: {key: v}}, base=ident), truth),
-         "true_file": _step(params_from_dict({sec: {key: v}}, base=truth), truth)} for v in values]}
+    if true_only:
+        truth, ident = random_plant(seed, i, lands=True), None
+    else:
+        truth, ident, _ = _identified_file(i, seed)
+    row = {"plant": i, "seed": seed, "key": name, "true_value": getattr(getattr(truth, sec), key),
+           "true_file": _step(truth, truth)}
+    for v in values:
+        r = {"true_file": _step(params_from_dict({sec: {key: v}}, base=truth), truth)}
+        if ident is not None:
+            r["identified_file"] = _step(params_from_dict({sec: {key: v}}, base=ident), truth)
+        row[f"value_{v:g}"] = r
+    return row
 
 
 def sigma1_ratio(i: int, seed: int, ratios: list[float]) -> dict:
@@ -247,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--segment-max-s", type=float, default=None, help="with --breakaways: the plan's segment_max_s")
     ap.add_argument("--sigma1-ratio", type=float, nargs="+", metavar="Z",
                     help="the step with the true file, sigma1 at these bristle damping ratios")
+    ap.add_argument("--true-only", action="store_true", help="with --vary: the true file only (no identification)")
     ap.add_argument("--swap", action="store_true", help="the step with the identified file, one key swapped at a time")
     ap.add_argument("--vary", nargs="+", metavar="ARG", help="SECTION.KEY V [V ...]: the step with that key at each value")
     args = ap.parse_args(argv)
@@ -266,7 +276,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.swap:
             row = swap(i, args.seed)
         elif args.vary:
-            row = vary(i, args.seed, args.vary[0], [float(v) for v in args.vary[1:]])
+            row = vary(i, args.seed, args.vary[0], [float(v) for v in args.vary[1:]], args.true_only)
+            for k, v in row.items():
+                if k.startswith("value_") or k == "true_file":
+                    for col, res in ({"true_file": v} if k == "true_file" else v).items():
+                        counts[f"{k}/{col}"] = counts.get(f"{k}/{col}", 0) + bool(res["ok"])
         elif args.breakaways:
             row = breakaways(i, args.seed, args.segment_max_s)
         else:
