@@ -555,3 +555,16 @@ def test_a_spool_lag_whose_interval_excludes_zero_is_written(short_fit, tau, ci,
         assert params.valve.spool_time_constant_s == pytest.approx(tau) and note.startswith("identified")
     else:
         assert params.valve.spool_time_constant_s == 0.0 and note.startswith("default")
+
+
+def test_a_sigma1_at_its_bound_is_not_trusted_however_narrow_its_interval(short_fit):
+    from ehs_hil.identify.fit import Estimate
+    from ehs_hil.identify.output import SIGMA1_DEFAULT_DAMPING_RATIO, identified_params
+
+    _, fit = short_fit
+    # set 3 plant 6's fit: sigma1 0.01 +- 0.0034 N s/m (a damping ratio of 6e-8)
+    bad = _with(fit, friction={"sigma1_ns_per_m": Estimate(0.01, 0.0034), "sigma0_n_per_m": Estimate(2.5e7, 1e5),
+                               "mass_kg": Estimate(90.0, 0.5)})
+    params, notes, _ = identified_params(bad, SystemParams())
+    assert params.friction.sigma1_ns_per_m == pytest.approx(2 * SIGMA1_DEFAULT_DAMPING_RATIO * math.sqrt(2.5e7 * 90.0))
+    assert notes[("friction", "sigma1_ns_per_m")].startswith("default: not identified")

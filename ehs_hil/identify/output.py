@@ -34,6 +34,11 @@ SECTIONS = ("cylinder", "friction", "valve", "sensors", "controller")
 # but sigma1 at a fixed ratio of 0.152 / 0.22 / 0.3 / 0.5 passed on 14 / 15 / 16 / 14 of
 # sets 1-3's 40 plants, with the true sigma1 on 15 (docs/identify.md, "The closed loop").
 SIGMA1_DEFAULT_DAMPING_RATIO = 0.3
+# A fitted sigma1 whose damping ratio (with the fitted sigma0 and mass) is below this is
+# a fit at its bound 0, whatever its interval: set 3 plant 6 got 0.01 +- 0.0034 N s/m
+# (ratio 6e-8, true 0.26) and kept it as "identified"; every other plant of sets 1-3 fitted
+# a ratio of 0.06 or more
+SIGMA1_MIN_DAMPING_RATIO = 0.01
 # A spool lag is written when its interval is within half its value (or 0.2 ms), or when
 # the interval excludes 0: the default is the ideal valve (0), and the controller designs
 # a different loop for a valve without lag (no spool lead, no +-20 % spool models), which
@@ -107,7 +112,13 @@ def identified_params(fit: IdentifyFit, start: SystemParams) -> tuple[SystemPara
     put("friction", "sigma2_ns_per_m", f.sigma2_ns_per_m, "N s/m",
         what=" (the slope of the steady sliding above 3 vs)" if f.sigma2_from_steady else " (the joint LuGre fit)")
     put("friction", "sigma0_n_per_m", f.sigma0_n_per_m, "N/m")
-    put("friction", "sigma1_ns_per_m", f.sigma1_ns_per_m, "N s/m")
+    s1_ratio = f.sigma1_ns_per_m.value / (2.0 * math.sqrt(max(f.sigma0_n_per_m.value * f.mass_kg.value, 1e-300)))
+    if s1_ratio >= SIGMA1_MIN_DAMPING_RATIO:
+        put("friction", "sigma1_ns_per_m", f.sigma1_ns_per_m, "N s/m")
+    else:
+        e = f.sigma1_ns_per_m
+        notes[("friction", "sigma1_ns_per_m")] = (f"default: not identified (the fit gave {_g(e.value)} +- {_g(e.ci95)} "
+                                                   f"N s/m (95 %), a damping ratio of {_g(s1_ratio)}: its bound 0)")
     # per direction: written only when the data show an asymmetry (the 95 % interval
     # excludes 1 and the factor differs from 1 by more than ASYMMETRY_MIN); else symmetric
     kn = f.negative_direction_factor
