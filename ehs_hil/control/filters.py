@@ -66,7 +66,7 @@ class Prefilter:
 
     __slots__ = ("_ad", "_bd", "_a_last", "_gain", "_order", "_state", "xd", "vd", "ad", "jd",
                  "_p", "_dt", "_amax", "_c", "_cache", "_p_now", "_last_sp", "_rate_ff", "_sp1",
-                 "_sp2", "_fresh", "_jmax", "_cj")
+                 "_sp2", "_fresh", "_jmax", "_cj", "ramp")
 
     rate_tolerance = 0.25  # |step_k - step_k-1| <= this * |step_k|: a ramp
 
@@ -135,6 +135,7 @@ class Prefilter:
         self._last_sp = float(position_m)
         self._sp1 = self._sp2 = float(position_m)
         self._fresh = 2  # periods before the setpoint history is the caller's
+        self.ramp = False  # the last update's setpoint was a ramp (the rate feedforward applied)
         if self._p_now != self._p:
             self._set_pole(self._p)
 
@@ -159,6 +160,7 @@ class Prefilter:
             if p != self._p_now:
                 self._set_pole(p)
         r = setpoint_m
+        self.ramp = False
         if self._rate_ff:
             if self._fresh > 0:
                 self._fresh -= 1
@@ -169,6 +171,7 @@ class Prefilter:
                     # lead, so xd is on the ramp at the samples (n/p alone left xd T s / 2
                     # ahead: 5 nm at 0.01 mm/s, which a tuned PID beat by lagging its xd).
                     r = setpoint_m + (self._order / self._p_now - 0.5 * self._dt) * d1 / self._dt
+                    self.ramp = True
             self._sp2, self._sp1 = self._sp1, setpoint_m
         st = self._state
         new = [sum(a * x for a, x in zip(row, st)) + b * r for row, b in zip(self._ad, self._bd)]
