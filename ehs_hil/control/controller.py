@@ -556,20 +556,21 @@ def design_cascade(params: SystemParams, period_s: float, command_delay_s: float
 # plant worse (docs/controller.md, change 17).
 OBSERVER_INTEGRAL_FRACTION = 0.5
 
-# Change 19 (docs/controller.md): while the raw setpoint is a ramp (Prefilter.ramp, the
-# detector of change 10) the cascade's integral has no dead zone (RAMP_INTEGRAL_DEADZONE
-# False), and the bristle feedforward's cap (static_feedforward_fraction, 0.99 Fs) is lifted
-# to RAMP_FEEDFORWARD_FRACTION Fs, returning to the cap at RAMP_CAP_RETURN_S after the ramp.
-# With an encoder coarser than 10 nm the outer law's e1 is dz(x - xd, RAMP_E1_DEADZONE_QUANTA q)
-# on a ramp (the reading's code flips kicked the stiff bristle mode; the integral keeps the
-# whole e1), and on every ramp the bristle observer z0 is driven by
-# vd - RAMP_BRISTLE_GAIN k dz(e1, RAMP_BRISTLE_BAND_QUANTA max(q, 1 nm)) (change 11's
-# correction, on the ramp: the measured friction of a jittering axis is below the LuGre
-# model's at vd). RAMP_BRISTLE_GAIN = 0 or RAMP_E1_DEADZONE_QUANTA = 0 switch a part off.
+# Change 19 (docs/controller.md): the ramp path. While the raw setpoint is a ramp
+# (Prefilter.ramp, the detector of change 10):
+# - the cascade's integral has no dead zone (RAMP_INTEGRAL_DEADZONE False; all three cascade
+#   laws): the position crosses codes all the time, and with the dead zone the measured
+#   error rested anywhere in +-q (-q/2 on average with 1 nm);
+# - compensated, encoders up to velocity_reference_quantum_m: the bristle feedforward's cap
+#   (static_feedforward_fraction, 0.99 Fs) is lifted to RAMP_FEEDFORWARD_FRACTION Fs, back to
+#   the cap with time constant RAMP_CAP_RETURN_S after the ramp;
+# - compensated, a slow ramp (|vd| <= RAMP_SLOW_QUANTA k q: the loop sees single codes): the
+#   bristle observer z0 is driven by vd - RAMP_BRISTLE_GAIN k dz(e1, RAMP_BRISTLE_BAND_QUANTA
+#   max(q, 1 nm)), change 11's correction on the ramp (0 = off).
 RAMP_INTEGRAL_DEADZONE = False
 RAMP_FEEDFORWARD_FRACTION = 1.0
 RAMP_CAP_RETURN_S = 0.05
-RAMP_E1_DEADZONE_QUANTA = 0.5
+RAMP_SLOW_QUANTA = 1.0
 RAMP_BRISTLE_GAIN = 0.3
 RAMP_BRISTLE_BAND_QUANTA = 1.0
 
@@ -677,6 +678,7 @@ class _Cascade(_Base):
         self._q = dsg.position_quantum_m
         self._obs_wo_i = self.has_integral and observer_without_integral(params)
         self._i_latched = 0.0
+        self._slow_ramp = False  # change 19 (set by update)
         self.integral_n = 0.0
         self._u_prev = 0.0
         # The force estimate of the inner loop (change 15): the band is the pressure sensors'
@@ -819,9 +821,8 @@ class _Cascade(_Base):
             v = self.velocity.update(x, fg)
         xd, vd, ad = self.prefilter.update(setpoint_m)
         e1 = x - xd
-        e1i = e1  # the integral's error (change 19: on a ramp the outer law's may be dead-zoned)
-        if self.prefilter.ramp and RAMP_E1_DEADZONE_QUANTA > 0.0 and self._q > 1e-8:
-            e1 = _deadzone(e1, RAMP_E1_DEADZONE_QUANTA * self._q)
+        # change 19: a ramp slow enough that the loop sees single codes
+        self._slow_ramp = self.prefilter.ramp and abs(vd) <= RAMP_SLOW_QUANTA * self._k * self._q
         de1 = v - vd
         e2 = de1 + self._k * e1
         ff_hat = self._friction(v, vd, e1, e2)
@@ -842,9 +843,8 @@ class _Cascade(_Base):
         if self._fband > 0.0:
             self._predict_force(fg, fdot, opening, u, x, p1, p2, ps)
         if self.has_integral and not sat and self._ki > 0.0:
-            # change 19: on a ramp the position crosses codes all the time, so no dead zone
-            # (with it the measured error rested anywhere in +-q: -q/2 on average at 1 nm)
-            e1i = e1i if (self.prefilter.ramp and not RAMP_INTEGRAL_DEADZONE) else _deadzone(e1i, self._q)
+            # change 19: no dead zone on a ramp
+            e1i = e1 if (self.prefilter.ramp and not RAMP_INTEGRAL_DEADZONE) else _deadzone(e1, self._q)
             fi = self.integral_n - self._ki * e1i * self.period_s
             lim = self._ilim
             self.integral_n = lim if fi > lim else (-lim if fi < -lim else fi)
@@ -952,7 +952,10 @@ class AdaptiveLuGreController(_Cascade):
         # change 19: on a ramp the cap is RAMP_FEEDFORWARD_FRACTION Fs (a sliding axis' friction
         # reaches Fs at v << vs, and 0.99 Fs left 1 % of it to the slow integral: a 0.27 um
         # dip on 1e8 / 300-450 N at 0.01 mm/s); after the ramp the extra decays to 0
-        self._ramp_cap_max = max(0.0, (RAMP_FEEDFORWARD_FRACTION - cp.static_feedforward_fraction) * f.static_n)
+        # (fine encoders only, q <= velocity_reference_quantum_m: with 0.1 um the 1 mm/s ramp on
+        # 1e8 / 600-900 N went 0.037 -> 0.45 um, the jittering axis' friction below the model's)
+        self._ramp_cap_max = 0.0 if observer_without_integral(params) else max(
+            0.0, (RAMP_FEEDFORWARD_FRACTION - cp.static_feedforward_fraction) * f.static_n)
         self._ramp_cap_decay = math.exp(-self.period_s / RAMP_CAP_RETURN_S) if RAMP_CAP_RETURN_S > 0.0 else 0.0
         # The bristle observer z0 is driven by vr = vd - c k dz(e1, w) (docs/controller.md,
         # change 11): beyond w = band * q of error the estimate follows the motion the loop asks
@@ -984,6 +987,7 @@ class AdaptiveLuGreController(_Cascade):
         self.sigma0_hat, self.sigma1_hat, self.beta_hat = self._nominal
         self._vr_armed, self._vr_inside, self._vr_out = False, 0, 0
         self._ramp_cap_extra = 0.0
+        self._slow_ramp = False
 
     def _z0(self) -> float:
         return self.z0_hat
@@ -1080,7 +1084,7 @@ class AdaptiveLuGreController(_Cascade):
                     self._vr_out += 1
                     if self._vr_out >= self._vr_settle:
                         self._vr_armed, self._vr_inside, self._vr_out = True, 0, 0
-        if RAMP_BRISTLE_GAIN > 0.0 and self.prefilter.ramp and not saturated:
+        if RAMP_BRISTLE_GAIN > 0.0 and self._slow_ramp and not saturated:
             # change 19: on a ramp z0 is driven by the velocity the loop asks for beyond a band
             # of one quantum (c = RAMP_BRISTLE_GAIN); change 11's bookkeeping above runs as before
             vr = vd - RAMP_BRISTLE_GAIN * self._k * _deadzone(e1, RAMP_BRISTLE_BAND_QUANTA * max(self._q, 1e-9))
