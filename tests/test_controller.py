@@ -953,3 +953,140 @@ def test_coarse_encoder_outer_gain_holds_with_and_without_the_integral_in_the_ob
             assert spectral_radius(plant, ctl, P.controller.outer_gain_margin) < 1.0
     assert AdaptiveLuGreController(p, 1e-3)._obs_wo_i
     assert not AdaptiveLuGreController(P.replace(sensors__position_quantum_m=1e-9), 1e-3)._obs_wo_i
+
+
+# --- change 19: the ramp path (docs/controller.md) ---
+
+def _row(sigma0, q=1e-9):
+    return P.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=759.3 * math.sqrt(sigma0 / 1.2e5),
+                     sensors__position_quantum_m=q)
+
+
+def test_prefilter_flags_a_ramp_setpoint_and_never_a_step_or_a_hold():
+    pf = Prefilter(350.0, 1e-3, 4, rate_feedforward=True)
+    pf.reset(0.0)
+    flags = []
+    for k in range(50):
+        pf.update(1e-5 * k * 1e-3)
+        flags.append(pf.ramp)
+    assert not any(flags[:2]) and all(flags[3:])  # two periods of history first
+    for sp in [1e-3] * 30 + [2e-3] * 30:  # steps and holds
+        pf.update(sp)
+        assert not pf.ramp
+    plain = Prefilter(350.0, 1e-3, 4)  # without the rate feedforward there is no ramp path
+    for k in range(10):
+        plain.update(1e-5 * k * 1e-3)
+        assert not plain.ramp
+
+
+def _run(ctl, setpoints, offset_m=0.0, q=0.0):
+    """Feed the controller its own reference (plus an offset, quantised to q) as the measured position."""
+    xd = setpoints[0]
+    out = []
+    for sp in setpoints:
+        x = xd + offset_m
+        if q > 0.0:
+            x = round(x / q) * q
+        o = ctl.update(Measurement(x, 6e6, 7e6), sp)
+        xd = o.reference_m
+        out.append(o)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["compensated", "uncompensated", "static_ff"])
+def test_the_ramp_path_leaves_a_step_bit_identical(kind, monkeypatch):
+    # change 19 acts only while the setpoint is a ramp: a step (never two equal moves) gives the
+    # same commands with every part of it switched off
+    import ehs_hil.control.controller as C
+
+    p = _row(1e8, 1e-7)
+    sps = [0.0] * 5 + [1e-3] * 300
+    a = [o.command_v for o in _run(make_controller(kind, p, 1e-3), sps, offset_m=-2e-7, q=1e-7)]
+    monkeypatch.setattr(C, "RAMP_INTEGRAL_DEADZONE", True)
+    monkeypatch.setattr(C, "RAMP_FEEDFORWARD_FRACTION", 0.99)
+    monkeypatch.setattr(C, "RAMP_BRISTLE_GAIN", 0.0)
+    b = [o.command_v for o in _run(make_controller(kind, p, 1e-3), sps, offset_m=-2e-7, q=1e-7)]
+    assert a == b
+
+
+@pytest.mark.parametrize("q", [1e-9, 1e-7])
+def test_on_a_ramp_the_integral_takes_an_error_inside_the_dead_zone_and_at_rest_it_does_not(q):
+    # the integral's dead zone of one quantum (change 2) is for the axis at rest; on a ramp the
+    # position crosses codes and an error of a fraction of a quantum is integrated
+    p = _row(1e6, q)
+    ramp = [1e-5 * k * 1e-3 for k in range(400)]
+    c = make_controller("uncompensated", p, 1e-3)
+    _run(c, ramp, offset_m=-0.4 * q)
+    assert c.integral_n > 0.0  # behind the reference: the integral pushes forward
+    c2 = make_controller("uncompensated", p, 1e-3)
+    _run(c2, [0.0] * 400, offset_m=-0.4 * q)
+    assert c2.integral_n == 0.0
+
+
+def test_on_a_ramp_the_bristle_feedforward_reaches_fs_and_returns_below_the_cap_after_it():
+    # change 19: 0.99 Fs left 1 % of a sliding stiff axis' friction to the integral; the cap
+    # is lifted on a ramp (fine encoder) and returns once the setpoint holds
+    import ehs_hil.control.controller as C
+
+    p = _row(1e8)
+    fs = p.friction.static_n
+    c = make_controller("compensated", p, 1e-3)
+    ramp = [1e-4 * k * 1e-3 for k in range(600)]  # 0.1 mm/s: z0 reaches g(vd) ~ Fs/sigma0 in 0.2 s
+    peak = max(c.bristle_force() for _ in _run(c, ramp))
+    assert 0.995 * fs < peak <= fs * (1 + 1e-12)
+    tail = [ramp[-1]] * 300
+    forces = []
+    xd = c.last_output.reference_m
+    for k, sp in enumerate(tail):
+        o = c.update(Measurement(xd, 6e6, 7e6), sp)
+        xd = o.reference_m
+        forces.append(c.bristle_force())
+    cap = p.controller.static_feedforward_fraction * fs
+    extra = (1.0 - p.controller.static_feedforward_fraction) * fs
+    for k, f in enumerate(forces):  # never above the cap plus the decaying extra
+        assert abs(f) <= cap + extra * math.exp(-k * 1e-3 / C.RAMP_CAP_RETURN_S) * 1.0001 + 1e-9
+    assert abs(forces[-1]) <= cap + 0.01 * extra
+    # a coarse encoder keeps the cap on the ramp
+    c2 = make_controller("compensated", _row(1e8, 1e-7), 1e-3)
+    assert max(c2.bristle_force() for _ in _run(c2, ramp)) <= 0.99 * fs * (1 + 1e-12)
+
+
+def test_on_a_slow_ramp_the_bristle_observer_turns_towards_the_correction_and_is_unchanged_within_a_quantum(monkeypatch):
+    # change 19: z0 is driven by vd - c k dz(e1, q): ahead of the reference by more than a
+    # quantum the bristle estimate grows slower than the reference's LuGre state (less force
+    # forward), behind it grows faster; within a quantum it is the reference's, exactly
+    import ehs_hil.control.controller as C
+
+    q = 1e-7
+    p = _row(1e7, q)
+    ramp = [1e-5 * k * 1e-3 for k in range(1500)]
+
+    def z0(offset, gain=None):
+        if gain is not None:
+            monkeypatch.setattr(C, "RAMP_BRISTLE_GAIN", gain)
+        c = make_controller("compensated", p, 1e-3)
+        _run(c, ramp, offset_m=offset)
+        assert c._slow_ramp  # 0.01 mm/s with 0.1 um is a slow ramp: |vd| <= k q
+        return c.z0_hat
+
+    ref = z0(0.0, gain=0.0)
+    assert z0(0.3 * q, gain=0.0) == ref  # without the correction z0 does not see e1
+    monkeypatch.setattr(C, "RAMP_BRISTLE_GAIN", 0.3)
+    assert z0(0.0) == ref and z0(0.5 * q) == ref and z0(-0.5 * q) == ref  # (the fed reference lags 0.1 q)
+    ahead, behind = z0(5 * q), z0(-5 * q)
+    assert ahead < ref < behind
+    g = p.friction.static_n / p.friction.sigma0_n_per_m
+    assert max(abs(ahead), abs(behind)) <= 3 * g  # the observer's clamp (bounded estimate)
+
+
+def test_a_fast_ramp_or_a_fine_encoder_keeps_the_bristle_observer_on_the_reference():
+    # the slow-ramp correction needs |vd| <= k q: 1 mm/s with 0.1 um and 0.01 mm/s with 1 nm are not slow
+    for q, rate in ((1e-7, 1e-3), (1e-9, 1e-5)):
+        p = _row(1e7, q)
+        ramp = [rate * k * 1e-3 for k in range(300)]
+        a = make_controller("compensated", p, 1e-3)
+        _run(a, ramp, offset_m=5 * q)
+        b = make_controller("compensated", p, 1e-3)
+        _run(b, ramp, offset_m=0.0)
+        assert not a._slow_ramp
+        assert a.z0_hat == b.z0_hat
