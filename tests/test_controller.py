@@ -1069,12 +1069,11 @@ def test_on_a_slow_ramp_the_bristle_observer_turns_towards_the_correction_and_is
         assert c._slow_ramp  # 0.01 mm/s with 0.1 um is a slow ramp: |vd| <= k q
         return c.z0_hat
 
+    ahead, behind, inside = z0(5 * q), z0(-5 * q), (z0(0.5 * q), z0(0.0), z0(-0.5 * q))  # the law as configured
     ref = z0(0.0, gain=0.0)
     assert z0(0.3 * q, gain=0.0) == ref  # without the correction z0 does not see e1
-    monkeypatch.setattr(C, "RAMP_BRISTLE_GAIN", 0.3)
-    assert z0(0.0) == ref and z0(0.5 * q) == ref and z0(-0.5 * q) == ref  # (the fed reference lags 0.1 q)
-    ahead, behind = z0(5 * q), z0(-5 * q)
     assert ahead < ref < behind
+    assert inside == (ref, ref, ref)  # within a quantum (the fed reference lags 0.1 q)
     g = p.friction.static_n / p.friction.sigma0_n_per_m
     assert max(abs(ahead), abs(behind)) <= 3 * g  # the observer's clamp (bounded estimate)
 
