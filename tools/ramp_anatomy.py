@@ -9,6 +9,10 @@ friction force against the law's friction estimate and the true velocity's sprea
 
     python3 tools/ramp_anatomy.py --sigma0 1e8 --fc 300 --case nominal
     python3 tools/ramp_anatomy.py --sigma0 1e7 --fc 300 --case 'encoder 0.1 um' --set RAMP_BRISTLE_GAIN=0
+    python3 tools/ramp_anatomy.py --sigma0 1e8 --fc 600 --case 'encoder 0.1 um' --duration 3 --hold-after 2
+
+`--hold-after S`: the ramp stops at S and the setpoint holds (a trajectory); the JSON then also
+has the error at the end and its largest magnitude from S + 0.05 s on.
 
 `--set NAME=VALUE` changes a module constant of ehs_hil.control.controller before the run
 (the change-19 switches: RAMP_INTEGRAL_DEADZONE=True, RAMP_FEEDFORWARD_FRACTION=0.99,
@@ -37,7 +41,8 @@ def anatomy(trace: dict, t_from_s: float = 1.0) -> dict:
     e = trace["position_m"] - x0 - r
     em = trace["measured_position_m"] - x0 - r
     sel = t >= t_from_s
-    out = {f"rms_{a:g}_{b:g}_s_m": float(np.sqrt(np.mean(e[(t >= a) & (t < b)] ** 2))) for a, b in WINDOWS_S}
+    out = {f"rms_{a:g}_{b:g}_s_m": float(np.sqrt(np.mean(e[(t >= a) & (t < b)] ** 2)))
+           for a, b in WINDOWS_S if np.any((t >= a) & (t < b))}
     end = t >= t[-1] - 1.0
     v = trace["velocity_m_per_s"][sel]
     out.update(
@@ -60,6 +65,8 @@ def main(argv=None) -> int:
     ap.add_argument("--case", default="nominal", help="a case name of tools/robustness.py")
     ap.add_argument("--controller", default="compensated")
     ap.add_argument("--duration", type=float, default=10.0, help="ramp length (s)")
+    ap.add_argument("--hold-after", type=float, default=0.0, metavar="S",
+                    help="stop the ramp at S seconds and hold the setpoint (0: ramp to the end)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="a module constant of ehs_hil.control.controller (repeatable)")
     a = ap.parse_args(argv)
@@ -79,10 +86,25 @@ def main(argv=None) -> int:
         print(f"ramp_anatomy: unknown case {a.case!r} (tools/robustness.py cases)", file=sys.stderr)
         return 2
     ctl, plant, _ = R.build(R.friction_row(a.sigma0, a.fc, 1.5 * a.fc), cases[a.case])
-    res = simulate(scenarios.ramp(1e-5, a.duration), a.controller, ctl, plant_params=plant, period_s=R.PERIOD_S)
+    if a.hold_after > 0.0:
+        if not 0.0 < a.hold_after < a.duration:
+            print("ramp_anatomy: --hold-after must be inside the run", file=sys.stderr)
+            return 2
+        x_end = 1e-5 * a.hold_after
+        sc = scenarios.Scenario("trajectory", a.duration, times_s=(0.0, a.hold_after, a.duration),
+                                positions_m=(0.0, x_end, x_end), source="ramp_anatomy")
+    else:
+        sc = scenarios.ramp(1e-5, a.duration)
+    res = simulate(sc, a.controller, ctl, plant_params=plant, period_s=R.PERIOD_S)
+    extra = {}
+    if a.hold_after > 0.0:
+        tr = res.trace
+        e = tr["position_m"] - tr["setpoint_m"]
+        after = tr["time_s"] >= a.hold_after + 0.05
+        extra = {"end_error_m": float(e[-1]), "max_abs_error_after_stop_m": float(np.max(np.abs(e[after])))}
     doc = {"sigma0_n_per_m": a.sigma0, "coulomb_n": a.fc, "case": a.case, "controller": a.controller, "set": a.set,
            "stick_slip_events": res.metrics.get("stick_slip_events"), "quality": res.quality["summary"],
-           **anatomy(res.trace)}
+           **anatomy(res.trace), **extra}
     print(json.dumps(doc, indent=1))
     return 0
 
