@@ -970,9 +970,10 @@ def test_prefilter_flags_a_ramp_setpoint_and_never_a_step_or_a_hold():
         pf.update(1e-5 * k * 1e-3)
         flags.append(pf.ramp)
     assert not any(flags[:2]) and all(flags[3:])  # two periods of history first
+    assert pf.ramp_rate == pytest.approx(1e-5, rel=1e-6)  # the ramp's slope, m/s
     for sp in [1e-3] * 30 + [2e-3] * 30:  # steps and holds
         pf.update(sp)
-        assert not pf.ramp
+        assert not pf.ramp and pf.ramp_rate == 0.0
     plain = Prefilter(350.0, 1e-3, 4)  # without the rate feedforward there is no ramp path
     for k in range(10):
         plain.update(1e-5 * k * 1e-3)
@@ -1078,9 +1079,10 @@ def test_on_a_slow_ramp_the_bristle_observer_turns_towards_the_correction_and_is
     assert max(abs(ahead), abs(behind)) <= 3 * g  # the observer's clamp (bounded estimate)
 
 
-def test_a_fast_ramp_or_a_fine_encoder_keeps_the_bristle_observer_on_the_reference():
-    # the slow-ramp correction needs |vd| <= k q: 1 mm/s with 0.1 um and 0.01 mm/s with 1 nm are not slow
-    for q, rate in ((1e-7, 1e-3), (1e-9, 1e-5)):
+def test_a_fast_ramp_keeps_the_bristle_observer_on_the_reference():
+    # the slow-ramp correction needs |vd| <= k max(q, 1 um): 1 mm/s is not slow with 1 nm, 0.1 um or
+    # 1 um (k <= 300), 0.01 mm/s is (the next test's other half)
+    for q, rate in ((1e-9, 1e-3), (1e-7, 1e-3), (1e-6, 1e-3)):
         p = _row(1e7, q)
         ramp = [rate * k * 1e-3 for k in range(300)]
         a = make_controller("compensated", p, 1e-3)
@@ -1089,3 +1091,6 @@ def test_a_fast_ramp_or_a_fine_encoder_keeps_the_bristle_observer_on_the_referen
         _run(b, ramp, offset_m=0.0)
         assert not a._slow_ramp
         assert a.z0_hat == b.z0_hat
+    c = make_controller("compensated", _row(1e7, 1e-9), 1e-3)
+    _run(c, [1e-5 * k * 1e-3 for k in range(300)])
+    assert c._slow_ramp

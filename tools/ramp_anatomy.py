@@ -85,7 +85,9 @@ def main(argv=None) -> int:
     if a.case not in cases:
         print(f"ramp_anatomy: unknown case {a.case!r} (tools/robustness.py cases)", file=sys.stderr)
         return 2
-    ctl, plant, _ = R.build(R.friction_row(a.sigma0, a.fc, 1.5 * a.fc), cases[a.case])
+    ctl, plant, notes = R.build(R.friction_row(a.sigma0, a.fc, 1.5 * a.fc), cases[a.case])
+    if "modelled_delay_s" in notes:  # as the matrix: a modelled delay of a period or more is clamped below it
+        ctl = ctl.replace(controller__command_delay_s=min(notes["modelled_delay_s"], 0.999 * R.PERIOD_S))
     if a.hold_after > 0.0:
         if not 0.0 < a.hold_after < a.duration:
             print("ramp_anatomy: --hold-after must be inside the run", file=sys.stderr)

@@ -564,13 +564,15 @@ OBSERVER_INTEGRAL_FRACTION = 0.5
 # - compensated, encoders up to velocity_reference_quantum_m: the bristle feedforward's cap
 #   (static_feedforward_fraction, 0.99 Fs) is lifted to RAMP_FEEDFORWARD_FRACTION Fs, back to
 #   the cap with time constant RAMP_CAP_RETURN_S after the ramp;
-# - compensated, a slow ramp (|vd| <= RAMP_SLOW_QUANTA k q: the loop sees single codes): the
-#   bristle observer z0 is driven by vd - RAMP_BRISTLE_GAIN k dz(e1, RAMP_BRISTLE_BAND_QUANTA
-#   max(q, 1 nm)), change 11's correction on the ramp (0 = off).
+# - compensated, a slow ramp (slope |s| <= k max(RAMP_SLOW_QUANTA q, RAMP_SLOW_MIN_M): the setpoint
+#   moves at most a quantum or 1 um in the loop's time constant 1/k): the bristle observer z0 is
+#   driven by vd - RAMP_BRISTLE_GAIN k dz(e1, RAMP_BRISTLE_BAND_QUANTA max(q, 1 nm)), change 11's
+#   correction on the ramp (0 = off).
 RAMP_INTEGRAL_DEADZONE = False
 RAMP_FEEDFORWARD_FRACTION = 1.0
 RAMP_CAP_RETURN_S = 0.05
 RAMP_SLOW_QUANTA = 1.0
+RAMP_SLOW_MIN_M = 1e-6
 RAMP_BRISTLE_GAIN = 0.3
 RAMP_BRISTLE_BAND_QUANTA = 1.0
 
@@ -822,7 +824,8 @@ class _Cascade(_Base):
         xd, vd, ad = self.prefilter.update(setpoint_m)
         e1 = x - xd
         # change 19: a ramp slow enough that the loop sees single codes
-        self._slow_ramp = self.prefilter.ramp and abs(vd) <= RAMP_SLOW_QUANTA * self._k * self._q
+        self._slow_ramp = (self.prefilter.ramp and abs(self.prefilter.ramp_rate)
+                           <= self._k * max(RAMP_SLOW_QUANTA * self._q, RAMP_SLOW_MIN_M))
         de1 = v - vd
         e2 = de1 + self._k * e1
         ff_hat = self._friction(v, vd, e1, e2)

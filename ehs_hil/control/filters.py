@@ -66,7 +66,7 @@ class Prefilter:
 
     __slots__ = ("_ad", "_bd", "_a_last", "_gain", "_order", "_state", "xd", "vd", "ad", "jd",
                  "_p", "_dt", "_amax", "_c", "_cache", "_p_now", "_last_sp", "_rate_ff", "_sp1",
-                 "_sp2", "_fresh", "_jmax", "_cj", "ramp")
+                 "_sp2", "_fresh", "_jmax", "_cj", "ramp", "ramp_rate")
 
     rate_tolerance = 0.25  # |step_k - step_k-1| <= this * |step_k|: a ramp
 
@@ -136,6 +136,7 @@ class Prefilter:
         self._sp1 = self._sp2 = float(position_m)
         self._fresh = 2  # periods before the setpoint history is the caller's
         self.ramp = False  # the last update's setpoint was a ramp (the rate feedforward applied)
+        self.ramp_rate = 0.0  # ... and its slope (m/s), 0 when not a ramp
         if self._p_now != self._p:
             self._set_pole(self._p)
 
@@ -161,6 +162,7 @@ class Prefilter:
                 self._set_pole(p)
         r = setpoint_m
         self.ramp = False
+        self.ramp_rate = 0.0
         if self._rate_ff:
             if self._fresh > 0:
                 self._fresh -= 1
@@ -172,6 +174,7 @@ class Prefilter:
                     # ahead: 5 nm at 0.01 mm/s, which a tuned PID beat by lagging its xd).
                     r = setpoint_m + (self._order / self._p_now - 0.5 * self._dt) * d1 / self._dt
                     self.ramp = True
+                    self.ramp_rate = d1 / self._dt
             self._sp2, self._sp1 = self._sp1, setpoint_m
         st = self._state
         new = [sum(a * x for a, x in zip(row, st)) + b * r for row, b in zip(self._ad, self._bd)]
