@@ -994,7 +994,7 @@ def _run(ctl, setpoints, offset_m=0.0, q=0.0):
     return out
 
 
-@pytest.mark.parametrize("kind", ["compensated", "uncompensated", "static_ff"])
+@pytest.mark.parametrize("kind", ["compensated", "uncompensated", "static_ff", "pid"])
 def test_the_ramp_path_leaves_a_step_bit_identical(kind, monkeypatch):
     # change 19 acts only while the setpoint is a ramp: a step (never two equal moves) gives the
     # same commands with every part of it switched off
@@ -1094,3 +1094,15 @@ def test_a_fast_ramp_keeps_the_bristle_observer_on_the_reference():
     c = make_controller("compensated", _row(1e7, 1e-9), 1e-3)
     _run(c, [1e-5 * k * 1e-3 for k in range(300)])
     assert c._slow_ramp
+
+
+def test_the_pid_integral_takes_a_sub_quantum_error_on_a_ramp_and_not_at_rest():
+    # change 19 (a) for the PID baseline too (its integral had the same dead zone of one quantum)
+    q = 1e-7
+    p = _row(1e6, q)
+    c = make_controller("pid", p, 1e-3)
+    _run(c, [1e-5 * k * 1e-3 for k in range(400)], offset_m=-0.4 * q)
+    assert c._integral > 0.0  # behind: xd - x > 0 is integrated
+    c2 = make_controller("pid", p, 1e-3)
+    _run(c2, [0.0] * 400, offset_m=-0.4 * q)
+    assert c2._integral == 0.0

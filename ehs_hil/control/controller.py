@@ -558,8 +558,8 @@ OBSERVER_INTEGRAL_FRACTION = 0.5
 
 # Change 19 (docs/controller.md): the ramp path. While the raw setpoint is a ramp
 # (Prefilter.ramp, the detector of change 10):
-# - the cascade's integral has no dead zone (RAMP_INTEGRAL_DEADZONE False; all three cascade
-#   laws): the position crosses codes all the time, and with the dead zone the measured
+# - the integral has no dead zone (RAMP_INTEGRAL_DEADZONE False; the three cascade laws and
+#   the PID): the position crosses codes all the time, and with the dead zone the measured
 #   error rested anywhere in +-q (-q/2 on average with 1 nm);
 # - compensated, encoders up to velocity_reference_quantum_m: the bristle feedforward's cap
 #   (static_feedforward_fraction, 0.99 Fs) is lifted to RAMP_FEEDFORWARD_FRACTION Fs, back to
@@ -1354,7 +1354,9 @@ class PIDController(_Base):
             fp = f_hat + self.period_s * self._force_rate(a + b * u, x, v, meas.p1_pa, meas.p2_pa, ps)
             self._f_pred = fp if math.isfinite(fp) else None
         if not sat and self._ki > 0.0:
-            self._integral += _deadzone(e, self._q) * self.period_s
+            # change 19 (a), as in the cascade: no dead zone while the setpoint is a ramp
+            ei = e if (self.prefilter.ramp and not RAMP_INTEGRAL_DEADZONE) else _deadzone(e, self._q)
+            self._integral += ei * self.period_s
             lim = self._usat / self._ki
             self._integral = min(lim, max(-lim, self._integral))
         out = ControlOutput(
