@@ -620,6 +620,26 @@ def slow_ramp_step_m(params: SystemParams, period_s: float) -> float:
 # plant worse (docs/controller.md, change 17).
 OBSERVER_INTEGRAL_FRACTION = 0.5
 
+# Change 21 (docs/controller.md): the ramp path. While the raw setpoint is a ramp
+# (Prefilter.ramp, the detector of change 10):
+# - the integral has no dead zone (RAMP_INTEGRAL_DEADZONE False; the three cascade laws and
+#   the PID): the position crosses codes all the time, and with the dead zone the measured
+#   error rested anywhere in +-q (-q/2 on average with 1 nm);
+# - compensated, encoders up to velocity_reference_quantum_m: the bristle feedforward's cap
+#   (static_feedforward_fraction, 0.99 Fs) is lifted to RAMP_FEEDFORWARD_FRACTION Fs, back to
+#   the cap with time constant RAMP_CAP_RETURN_S after the ramp;
+# - compensated, a slow ramp (slope |s| <= k max(RAMP_SLOW_QUANTA q, RAMP_SLOW_MIN_M): the setpoint
+#   moves at most a quantum or 1 um in the loop's time constant 1/k): the bristle observer z0 is
+#   driven by vd - RAMP_BRISTLE_GAIN k dz(e1, RAMP_BRISTLE_BAND_QUANTA max(q, 1 nm)), change 11's
+#   correction on the ramp (0 = off).
+RAMP_INTEGRAL_DEADZONE = False
+RAMP_FEEDFORWARD_FRACTION = 1.0
+RAMP_CAP_RETURN_S = 0.05
+RAMP_SLOW_QUANTA = 1.0
+RAMP_SLOW_MIN_M = 1e-6
+RAMP_BRISTLE_GAIN = 0.3
+RAMP_BRISTLE_BAND_QUANTA = 1.0
+
 
 def observer_without_integral(params: SystemParams) -> bool:
     """The velocity observer's force input leaves out the integral's force on a coarse
@@ -827,6 +847,7 @@ class _Cascade(_Base):
         self._ff_prev = 0.0
         self._still_band = (STUCK_QUANTA * self._q * (1.0 + 1e-9)
                             + 6.0 * params.sensors.position_noise_std_m)
+        self._slow_ramp = False  # change 21 (set by update)
         self.integral_n = 0.0
         self._u_prev = 0.0
         # The force estimate of the inner loop (change 15): the band is the pressure sensors'
@@ -1017,6 +1038,9 @@ class _Cascade(_Base):
             v = self.velocity.update(x, fg)
         xd, vd, ad = self.prefilter.update(setpoint_m)
         e1 = x - xd
+        # change 21: a ramp slow enough that the loop sees single codes
+        self._slow_ramp = (self.prefilter.ramp and abs(self.prefilter.ramp_rate)
+                           <= self._k * max(RAMP_SLOW_QUANTA * self._q, RAMP_SLOW_MIN_M))
         de1 = v - vd
         e2 = de1 + self._k * e1
         ff_hat = self._friction(v, vd, e1, e2)
@@ -1038,7 +1062,9 @@ class _Cascade(_Base):
         if self._fband > 0.0:
             self._predict_force(fg, fdot, opening, u, x, p1, p2, ps)
         if self.has_integral and not sat and self._ki > 0.0:
-            fi = self.integral_n - self._ki * _deadzone(e1, self._q) * self.period_s
+            # change 21: no dead zone on a ramp
+            e1i = e1 if (self.prefilter.ramp and not RAMP_INTEGRAL_DEADZONE) else _deadzone(e1, self._q)
+            fi = self.integral_n - self._ki * e1i * self.period_s
             lim = self._ilim
             self.integral_n = lim if fi > lim else (-lim if fi < -lim else fi)
         self._after(v, vd, e1, e2, sat)
@@ -1170,6 +1196,14 @@ class AdaptiveLuGreController(_Cascade):
         self._dz2 = cp.adaptation_deadzone_quanta * self._k * self._q
         self._rho_max = self._z1_ratio() * self._h
         self._f_cap = cp.static_feedforward_fraction * f.static_n
+        # change 21: on a ramp the cap is RAMP_FEEDFORWARD_FRACTION Fs (a sliding axis' friction
+        # reaches Fs at v << vs, and 0.99 Fs left 1 % of it to the slow integral: a 0.27 um
+        # dip on 1e8 / 300-450 N at 0.01 mm/s); after the ramp the extra decays to 0
+        # (fine encoders only, q <= velocity_reference_quantum_m: with 0.1 um the 1 mm/s ramp on
+        # 1e8 / 600-900 N went 0.037 -> 0.45 um, the jittering axis' friction below the model's)
+        self._ramp_cap_max = 0.0 if observer_without_integral(params) else max(
+            0.0, (RAMP_FEEDFORWARD_FRACTION - cp.static_feedforward_fraction) * f.static_n)
+        self._ramp_cap_decay = math.exp(-self.period_s / RAMP_CAP_RETURN_S) if RAMP_CAP_RETURN_S > 0.0 else 0.0
         # The bristle observer z0 is driven by vr = vd - c k dz(e1, w) (docs/controller.md,
         # change 11): beyond w = band * q of error the estimate follows the motion the loop asks
         # for, so a held breakaway force flips when the axis must go back.
@@ -1199,6 +1233,8 @@ class AdaptiveLuGreController(_Cascade):
         self.z1_hat = 0.0
         self.sigma0_hat, self.sigma1_hat, self.beta_hat = self._nominal
         self._vr_armed, self._vr_inside, self._vr_out = False, 0, 0
+        self._ramp_cap_extra = 0.0
+        self._slow_ramp = False
 
     def _z0(self) -> float:
         return self.z0_hat
@@ -1225,7 +1261,7 @@ class AdaptiveLuGreController(_Cascade):
         """sigma0^ z0^, bounded to +-kappa Fs: at rest the law never feeds forward the whole
         breakaway force (which would hold a stiff axis on the edge of sliding)."""
         f = self.sigma0_hat * self.z0_hat
-        c = self._f_cap
+        c = self._f_cap + self._ramp_cap_extra
         return c if f > c else (-c if f < -c else f)
 
     def friction_estimate(self, vd: float) -> float:
@@ -1233,6 +1269,8 @@ class AdaptiveLuGreController(_Cascade):
         return self.bristle_force() - self.sigma1_hat * self.bristle_rate_term(vd) + self.beta_hat * vd
 
     def _friction(self, v: float, vd: float, e1: float, e2: float) -> float:
+        # change 21: the cap's extra follows the ramp flag (set by this period's prefilter update)
+        self._ramp_cap_extra = self._ramp_cap_max if self.prefilter.ramp else self._ramp_cap_extra * self._ramp_cap_decay
         return self.friction_estimate(vd)
 
     def _after(self, v: float, vd: float, e1: float, e2: float, saturated: bool) -> None:
@@ -1293,7 +1331,10 @@ class AdaptiveLuGreController(_Cascade):
                     self._vr_out += 1
                     if self._vr_out >= self._vr_settle:
                         self._vr_armed, self._vr_inside, self._vr_out = True, 0, 0
-
+        if RAMP_BRISTLE_GAIN > 0.0 and self._slow_ramp and not saturated:
+            # change 21: on a ramp z0 is driven by the velocity the loop asks for beyond a band
+            # of one quantum (c = RAMP_BRISTLE_GAIN); change 11's bookkeeping above runs as before
+            vr = vd - RAMP_BRISTLE_GAIN * self._k * _deadzone(e1, RAMP_BRISTLE_BAND_QUANTA * max(self._q, 1e-9))
         self.z0_hat = min(zmax, max(-zmax, fr.step_z(vr, z0, T)))
         self.z1_hat = min(zmax, max(-zmax, fr.step_z(vd, z1, T, injection=inj1)))
 
@@ -1557,7 +1598,9 @@ class PIDController(_Base):
             fp = f_hat + self.period_s * self._force_rate(a + b * u, x, v, meas.p1_pa, meas.p2_pa, ps)
             self._f_pred = fp if math.isfinite(fp) else None
         if not sat and self._ki > 0.0:
-            self._integral += _deadzone(e, self._q) * self.period_s
+            # change 21 (a), as in the cascade: no dead zone while the setpoint is a ramp
+            ei = e if (self.prefilter.ramp and not RAMP_INTEGRAL_DEADZONE) else _deadzone(e, self._q)
+            self._integral += ei * self.period_s
             lim = self._usat / self._ki
             self._integral = min(lim, max(-lim, self._integral))
         out = ControlOutput(
