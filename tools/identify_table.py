@@ -13,6 +13,11 @@ stroke used, and the compensated 1 mm step with the identified file on the true 
 (settling <= 0.04 s, overshoot <= 5 %; 0.08 s settling where the spool lag exceeds
 2.5 ms). Prints JSON lines as it goes, then a summary; --markdown writes the table
 docs/identify.md quotes. Exit 0 when every plant ran (pass or fail is in the table).
+
+Each row of --json stores the identified file as written (`file`), so a change of the
+control law can be judged on the same files in seconds, without identifying again:
+
+    python3 tools/identify_table.py --closed-loop-from out/identify_table.json --json out/rejudged.json --markdown out/rejudged.md
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from ehs_hil.identify.inprocess import run_in_process  # noqa: E402
 from ehs_hil.identify.output import identified_params  # noqa: E402
 from ehs_hil.identify.plan import build_plan  # noqa: E402
 from ehs_hil.metrics import scenario_metrics  # noqa: E402
-from ehs_hil.physics.params import SystemParams  # noqa: E402
+from ehs_hil.physics.params import SystemParams, params_from_dict  # noqa: E402
 from ehs_hil.progress import Progress  # noqa: E402
 from ehs_hil.scenarios import step  # noqa: E402
 
@@ -170,17 +175,36 @@ def identify_one(i: int, seed: int, closed_loop: bool = True, lands: bool = True
     row["direction_factor_in_file"] = notes[("friction", "negative_direction_factor")].startswith("identified")
     row["leakage_m3_per_s_pa"] = [float(v.leakage_m3_per_s_pa.value), float(v.leakage_m3_per_s_pa.ci95)]
     row["leakage_in_file"] = ident.cylinder.internal_leakage_m3_per_s_pa
+    # the file as written, so a control change can be judged on it again without identifying
+    # (--closed-loop-from)
+    row["lands"] = bool(lands)
+    row["file"] = ident.to_dict()
     if closed_loop:
-        cl = closed_loop_step(ident, truth)
-        settle_limit = 0.08 if truth.valve.spool_time_constant_s > 2.5e-3 else 0.04
-        st, ov = cl["settling_time_s"], cl["overshoot_pct"]
-        cl["settling_limit_s"] = settle_limit
-        cl["ok"] = _step_ok(cl, settle_limit)
-        ref = closed_loop_step(truth, truth)  # the same controller with the true file: the reference
-        ref["ok"] = _step_ok(ref, settle_limit)
-        cl["matched"] = ref
-        row["closed_loop"] = cl
+        row["closed_loop"] = judge_closed_loop(ident, truth)
     return row
+
+
+def judge_closed_loop(ident: SystemParams, truth: SystemParams) -> dict:
+    """The compensated 1 mm step with the identified file and, as the reference, the true one."""
+    cl = closed_loop_step(ident, truth)
+    settle_limit = 0.08 if truth.valve.spool_time_constant_s > 2.5e-3 else 0.04
+    cl["settling_limit_s"] = settle_limit
+    cl["ok"] = _step_ok(cl, settle_limit)
+    ref = closed_loop_step(truth, truth)  # the same controller with the true file: the reference
+    ref["ok"] = _step_ok(ref, settle_limit)
+    cl["matched"] = ref
+    return cl
+
+
+def rejudge_closed_loop(row: dict) -> dict:
+    """A row of an earlier --json with its closed-loop columns recomputed from the file it
+    stored (the identification is not run again: for judging a change of the control law)."""
+    if "file" not in row:
+        raise SystemExit(f"identify_table: plant {row.get('plant')}: the row has no stored file "
+                         f"(written before --closed-loop-from existed); run the table again")
+    truth = random_plant(row["seed"], row["plant"], lands=row.get("lands", True))
+    ident = params_from_dict(row["file"], source=f"plant {row['plant']}'s stored file")
+    return {**row, "closed_loop": judge_closed_loop(ident, truth)}
 
 
 def _one(work: tuple[int, int, bool, bool]) -> dict:
@@ -262,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="plants without a null offset or dead band (every other parameter the same)")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     ap.add_argument("--render", metavar="JSON", help="only write --markdown from the rows of a --json file")
+    ap.add_argument("--closed-loop-from", metavar="JSON",
+                    help="do not identify: recompute the closed-loop columns from the files a --json of "
+                         "this tool stored (judges a control change on the same identified files)")
     ap.add_argument("-q", "--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.render:
@@ -272,6 +299,15 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(text)
         return 0
+    if args.closed_loop_from:
+        doc = json.loads(Path(args.closed_loop_from).read_text())
+        old_rows = [r for r in doc["rows"] if not args.only or r["plant"] in args.only]
+        rows = []
+        with Progress(len(old_rows), "closed loop", quiet=args.quiet) as bar:
+            for r in old_rows:
+                rows.append(rejudge_closed_loop(r))
+                bar.update(len(rows))
+        return _write(rows, doc["seed"], args)
     idx = args.only if args.only else list(range(args.plants))
     rows = []
     work = [(i, args.seed, not args.no_closed_loop, not args.ideal_valve) for i in idx]
@@ -289,6 +325,10 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(_one(w))
                 print(json.dumps(rows[-1]), flush=True)
                 bar.update(len(rows))
+    return _write(rows, args.seed, args)
+
+
+def _write(rows: list[dict], seed: int, args) -> int:
     rows.sort(key=lambda r: r["plant"])
     summary = {"plants": len(rows), "fit_ok": sum(r["fit_ok"] for r in rows),
                "closed_loop_ok": sum(bool(r.get("closed_loop", {}).get("ok")) for r in rows),
@@ -297,10 +337,10 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({"summary": summary}))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"rows": rows, "summary": summary, "seed": args.seed}, indent=1))
+        Path(args.json).write_text(json.dumps({"rows": rows, "summary": summary, "seed": seed}, indent=1))
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(markdown(rows, args.seed))
+        Path(args.markdown).write_text(markdown(rows, seed))
     return 0
 
 
