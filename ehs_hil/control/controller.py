@@ -1581,8 +1581,21 @@ class PIDController(_Base):
 
 # --- registry ---------------------------------------------------------------------------
 
+def _make_compensated(params: SystemParams, period_s: float) -> Any:
+    """The compensated law; for a coarse encoder (coarse_velocity_observer) its move/rest
+    schedule of two designs (change 21, ehs_hil.control.move_rest)."""
+    if coarse_velocity_observer(params) and MOVE_REST_SCHEDULE:
+        from .move_rest import MoveRestController
+
+        return MoveRestController(params, period_s)
+    return AdaptiveLuGreController(params, period_s)
+
+
+# change 21: the compensated law's move/rest schedule for coarse encoders
+MOVE_REST_SCHEDULE = True
+
 register_controller("compensated", "robust dual-observer adaptive LuGre compensator (the project's law)")(
-    lambda params, period_s: AdaptiveLuGreController(params, period_s)
+    _make_compensated
 )
 register_controller("uncompensated", "baseline a: the same cascade with integral action, no friction compensation")(
     lambda params, period_s: UncompensatedController(params, period_s)

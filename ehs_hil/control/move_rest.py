@@ -1,0 +1,204 @@
+"""Move/rest schedule of the compensated law for coarse encoders (docs/controller.md, change 21).
+
+With an encoder so coarse that the velocity observer runs at most COARSE_OBSERVER_RATIO of its
+nominal bandwidth (controller.coarse_velocity_observer: 1 um with the defaults), the law designed
+for the true quantum (slow observer, change 17 and 19 paths) is quiet at rest but slow on steps;
+the same law designed for a fine quantum (velocity_reference_quantum_m: the nominal observer
+bandwidth) is fast on steps but turns the quantisation into 56-127 mV of command at rest.
+`MoveRestController` holds both and runs
+
+- the fine ("move") design while the reference moves faster than q w_v (w_v the coarse design's
+  observer bandwidth: the speed the quantised readings resolve in one observer time constant)
+  or the raw setpoint is more than MOVE_BAND_QUANTA quanta from the reference (a step pending);
+- the coarse ("rest") design once the reference is that slow (so slow ramps stay on the rest
+  design) and the error has stayed within REST_BAND_QUANTA quanta for REST_HOLD_PERIODS periods;
+  it goes back to the move design when the reference moves again or the error leaves
+  MOVE_BAND_QUANTA quanta (hysteresis: 3 in, 10 out; plus the hold time).
+
+Hand-over (bumpless): the two laws share the prefilter, the valve-timing model and the spool
+lead; the observer's position, velocity and disturbance estimates (the disturbance shifted by the
+force the two observers' inputs differ by, so the prediction is the same), the integral, the
+LuGre observers and estimates, the force estimate's state are copied; then the integral is moved
+so the new law's command in the switching period equals the command the old law would have sent
+(secant on the command as a function of the integral, evaluated on copies).
+
+Pure object, no I/O. Other encoders never get this wrapper (the registry builds it only where
+coarse_velocity_observer holds), so their laws are bit for bit the ones before.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+from ..physics.params import SystemParams
+from .controller import (OBSERVER_INTEGRAL_FRACTION, STUCK_WINDOW, AdaptiveLuGreController, ControlOutput,
+                         Measurement)
+
+REST_BAND_QUANTA = 3.0
+MOVE_BAND_QUANTA = 10.0
+REST_HOLD_PERIODS = 20
+
+
+def fine_params(params: SystemParams) -> SystemParams:
+    """The parameters the move design is made for: the encoder's quantum lowered to
+    velocity_reference_quantum_m (the coarsest quantum that keeps the nominal observer bandwidth)."""
+    q = min(params.sensors.position_quantum_m, params.controller.velocity_reference_quantum_m)
+    return params.replace(sensors__position_quantum_m=q)
+
+
+def _observer_input_offset(c: AdaptiveLuGreController) -> float:
+    """What c's velocity observer leaves out of the measured force Fg in its input (changes 17
+    and 19), as of its last update: its input is Fg minus this."""
+    if not c._obs_wo_i:
+        return 0.0
+    off = OBSERVER_INTEGRAL_FRACTION * (c.integral_n - c._i_latched)
+    if c._obs_ff:
+        off += c._ff_prev
+    if c._stuck_c > 0.0 and c._stuck_f0 is not None:
+        off += c._stuck_left
+    return off
+
+
+def _hand_over(src: AdaptiveLuGreController, dst: AdaptiveLuGreController, rest_force_n: float | None) -> None:
+    """Copy src's states into dst (both built for the same axis; prefilter, valve timing and
+    spool lead are shared objects already). rest_force_n not None: dst takes over a resting axis
+    held with that force, so its velocity observer starts at rest (v = 0, the disturbance
+    balancing that force in its input)."""
+    at_rest = rest_force_n is not None
+    off_src = _observer_input_offset(src)
+    for name in ("integral_n", "_u_prev", "_f_pred", "_fbias", "_kq_now", "_ff_prev", "last_output",
+                 "z0_hat", "z1_hat", "sigma0_hat", "sigma1_hat", "beta_hat", "_vr_armed", "_vr_inside", "_vr_out"):
+        setattr(dst, name, getattr(src, name))
+    # change 17's latch: what the integral adds from here on; change 19's stuck regime: anew
+    dst._i_latched = dst.integral_n
+    dst._stuck_f0 = None
+    dst._stuck_left = 0.0
+    # at rest the readings have stayed within REST_BAND_QUANTA quanta for the hold time: the
+    # stuck regime may start at once; moving: not until the window has refilled
+    x_last = src.last_output.tracking_error_m + src.last_output.reference_m if src.last_output is not None else 0.0
+    dst._xs = [x_last if at_rest else math.inf] * (STUCK_WINDOW + 1)
+    dst._xi = 0
+    # change 20's slow-ramp schedule starts anew on the main design
+    if dst._slow_on:
+        dst._apply_design(dst._design_main)
+    dst._slow_on, dst._slow_hold, dst._sp1, dst._sp2 = False, 0, None, None
+    vs, vt = src.velocity, dst.velocity
+    off_dst = _observer_input_offset(dst)
+    vt.x = vs.x
+    if at_rest:
+        vt.v, vt.d = 0.0, -(rest_force_n - off_dst) / dst._m
+    else:
+        # the same prediction: F_src/m + d_src = F_dst/m + d_dst
+        vt.v, vt.d = vs.v, vs.d + (off_dst - off_src) / dst._m
+
+
+class MoveRestController:
+    """The compensated law for a coarse encoder: the fine design while moving, the coarse one
+    at rest, with a bumpless hand-over (module docstring)."""
+
+    kind = "compensated"
+
+    def __init__(self, params: SystemParams, period_s: float) -> None:
+        self.params = params
+        self.period_s = float(period_s)
+        self.rest = AdaptiveLuGreController(params, period_s)
+        self.move = AdaptiveLuGreController(fine_params(params), period_s)
+        # one reference, one valve model, one spool lead (the move design's reference)
+        self.rest.prefilter = self.move.prefilter
+        self.rest._valve = self.move._valve
+        self.rest._lead = self.move._lead
+        q = params.sensors.position_quantum_m
+        self._q = q
+        self._v_rest = q * self.rest.design.velocity_rad_per_s
+        self._rest_band = REST_BAND_QUANTA * q * (1.0 + 1e-9)
+        self._move_band = MOVE_BAND_QUANTA * q
+        self.switches = 0
+        self.reset(0.0)
+
+    # the protocol ---------------------------------------------------------------------
+    def reset(self, position_m: float) -> None:
+        self.move.reset(position_m)
+        self.rest.reset(position_m)
+        self.active = self.rest  # the axis starts at rest
+        self._inside = REST_HOLD_PERIODS
+        self._fg_sum, self._fg_n = 0.0, 0
+        self.last_output: ControlOutput | None = None
+
+    def update(self, meas: Measurement, setpoint_m: float) -> ControlOutput:
+        want = self._wanted(meas, setpoint_m)
+        if want is not self.active:
+            self._switch(want, meas, setpoint_m)
+        out = self.active.update(meas, setpoint_m)
+        self.last_output = out
+        return out
+
+    def diagnostics(self) -> dict[str, Any]:
+        d = self.active.diagnostics()
+        d.update(move_rest_design="move" if self.active is self.move else "rest", move_rest_switches=self.switches)
+        return d
+
+    def set_command_delay(self, delay_s: float) -> None:
+        self.move.set_command_delay(delay_s)
+        self.rest.set_command_delay(delay_s)
+
+    def __getattr__(self, name: str) -> Any:
+        # everything else (design, velocity, estimates, ...) is the active law's
+        if name in ("active", "move", "rest"):
+            raise AttributeError(name)
+        return getattr(self.active, name)
+
+    # the schedule ---------------------------------------------------------------------
+    def _wanted(self, meas: Measurement, setpoint_m: float) -> AdaptiveLuGreController:
+        pf = self.move.prefilter  # last period's reference
+        e1 = meas.position_m - pf.xd
+        if abs(pf.vd) > self._v_rest or abs(setpoint_m - pf.xd) > self._move_band or abs(e1) > self._move_band:
+            self._inside = 0
+            self._fg_sum, self._fg_n = 0.0, 0
+            return self.move
+        if abs(e1) <= self._rest_band:
+            self._inside += 1
+            fg = self.move._ap * meas.p1_pa - self.move._ah * meas.p2_pa
+            if self._inside > REST_HOLD_PERIODS:
+                self._fg_sum, self._fg_n = fg, 1
+            else:
+                self._fg_sum, self._fg_n = self._fg_sum + fg, self._fg_n + 1
+        else:
+            self._inside = 0
+            self._fg_sum, self._fg_n = 0.0, 0
+        if self.active is self.rest:
+            return self.rest  # between the bands: stay
+        return self.rest if self._inside >= REST_HOLD_PERIODS else self.move
+
+    def _switch(self, new: AdaptiveLuGreController, meas: Measurement, setpoint_m: float) -> None:
+        old = self.active
+        if old.last_output is None:  # nothing computed yet: nothing to carry over
+            self.active = new
+            return
+        if new is self.rest:
+            # at rest: the force the axis has been held with (the mean measured force over the
+            # hold; the move design's demand carries its quantisation noise)
+            target = rest = self._fg_sum / max(1, self._fg_n)
+        else:
+            target, rest = self._trial(old, meas, setpoint_m, 0.0).force_demand_n, None
+        _hand_over(old, new, rest)
+        self.active = new
+        self.switches += 1
+        # bumpless: move the integral so the new law asks the force the old one would have
+        # (the force demand is linear in the integral: one trial)
+        miss = self._trial(new, meas, setpoint_m, 0.0).force_demand_n - target
+        lim = new._ilim
+        new.integral_n = min(lim, max(-lim, new.integral_n - miss))
+        new._i_latched = new.integral_n
+
+    def _trial(self, c: AdaptiveLuGreController, meas: Measurement, setpoint_m: float, di: float) -> ControlOutput:
+        """c's output for this sample with its integral moved by di, on a copy."""
+        t = object.__new__(type(c))  # (AdaptiveLuGreController.__new__ takes the constructor's arguments)
+        t.__dict__.update(copy.deepcopy(c.__dict__, {id(self.params): self.params, id(c.params): c.params}))
+        if "update" in c.__dict__:  # the valve lands' wrapper is a closure over c: rebuild it on t
+            val = c.params.valve
+            t.update = t._with_valve_lands(type(t).update.__get__(t), val.null_offset_v, val.dead_band_v)
+        t.integral_n += di
+        t._i_latched += di
+        return t.update(meas, setpoint_m)
