@@ -33,12 +33,17 @@ import math
 from typing import Any
 
 from ..physics.params import SystemParams
+from .filters import Prefilter
 from .controller import (OBSERVER_INTEGRAL_FRACTION, STUCK_WINDOW, AdaptiveLuGreController, ControlOutput,
                          Measurement)
 
 REST_BAND_QUANTA = 3.0
-MOVE_BAND_QUANTA = 10.0
+MOVE_BAND_QUANTA = 25.0
 REST_HOLD_PERIODS = 20
+# the rest design also once the reference has stopped this long (the error within the move band)
+REST_TIMEOUT_PERIODS = 100
+# a ramp of the raw setpoint (two equal increments): the rest design, for this long after
+RAMP_HOLD_PERIODS = 20
 
 
 def fine_params(params: SystemParams) -> SystemParams:
@@ -123,7 +128,12 @@ class MoveRestController:
         self.rest.reset(position_m)
         self.active = self.rest  # the axis starts at rest
         self._inside = REST_HOLD_PERIODS
-        self._fg_sum, self._fg_n = 0.0, 0
+        self._stopped = REST_TIMEOUT_PERIODS
+        self._fgs = [0.0] * REST_HOLD_PERIODS
+        self._fgi = 0
+        self._sp1 = self._sp2 = None
+        self._ramp_hold = 0
+        self._rest_entry = False
         self.last_output: ControlOutput | None = None
 
     def update(self, meas: Measurement, setpoint_m: float) -> ControlOutput:
@@ -152,34 +162,43 @@ class MoveRestController:
     # the schedule ---------------------------------------------------------------------
     def _wanted(self, meas: Measurement, setpoint_m: float) -> AdaptiveLuGreController:
         pf = self.move.prefilter  # last period's reference
+        sp1, sp2 = self._sp1, self._sp2
+        if sp1 is not None and sp2 is not None:
+            d1, d0 = setpoint_m - sp1, sp1 - sp2
+            if d1 != 0.0 and abs(d1 - d0) <= Prefilter.rate_tolerance * abs(d1):
+                self._ramp_hold = RAMP_HOLD_PERIODS  # the raw setpoint moves as a ramp
+            elif self._ramp_hold > 0:
+                self._ramp_hold -= 1
+        self._sp2, self._sp1 = sp1, setpoint_m
+        fg = self.move._ap * meas.p1_pa - self.move._ah * meas.p2_pa
+        self._fgs[self._fgi] = fg
+        self._fgi = (self._fgi + 1) % REST_HOLD_PERIODS
+        self._rest_entry = False
+        if self._ramp_hold > 0:
+            self._inside = self._stopped = 0
+            return self.rest  # ramps: the rest design (the law before change 21)
         e1 = meas.position_m - pf.xd
         if abs(pf.vd) > self._v_rest or abs(setpoint_m - pf.xd) > self._move_band or abs(e1) > self._move_band:
-            self._inside = 0
-            self._fg_sum, self._fg_n = 0.0, 0
-            return self.move
-        if abs(e1) <= self._rest_band:
-            self._inside += 1
-            fg = self.move._ap * meas.p1_pa - self.move._ah * meas.p2_pa
-            if self._inside > REST_HOLD_PERIODS:
-                self._fg_sum, self._fg_n = fg, 1
-            else:
-                self._fg_sum, self._fg_n = self._fg_sum + fg, self._fg_n + 1
-        else:
-            self._inside = 0
-            self._fg_sum, self._fg_n = 0.0, 0
+            self._inside = self._stopped = 0
+            return self.move  # a step under way, or a disturbance
+        self._stopped += 1
+        self._inside = self._inside + 1 if abs(e1) <= self._rest_band else 0
         if self.active is self.rest:
             return self.rest  # between the bands: stay
-        return self.rest if self._inside >= REST_HOLD_PERIODS else self.move
+        if self._inside >= REST_HOLD_PERIODS or self._stopped >= REST_TIMEOUT_PERIODS:
+            self._rest_entry = self._stopped >= REST_HOLD_PERIODS
+            return self.rest
+        return self.move
 
     def _switch(self, new: AdaptiveLuGreController, meas: Measurement, setpoint_m: float) -> None:
         old = self.active
         if old.last_output is None:  # nothing computed yet: nothing to carry over
             self.active = new
             return
-        if new is self.rest:
+        if new is self.rest and self._rest_entry:
             # at rest: the force the axis has been held with (the mean measured force over the
             # hold; the move design's demand carries its quantisation noise)
-            target = rest = self._fg_sum / max(1, self._fg_n)
+            target = rest = sum(self._fgs) / len(self._fgs)
         else:
             target, rest = self._trial(old, meas, setpoint_m, 0.0).force_demand_n, None
         _hand_over(old, new, rest)
