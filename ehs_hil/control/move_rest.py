@@ -40,6 +40,10 @@ from .controller import (OBSERVER_INTEGRAL_FRACTION, STUCK_WINDOW, AdaptiveLuGre
 REST_BAND_QUANTA = 3.0
 MOVE_BAND_QUANTA = 25.0
 REST_HOLD_PERIODS = 20
+# ... and the readings moved at most REST_STILL_QUANTA quanta over the hold
+REST_STILL = True
+REST_FORCE_CLIP = True
+REST_STILL_QUANTA = 1.0
 # the rest design also once the reference has stopped this long (the error within the move band)
 REST_TIMEOUT_PERIODS = 100
 # a ramp of the raw setpoint (two equal increments): the rest design, for this long after
@@ -119,6 +123,7 @@ class MoveRestController:
         self._v_rest = q * self.rest.design.velocity_rad_per_s
         self._rest_band = REST_BAND_QUANTA * q * (1.0 + 1e-9)
         self._move_band = MOVE_BAND_QUANTA * q
+        self._still_band = REST_STILL_QUANTA * q * (1.0 + 1e-9)
         self.switches = 0
         self.reset(0.0)
 
@@ -130,6 +135,7 @@ class MoveRestController:
         self._inside = REST_HOLD_PERIODS
         self._stopped = REST_TIMEOUT_PERIODS
         self._fgs = [0.0] * REST_HOLD_PERIODS
+        self._xs = [position_m] * REST_HOLD_PERIODS
         self._fgi = 0
         self._sp1 = self._sp2 = None
         self._ramp_hold = 0
@@ -172,6 +178,7 @@ class MoveRestController:
         self._sp2, self._sp1 = sp1, setpoint_m
         fg = self.move._ap * meas.p1_pa - self.move._ah * meas.p2_pa
         self._fgs[self._fgi] = fg
+        self._xs[self._fgi] = meas.position_m
         self._fgi = (self._fgi + 1) % REST_HOLD_PERIODS
         self._rest_entry = False
         if self._ramp_hold > 0:
@@ -183,9 +190,10 @@ class MoveRestController:
             return self.move  # a step under way, or a disturbance
         self._stopped += 1
         self._inside = self._inside + 1 if abs(e1) <= self._rest_band else 0
+        still = not REST_STILL or max(self._xs) - min(self._xs) <= self._still_band
         if self.active is self.rest:
             return self.rest  # between the bands: stay
-        if self._inside >= REST_HOLD_PERIODS or self._stopped >= REST_TIMEOUT_PERIODS:
+        if (self._inside >= REST_HOLD_PERIODS or self._stopped >= REST_TIMEOUT_PERIODS) and still:
             self._rest_entry = self._stopped >= REST_HOLD_PERIODS
             return self.rest
         return self.move
@@ -199,6 +207,9 @@ class MoveRestController:
             # at rest: the force the axis has been held with (the mean measured force over the
             # hold; the move design's demand carries its quantisation noise)
             target = rest = sum(self._fgs) / len(self._fgs)
+            if REST_FORCE_CLIP:
+                c = self.params.friction.coulomb_n
+                target = rest = min(c, max(-c, rest))
         else:
             target, rest = self._trial(old, meas, setpoint_m, 0.0).force_demand_n, None
         _hand_over(old, new, rest)
