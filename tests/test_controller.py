@@ -1226,3 +1226,125 @@ def test_slow_ramp_design_keeps_the_stiff_ramp_moving():
     assert r.metrics["stick_slip_events"] == 0
     assert r.metrics["rms_tracking_error_m"] < 1e-6
     assert r.quality["stable"]
+
+
+# --- change 21: the move/rest schedule for coarse encoders -------------------------------
+
+
+def _coarse_params(q: float) -> SystemParams:
+    return SystemParams().replace(sensors__position_quantum_m=q)
+
+
+def _rest_meas(ctl, x: float, fg: float) -> Measurement:
+    """A reading at position x with the chambers giving the hydraulic force fg (p2 at 40 bar)."""
+    c = ctl.params.cylinder
+    p2 = 4e6
+    return Measurement(x, (fg + c.area_rod_m2 * p2) / c.area_cap_m2, p2)
+
+
+def test_move_rest_only_for_coarse_encoders_and_finer_ones_unchanged():
+    # 1 nm and 0.1 um: the law itself (no wrapper), so those cells stay bit for bit; 1 um: the
+    # schedule, its move law designed for the reference quantum (the nominal observer bandwidth)
+    from ehs_hil.control.move_rest import MoveRestController
+
+    for q in (1e-9, 1e-7):
+        ctl = make_controller("compensated", _coarse_params(q), 1e-3)
+        assert type(ctl) is AdaptiveLuGreController
+    ctl = make_controller("compensated", _coarse_params(1e-6), 1e-3)
+    assert isinstance(ctl, MoveRestController)
+    cp = ctl.params.controller
+    assert ctl.move.design.velocity_rad_per_s == cp.velocity_observer_rad_per_s
+    assert ctl.rest.design.velocity_rad_per_s < 0.2 * cp.velocity_observer_rad_per_s
+
+
+def test_move_rest_step_switches_to_the_move_law_bumplessly():
+    # at rest on the rest law, then a 1 mm step: the first period of the step runs the move law,
+    # whose force demand is the one the rest law would have asked (the integral moved for it),
+    # and the observer's velocity carries over
+    import copy
+
+    ctl = make_controller("compensated", _coarse_params(1e-6), 1e-3)
+    ctl.reset(0.0)
+    for _ in range(60):
+        ctl.update(_rest_meas(ctl, 0.0, 150.0), 0.0)
+    assert ctl.active is ctl.rest and ctl.switches == 0
+    alone = object.__new__(type(ctl.rest))  # the rest law as it would go on (a copy)
+    alone.__dict__.update(copy.deepcopy(ctl.rest.__dict__))
+    meas = _rest_meas(ctl, 1e-6, 160.0)
+    want = alone.update(meas, 1e-3)
+    out = ctl.update(meas, 1e-3)
+    assert ctl.active is ctl.move and ctl.switches == 1
+    assert out.force_demand_n == pytest.approx(want.force_demand_n, abs=1e-6)
+    assert out.reference_m == want.reference_m
+
+
+def test_move_rest_hysteresis_hold_and_no_chattering():
+    # after a move: the rest law only once the reference has stopped and the error has stayed
+    # within 3 quanta with still readings for the hold; back to the move law only beyond 25 quanta
+    from ehs_hil.control import move_rest as mr
+
+    q = 1e-6
+    ctl = make_controller("compensated", _coarse_params(q), 1e-3)
+    ctl.reset(0.0)
+    ctl.update(_rest_meas(ctl, 0.0, 0.0), 1e-4)  # a 0.1 mm step: the move law
+    assert ctl.active is ctl.move
+    # the reference settles (prefilter, about 40 ms) with the axis following it exactly
+    x = 0.0
+    for _ in range(300):
+        if ctl.active is ctl.rest:
+            break
+        x = ctl.move.prefilter.xd
+        ctl.update(_rest_meas(ctl, round(x / q) * q, 100.0), 1e-4)
+    assert ctl.active is ctl.rest
+    n = ctl.switches
+    assert n == 2
+    # errors between the bands (5 and 20 quanta): the rest law stays
+    for e in (5, 20, -20, 5):
+        for _ in range(30):
+            ctl.update(_rest_meas(ctl, 1e-4 + e * q, 100.0), 1e-4)
+            assert ctl.active is ctl.rest
+    # beyond the move band: the move law at once, and not back before the hold has passed again
+    ctl.update(_rest_meas(ctl, 1e-4 + 30 * q, 100.0), 1e-4)
+    assert ctl.active is ctl.move and ctl.switches == n + 1
+    for i in range(mr.REST_HOLD_PERIODS - 1):
+        ctl.update(_rest_meas(ctl, 1e-4, 100.0), 1e-4)
+        assert ctl.active is ctl.move
+    for _ in range(3):
+        ctl.update(_rest_meas(ctl, 1e-4, 100.0), 1e-4)
+    assert ctl.active is ctl.rest and ctl.switches == n + 2
+
+
+def test_move_rest_entry_holds_the_mean_force_within_coulomb():
+    # the rest law takes over a resting axis with v = 0 and asks the mean measured force of the
+    # hold, at most the Coulomb level (above it a stuck LuGre axis creeps)
+    q = 1e-6
+    p = _coarse_params(q)
+    fc = p.friction.coulomb_n
+    for held in (0.5 * fc, 1.4 * fc, -1.4 * fc):
+        ctl = make_controller("compensated", p, 1e-3)
+        ctl.reset(0.0)
+        ctl.update(_rest_meas(ctl, 0.0, held), 1e-4)
+        for _ in range(300):
+            if ctl.active is ctl.rest:
+                break
+            ctl.update(_rest_meas(ctl, round(ctl.move.prefilter.xd / q) * q, held), 1e-4)
+        assert ctl.active is ctl.rest
+        if abs(held) <= fc:  # (one update since, on still readings and the same force)
+            assert abs(ctl.rest.velocity.v) < 1e-9
+        # the first rest-law output of the entry period asks the held force (clipped)
+        assert ctl.last_output.force_demand_n == pytest.approx(max(-fc, min(fc, held)), abs=1e-6)
+
+
+def test_move_rest_ramps_stay_on_the_rest_law():
+    # a slow ramp from rest never switches: the 1 um ramps are the rest law's, as before change 21
+    q = 1e-6
+    p = _coarse_params(q)
+    ctl = make_controller("compensated", p, 1e-3)
+    ref = AdaptiveLuGreController(p, 1e-3)
+    ctl.reset(0.0)
+    ref.reset(0.0)
+    for i in range(400):
+        sp = 1e-8 * i
+        m = _rest_meas(ctl, round(sp / q) * q, 120.0)
+        assert ctl.update(m, sp) == ref.update(m, sp)
+    assert ctl.switches == 0

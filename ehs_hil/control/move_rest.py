@@ -41,8 +41,6 @@ REST_BAND_QUANTA = 3.0
 MOVE_BAND_QUANTA = 25.0
 REST_HOLD_PERIODS = 20
 # ... and the readings moved at most REST_STILL_QUANTA quanta over the hold
-REST_STILL = True
-REST_FORCE_CLIP = True
 REST_STILL_QUANTA = 1.0
 # the rest design also once the reference has stopped this long (the error within the move band)
 REST_TIMEOUT_PERIODS = 100
@@ -190,7 +188,7 @@ class MoveRestController:
             return self.move  # a step under way, or a disturbance
         self._stopped += 1
         self._inside = self._inside + 1 if abs(e1) <= self._rest_band else 0
-        still = not REST_STILL or max(self._xs) - min(self._xs) <= self._still_band
+        still = max(self._xs) - min(self._xs) <= self._still_band
         if self.active is self.rest:
             return self.rest  # between the bands: stay
         if (self._inside >= REST_HOLD_PERIODS or self._stopped >= REST_TIMEOUT_PERIODS) and still:
@@ -202,14 +200,16 @@ class MoveRestController:
         old = self.active
         if old.last_output is None:  # nothing computed yet: nothing to carry over
             self.active = new
+            self.switches += 1
             return
         if new is self.rest and self._rest_entry:
             # at rest: the force the axis has been held with (the mean measured force over the
             # hold; the move design's demand carries its quantisation noise)
-            target = rest = sum(self._fgs) / len(self._fgs)
-            if REST_FORCE_CLIP:
-                c = self.params.friction.coulomb_n
-                target = rest = min(c, max(-c, rest))
+            rest = sum(self._fgs) / len(self._fgs)
+            # ... at most the Coulomb level: held above it, a stuck LuGre axis creeps (measured:
+            # 10 mm step on 1e8 / 600-900 N held at -892 N walked 26 um and limit-cycled)
+            c = self.params.friction.coulomb_n
+            target = rest = min(c, max(-c, rest))
         else:
             target, rest = self._trial(old, meas, setpoint_m, 0.0).force_demand_n, None
         _hand_over(old, new, rest)
