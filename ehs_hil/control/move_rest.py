@@ -7,20 +7,25 @@ the same law designed for a fine quantum (velocity_reference_quantum_m: the nomi
 bandwidth) is fast on steps but turns the quantisation into 56-127 mV of command at rest.
 `MoveRestController` holds both and runs
 
-- the fine ("move") design while the reference moves faster than q w_v (w_v the coarse design's
-  observer bandwidth: the speed the quantised readings resolve in one observer time constant)
-  or the raw setpoint is more than MOVE_BAND_QUANTA quanta from the reference (a step pending);
-- the coarse ("rest") design once the reference is that slow (so slow ramps stay on the rest
-  design) and the error has stayed within REST_BAND_QUANTA quanta for REST_HOLD_PERIODS periods;
-  it goes back to the move design when the reference moves again or the error leaves
-  MOVE_BAND_QUANTA quanta (hysteresis: 3 in, 10 out; plus the hold time).
+- the fine ("move") law while a step is under way: the reference faster than q w_v (w_v the
+  coarse law's observer bandwidth: the speed the quantised readings resolve in one observer
+  time constant) or the raw setpoint more than MOVE_BAND_QUANTA quanta from it, or while the
+  error is beyond MOVE_BAND_QUANTA quanta (a disturbance);
+- the coarse ("rest") law once the reference has stopped, the error has stayed within
+  REST_BAND_QUANTA quanta and the readings within REST_STILL_QUANTA for REST_HOLD_PERIODS
+  periods (or, still readings, REST_TIMEOUT_PERIODS after the reference stopped), and on ramps
+  of the raw setpoint (the law before change 21 there). Between the two bands neither switches
+  (hysteresis: 3 in, 25 out; plus the hold time).
 
-Hand-over (bumpless): the two laws share the prefilter, the valve-timing model and the spool
-lead; the observer's position, velocity and disturbance estimates (the disturbance shifted by the
-force the two observers' inputs differ by, so the prediction is the same), the integral, the
-LuGre observers and estimates, the force estimate's state are copied; then the integral is moved
-so the new law's command in the switching period equals the command the old law would have sent
-(secant on the command as a function of the integral, evaluated on copies).
+Hand-over: the two laws share the prefilter, the valve-timing model and the spool lead; the
+integral, the LuGre observers and estimates and the force estimate's state are copied, and the
+observer's position. Starting a move the observer's velocity is copied and its disturbance
+shifted by the force the two observers' inputs differ by (the same prediction), and the integral
+is moved so the move law asks the force demand the rest law would have asked in that period
+(bumpless in Fd; one trial update on a copy). Coming to rest the observer starts at rest
+(v = 0, the disturbance balancing the held force) and the integral is moved so the rest law asks
+the mean measured force of the hold, at most the Coulomb force: the move law's noisy demand is
+dropped on purpose.
 
 Pure object, no I/O. Other encoders never get this wrapper (the registry builds it only where
 coarse_velocity_observer holds), so their laws are bit for bit the ones before.
