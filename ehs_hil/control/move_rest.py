@@ -230,7 +230,12 @@ class MoveRestController:
     def _trial(self, c: AdaptiveLuGreController, meas: Measurement, setpoint_m: float, di: float) -> ControlOutput:
         """c's output for this sample with its integral moved by di, on a copy."""
         t = object.__new__(type(c))  # (AdaptiveLuGreController.__new__ takes the constructor's arguments)
-        t.__dict__.update(copy.deepcopy(c.__dict__, {id(self.params): self.params, id(c.params): c.params}))
+        # what an update never changes is shared, not copied (parameters, designs, the friction
+        # model, the prefilter's matrices and their cache): the copy costs a third
+        pf = c.prefilter
+        keep = (self.params, c.params, c.design, c._design_main, c._design_slow, c.friction, pf._cache, pf._ad,
+                pf._bd, pf._a_last, pf._gain)
+        t.__dict__.update(copy.deepcopy(c.__dict__, {id(o): o for o in keep}))
         if "update" in c.__dict__:  # the valve lands' wrapper is a closure over c: rebuild it on t
             val = c.params.valve
             t.update = t._with_valve_lands(type(t).update.__get__(t), val.null_offset_v, val.dead_band_v)
