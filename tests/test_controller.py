@@ -1314,25 +1314,36 @@ def test_move_rest_hysteresis_hold_and_no_chattering():
     assert ctl.active is ctl.rest and ctl.switches == n + 2
 
 
-def test_move_rest_entry_holds_the_mean_force_within_coulomb():
+def test_move_rest_entry_holds_the_mean_force_less_the_friction_beyond_coulomb():
     # the rest law takes over a resting axis with v = 0 and asks the mean measured force of the
-    # hold, at most the Coulomb level (above it a stuck LuGre axis creeps)
+    # hold, less the part of the move law's friction feedforward beyond the Coulomb level (held
+    # above it a stuck LuGre axis creeps); the rest of the held force (a load) is kept
     q = 1e-6
     p = _coarse_params(q)
     fc = p.friction.coulomb_n
-    for held in (0.5 * fc, 1.4 * fc, -1.4 * fc):
+    fs = p.friction.static_n
+    cases = [(h, None) for h in (0.5 * fc, 1.4 * fc, -1.4 * fc)]
+    cases += [(1.4 * fc, 0.95 * fs), (-1.4 * fc, -0.95 * fs), (0.2 * fc, 0.95 * fs)]  # bristle force held
+    clipped = 0
+    for held, bristle in cases:
         ctl = make_controller("compensated", p, 1e-3)
         ctl.reset(0.0)
         ctl.update(_rest_meas(ctl, 0.0, held), 1e-4)
+        ff = None
         for _ in range(300):
+            if bristle is not None:  # the move law's bristle estimate held beyond Fc
+                ctl.move.z0_hat = bristle / ctl.move.sigma0_hat
+            ff = ctl.move._ff_prev
+            ctl.update(_rest_meas(ctl, round(ctl.move.prefilter.xd / q) * q, held), 1e-4)
             if ctl.active is ctl.rest:
                 break
-            ctl.update(_rest_meas(ctl, round(ctl.move.prefilter.xd / q) * q, held), 1e-4)
         assert ctl.active is ctl.rest
-        if abs(held) <= fc:  # (one update since, on still readings and the same force)
+        want = held - (ff - max(-fc, min(fc, ff)))
+        clipped += abs(ff) > fc
+        assert ctl.last_output.force_demand_n == pytest.approx(want, abs=1e-6)
+        if abs(want - held) < 1e-9:  # (one update since, on still readings and the same force)
             assert abs(ctl.rest.velocity.v) < 1e-9
-        # the first rest-law output of the entry period asks the held force (clipped)
-        assert ctl.last_output.force_demand_n == pytest.approx(max(-fc, min(fc, held)), abs=1e-6)
+    assert clipped == 3  # the bound was exercised
 
 
 def test_move_rest_ramps_stay_on_the_rest_law():

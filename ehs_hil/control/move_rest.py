@@ -24,8 +24,8 @@ shifted by the force the two observers' inputs differ by (the same prediction), 
 is moved so the move law asks the force demand the rest law would have asked in that period
 (bumpless in Fd; one trial update on a copy). Coming to rest the observer starts at rest
 (v = 0, the disturbance balancing the held force) and the integral is moved so the rest law asks
-the mean measured force of the hold, at most the Coulomb force: the move law's noisy demand is
-dropped on purpose.
+the mean measured force of the hold less the part of the friction feedforward beyond the Coulomb
+force: the move law's noisy demand is dropped on purpose.
 
 Pure object, no I/O. Other encoders never get this wrapper (the registry builds it only where
 coarse_velocity_observer holds), so their laws are bit for bit the ones before.
@@ -211,10 +211,12 @@ class MoveRestController:
             # at rest: the force the axis has been held with (the mean measured force over the
             # hold; the move design's demand carries its quantisation noise)
             rest = sum(self._fgs) / len(self._fgs)
-            # ... at most the Coulomb level: held above it, a stuck LuGre axis creeps (measured:
-            # 10 mm step on 1e8 / 600-900 N held at -892 N walked 26 um and limit-cycled)
+            # ... less the part of the law's friction feedforward beyond the Coulomb level: held
+            # above it, a stuck LuGre axis creeps (measured: 10 mm step on 1e8 / 600-900 N held at
+            # -892 N walked 26 um and limit-cycled); the rest of the force (a load) is kept
             c = self.params.friction.coulomb_n
-            target = rest = min(c, max(-c, rest))
+            ff = old._ff_prev
+            target = rest = rest - (ff - min(c, max(-c, ff)))
         else:
             target, rest = self._trial(old, meas, setpoint_m, 0.0).force_demand_n, None
         _hand_over(old, new, rest)
