@@ -1510,3 +1510,35 @@ def test_move_rest_ramps_stay_on_the_rest_law():
         m = _rest_meas(ctl, round(sp / q) * q, 120.0)
         assert ctl.update(m, sp) == ref.update(m, sp)
     assert ctl.switches == 0
+
+
+def test_move_rest_timeout_entry_holds_the_measured_force_as_it_is():
+    # the rest law after the timeout (error between the bands, readings still): the mean measured
+    # force of the hold, nothing taken off for the friction beyond Coulomb (that kicked a creeping
+    # axis back into the move law: random plant 79/1's 156 um, 0.5 V limit cycle)
+    from ehs_hil.control import move_rest as mr
+
+    q = 1e-6
+    p = _coarse_params(q)
+    fc, fs = p.friction.coulomb_n, p.friction.static_n
+    for held in (1.4 * fc, -1.4 * fc):
+        ctl = make_controller("compensated", p, 1e-3)
+        ctl.reset(0.0)
+        ctl.update(_rest_meas(ctl, 0.0, held), 1e-4)
+        offset = 10 * q if held > 0 else -10 * q  # between the rest band (3) and the move band (25)
+        ff = None
+        entered_at = None
+        for k in range(600):
+            ctl.move.z0_hat = (0.95 * fs if held > 0 else -0.95 * fs) / ctl.move.sigma0_hat
+            ff = ctl.move._ff_prev
+            x = round((ctl.move.prefilter.xd + offset) / q) * q
+            ctl.update(_rest_meas(ctl, x, held), 1e-4)
+            if ctl.active is ctl.rest:
+                entered_at = k
+                break
+        assert ctl.active is ctl.rest and entered_at is not None
+        assert not ctl._in_band_entry  # it was the timeout, not the band
+        assert abs(ff) > fc  # the friction feedforward was beyond Coulomb: the old rule would cut it
+        assert ctl.last_output.force_demand_n == pytest.approx(held, abs=1e-6)
+        # the timeout counts from the reference's stop: not before REST_TIMEOUT_PERIODS
+        assert entered_at >= mr.REST_TIMEOUT_PERIODS

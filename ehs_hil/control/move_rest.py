@@ -24,8 +24,9 @@ shifted by the force the two observers' inputs differ by (the same prediction), 
 is moved so the move law asks the force demand the rest law would have asked in that period
 (bumpless in Fd; one trial update on a copy). Coming to rest the observer starts at rest
 (v = 0, the disturbance balancing the held force) and the integral is moved so the rest law asks
-the mean measured force of the hold less the part of the friction feedforward beyond the Coulomb
-force: the move law's noisy demand is dropped on purpose.
+the mean measured force of the hold (less the part of the friction feedforward beyond the Coulomb
+force where the error has settled into the rest band; an entry by the timeout holds the measured
+force as it is): the move law's noisy demand is dropped on purpose.
 
 Pure object, no I/O. Other encoders never get this wrapper (the registry builds it only where
 coarse_velocity_observer holds), so their laws are bit for bit the ones before.
@@ -143,6 +144,7 @@ class MoveRestController:
         self._sp1 = self._sp2 = None
         self._ramp_hold = 0
         self._rest_entry = False
+        self._in_band_entry = False
         self.last_output: ControlOutput | None = None
 
     def update(self, meas: Measurement, setpoint_m: float) -> ControlOutput:
@@ -198,6 +200,7 @@ class MoveRestController:
             return self.rest  # between the bands: stay
         if (self._inside >= REST_HOLD_PERIODS or self._stopped >= REST_TIMEOUT_PERIODS) and still:
             self._rest_entry = self._stopped >= REST_HOLD_PERIODS
+            self._in_band_entry = self._inside >= REST_HOLD_PERIODS
             return self.rest
         return self.move
 
@@ -214,9 +217,16 @@ class MoveRestController:
             # ... less the part of the law's friction feedforward beyond the Coulomb level: held
             # above it, a stuck LuGre axis creeps (measured: 10 mm step on 1e8 / 600-900 N held at
             # -892 N walked 26 um and limit-cycled); the rest of the force (a load) is kept
-            c = self.params.friction.coulomb_n
-            ff = old._ff_prev
-            target = rest = rest - (ff - min(c, max(-c, ff)))
+            # -- only where the error has settled into the rest band: an entry by the timeout
+            # (error between the bands, the axis maybe still creeping) holds the measured force
+            # as it is (measured: random plant 79/1, Fs = 1.9 Fc, 4.2 ms spool, 1 um: the
+            # friction part taken off kicked the axis 20-170 um back into the move law, a
+            # 156 um, 0.5 V limit cycle; holding the force, 0.051 s / 1.2 %)
+            if self._in_band_entry:
+                c = self.params.friction.coulomb_n
+                ff = old._ff_prev
+                rest -= ff - min(c, max(-c, ff))
+            target = rest
         else:
             target, rest = self._trial(old, meas, setpoint_m, 0.0).force_demand_n, None
         _hand_over(old, new, rest)
