@@ -57,9 +57,18 @@ def _cantools_check(result, log_path):
     db = cantools.database.load_file(str(AXES / "plc_gateway.dbc"))
     feedback = db.get_message_by_name("PLC_Feedback")
     theirs = []
+    last = None
+    resent = 0
     for msg in can.LogReader(str(log_path)):
         if msg.arbitration_id == feedback.frame_id and not msg.is_error_frame:
-            v = feedback.decode(bytes(msg.data))
+            data = bytes(msg.data)
+            if data == last:
+                # the target's lock-step re-send (it waited 50 ms for a command: same bytes,
+                # same Alive counter), the same sample again, as the link takes it
+                resent += 1
+                continue
+            last = data
+            v = feedback.decode(data)
             theirs.append((v["ActPos"] * 1e-3, v["PressA"] * 1e5, v["PressB"] * 1e5))
     theirs = np.array(theirs)
     tr = result.trace
@@ -67,7 +76,14 @@ def _cantools_check(result, log_path):
     n = len(ours)
     assert n > 400 and len(theirs) >= n
     match = [k for k in range(len(theirs) - n + 1) if np.allclose(theirs[k:k + n], ours, rtol=0, atol=1e-9)]
-    assert match, "the trace is not a contiguous run of the logged PLC_Feedback frames"
+    if not match:  # say where the best alignment parts (the log is kept under tmp_path)
+        best = max(range(len(theirs) - n + 1),
+                   key=lambda k: int(np.argmin(np.all(np.isclose(theirs[k:k + n], ours, rtol=0, atol=1e-9), axis=1))))
+        same = np.all(np.isclose(theirs[best:best + n], ours, rtol=0, atol=1e-9), axis=1)
+        first = int(np.argmin(same))
+        raise AssertionError(f"the trace is not a contiguous run of the logged PLC_Feedback frames: {len(theirs)} "
+                             f"frames ({resent} re-sends left out), trace {n} samples; best run from frame {best} "
+                             f"parts at sample {first}: log {theirs[best + first]} vs trace {ours[first]}")
 
 
 def _decode_with_the_mapping(log_path, result):
