@@ -1468,9 +1468,11 @@ def test_move_rest_hysteresis_hold_and_no_chattering():
 def test_move_rest_entry_holds_the_mean_force_less_the_friction_beyond_coulomb():
     # the rest law takes over a resting axis with v = 0 and asks the mean measured force of the
     # hold, less the part of the move law's friction feedforward beyond the Coulomb level (held
-    # above it a stuck LuGre axis creeps); the rest of the held force (a load) is kept
+    # above it a stuck LuGre axis creeps); the rest of the held force (a load) is kept. A stiff
+    # seal (1e8 N/m): the cut's bound sigma0 * 3 quanta (300 N) is not reached here (see
+    # test_move_rest_friction_cut_bounded_by_the_rest_band_on_the_presliding_stiffness)
     q = 1e-6
-    p = _coarse_params(q)
+    p = _coarse_params(q).replace(friction__sigma0_n_per_m=1e8)
     fc = p.friction.coulomb_n
     fs = p.friction.static_n
     cases = [(h, None) for h in (0.5 * fc, 1.4 * fc, -1.4 * fc)]
@@ -1494,7 +1496,7 @@ def test_move_rest_entry_holds_the_mean_force_less_the_friction_beyond_coulomb()
         assert ctl.last_output.force_demand_n == pytest.approx(want, abs=1e-6)
         if abs(want - held) < 1e-9:  # (one update since, on still readings and the same force)
             assert abs(ctl.rest.velocity.v) < 1e-9
-    assert clipped == 3  # the bound was exercised
+    assert clipped >= 3  # the Coulomb bound was exercised (all six on the stiff seal)
 
 
 def test_move_rest_ramps_stay_on_the_rest_law():
@@ -1542,3 +1544,51 @@ def test_move_rest_timeout_entry_holds_the_measured_force_as_it_is():
         assert ctl.last_output.force_demand_n == pytest.approx(held, abs=1e-6)
         # the timeout counts from the reference's stop: not before REST_TIMEOUT_PERIODS
         assert entered_at >= mr.REST_TIMEOUT_PERIODS
+
+
+def test_move_rest_friction_cut_bounded_by_the_rest_band_on_the_presliding_stiffness():
+    # an entry from the rest band takes off the friction feedforward beyond Coulomb, but at most
+    # sigma0 * REST_BAND_QUANTA * q: a larger step in the held force walks a stuck axis on a
+    # compliant seal out of the rest band (random plant 79/3: 86 N on 7.2e6 N/m, 20 um out)
+    from hypothesis import given, settings, strategies as st
+    from ehs_hil.control import move_rest as mr
+
+    q = 1e-6
+
+    @settings(max_examples=30, deadline=None)
+    @given(st.floats(1e5, 1e9), st.floats(-3000.0, 3000.0))
+    def prop(sigma0, ff):
+        p = _coarse_params(q).replace(friction__sigma0_n_per_m=sigma0)
+        ctl = make_controller("compensated", p, 1e-3)
+        fc = p.friction.coulomb_n
+        cut = ctl._friction_cut(ff)
+        b = sigma0 * mr.REST_BAND_QUANTA * q
+        assert abs(cut) <= b * (1 + 1e-6)
+        beyond = ff - max(-fc, min(fc, ff))
+        assert cut * beyond >= 0.0  # never the wrong way
+        assert abs(ff - cut) >= min(abs(ff), fc) - 1e-9  # never below Coulomb
+        if abs(beyond) <= b:
+            assert cut == pytest.approx(beyond, abs=1e-9)  # within the bound: the rule as before
+        else:
+            assert abs(cut) == pytest.approx(b, rel=1e-6)  # beyond it: the bound exactly
+
+    prop()
+    # and through an actual entry from the rest band: a compliant seal (1e6 N/m, bound 3 N)
+    p = _coarse_params(q).replace(friction__sigma0_n_per_m=1e6)
+    fc, fs = p.friction.coulomb_n, p.friction.static_n
+    for held in (1.4 * fc, -1.4 * fc):
+        ctl = make_controller("compensated", p, 1e-3)
+        ctl.reset(0.0)
+        ctl.update(_rest_meas(ctl, 0.0, held), 1e-4)
+        ff = None
+        for _ in range(300):
+            ctl.move.z0_hat = (0.95 * fs if held > 0 else -0.95 * fs) / ctl.move.sigma0_hat
+            ff = ctl.move._ff_prev
+            ctl.update(_rest_meas(ctl, round(ctl.move.prefilter.xd / q) * q, held), 1e-4)
+            if ctl.active is ctl.rest:
+                break
+        assert ctl.active is ctl.rest and ctl._in_band_entry
+        assert abs(ff) - fc > 10.0  # the old rule would have cut more than 10 N
+        b = 1e6 * mr.REST_BAND_QUANTA * q
+        want = held - math.copysign(b, ff)
+        assert ctl.last_output.force_demand_n == pytest.approx(want, abs=1e-6)

@@ -25,7 +25,8 @@ is moved so the move law asks the force demand the rest law would have asked in 
 (bumpless in Fd; one trial update on a copy). Coming to rest the observer starts at rest
 (v = 0, the disturbance balancing the held force) and the integral is moved so the rest law asks
 the mean measured force of the hold (less the part of the friction feedforward beyond the Coulomb
-force where the error has settled into the rest band; an entry by the timeout holds the measured
+force where the error has settled into the rest band, at most the force that moves a stuck axis
+by the rest band on the model's presliding stiffness; an entry by the timeout holds the measured
 force as it is): the move law's noisy demand is dropped on purpose.
 
 Pure object, no I/O. Other encoders never get this wrapper (the registry builds it only where
@@ -222,10 +223,12 @@ class MoveRestController:
             # as it is (measured: random plant 79/1, Fs = 1.9 Fc, 4.2 ms spool, 1 um: the
             # friction part taken off kicked the axis 20-170 um back into the move law, a
             # 156 um, 0.5 V limit cycle; holding the force, 0.051 s / 1.2 %)
+            # ... and at most the force that moves a stuck axis REST_BAND_QUANTA quanta on the
+            # model's presliding stiffness sigma0 (the cut, a step in the held force, walked the
+            # bristles of compliant seals out of the rest band: random plant 79/3, sigma0 7.2e6,
+            # 86 N cut, the axis went 20 um out and stuck there, not settled; bounded, 0.031 s)
             if self._in_band_entry:
-                c = self.params.friction.coulomb_n
-                ff = old._ff_prev
-                rest -= ff - min(c, max(-c, ff))
+                rest -= self._friction_cut(old._ff_prev)
             target = rest
         else:
             target, rest = self._trial(old, meas, setpoint_m, 0.0).force_demand_n, None
@@ -238,6 +241,16 @@ class MoveRestController:
         lim = new._ilim
         new.integral_n = min(lim, max(-lim, new.integral_n - miss))
         new._i_latched = new.integral_n
+
+    def _friction_cut(self, ff_n: float) -> float:
+        """The force an entry from the rest band takes off the held force: the part of the friction
+        feedforward ff_n beyond the Coulomb force, bounded by sigma0 REST_BAND_QUANTA q (the force
+        that moves a stuck axis by the rest band on the model's presliding stiffness)."""
+        fr = self.params.friction
+        c = fr.coulomb_n
+        cut = ff_n - min(c, max(-c, ff_n))
+        b = fr.sigma0_n_per_m * self._rest_band
+        return min(b, max(-b, cut))
 
     def _trial(self, c: AdaptiveLuGreController, meas: Measurement, setpoint_m: float, di: float) -> ControlOutput:
         """c's output for this sample with its integral moved by di, on a copy."""
