@@ -1554,12 +1554,13 @@ def test_move_rest_friction_cut_bounded_by_the_rest_band_on_the_presliding_stiff
     from ehs_hil.control import move_rest as mr
 
     q = 1e-6
+    ctl = make_controller("compensated", _coarse_params(q), 1e-3)
 
-    @settings(max_examples=30, deadline=None)
+    @settings(max_examples=200, deadline=None)
     @given(st.floats(1e5, 1e9), st.floats(-3000.0, 3000.0))
     def prop(sigma0, ff):
         p = _coarse_params(q).replace(friction__sigma0_n_per_m=sigma0)
-        ctl = make_controller("compensated", p, 1e-3)
+        ctl.params = p  # (the cut reads the model's friction parameters only)
         fc = p.friction.coulomb_n
         cut = ctl._friction_cut(ff)
         b = sigma0 * mr.REST_BAND_QUANTA * q
