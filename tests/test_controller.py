@@ -1593,3 +1593,38 @@ def test_move_rest_friction_cut_bounded_by_the_rest_band_on_the_presliding_stiff
         b = 1e6 * mr.REST_BAND_QUANTA * q
         want = held - math.copysign(b, ff)
         assert ctl.last_output.force_demand_n == pytest.approx(want, abs=1e-6)
+
+
+def test_move_rest_timeout_entry_beyond_the_rest_band_observer_balances_this_periods_force():
+    # after the timeout with the error beyond the rest band, the measured force of the entry period
+    # differs from the hold's mean (the move law's force noise): the rest law still asks the mean,
+    # but its observer balances the force it is given now, so a still axis does not read as moving
+    # (balancing the mean, the slow observer integrated the difference into a velocity: random
+    # plant 84/1 read -1 mm/s within 5 periods and the law pushed the axis 7 um further out)
+    q = 1e-6
+    p = _coarse_params(q)
+    fc = p.friction.coulomb_n
+    m = p.cylinder.mass_kg
+    for held, wiggle in ((0.5 * fc, 30.0), (-0.5 * fc, -30.0)):
+        ctl = make_controller("compensated", p, 1e-3)
+        ctl.reset(0.0)
+        ctl.update(_rest_meas(ctl, 0.0, held), 1e-4)
+        x = 0.0
+        fgs = []
+        for k in range(600):
+            x = round((ctl.move.prefilter.xd + 10 * q) / q) * q  # between the bands
+            fg = held + (wiggle if k % 2 else -wiggle)
+            fgs.append(fg)
+            ctl.update(_rest_meas(ctl, x, fg), 1e-4)
+            if ctl.active is ctl.rest:
+                break
+        assert ctl.active is ctl.rest and not ctl._in_band_entry
+        mean = sum(fgs[-20:]) / 20
+        assert abs(fgs[-1] - mean) == pytest.approx(abs(wiggle), rel=1e-6)  # the two differ
+        assert ctl.last_output.force_demand_n == pytest.approx(mean, abs=1e-6)  # the law asks the mean
+        vs = []
+        for _ in range(5):  # still readings at this period's force
+            ctl.update(_rest_meas(ctl, x, fgs[-1]), 1e-4)
+            vs.append(abs(ctl.rest.velocity.v))
+        # a 30 N mismatch for 5 periods on the observer would be of the order of 30 / m * 5e-3
+        assert max(vs) < 0.1 * abs(wiggle) / m * 5e-3

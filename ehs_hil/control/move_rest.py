@@ -23,7 +23,8 @@ observer's position. Starting a move the observer's velocity is copied and its d
 shifted by the force the two observers' inputs differ by (the same prediction), and the integral
 is moved so the move law asks the force demand the rest law would have asked in that period
 (bumpless in Fd; one trial update on a copy). Coming to rest the observer starts at rest
-(v = 0, the disturbance balancing the held force) and the integral is moved so the rest law asks
+(v = 0, the disturbance balancing the held force; after a timeout with the error beyond the rest
+band, this period's measured force) and the integral is moved so the rest law asks
 the mean measured force of the hold (less the part of the friction feedforward beyond the Coulomb
 force where the error has settled into the rest band, at most the force that moves a stuck axis
 by the rest band on the model's presliding stiffness; an entry by the timeout holds the measured
@@ -75,11 +76,12 @@ def _observer_input_offset(c: AdaptiveLuGreController) -> float:
     return off
 
 
-def _hand_over(src: AdaptiveLuGreController, dst: AdaptiveLuGreController, rest_force_n: float | None) -> None:
+def _hand_over(src: AdaptiveLuGreController, dst: AdaptiveLuGreController, rest_force_n: float | None,
+               observer_force_n: float | None = None) -> None:
     """Copy src's states into dst (both built for the same axis; prefilter, valve timing and
     spool lead are shared objects already). rest_force_n not None: dst takes over a resting axis
     held with that force, so its velocity observer starts at rest (v = 0, the disturbance
-    balancing that force in its input)."""
+    balancing that force in its input, or observer_force_n where given)."""
     at_rest = rest_force_n is not None
     off_src = _observer_input_offset(src)
     for name in ("integral_n", "_u_prev", "_f_pred", "_fbias", "_kq_now", "_ff_prev", "last_output",
@@ -102,7 +104,8 @@ def _hand_over(src: AdaptiveLuGreController, dst: AdaptiveLuGreController, rest_
     off_dst = _observer_input_offset(dst)
     vt.x = vs.x
     if at_rest:
-        vt.v, vt.d = 0.0, -(rest_force_n - off_dst) / dst._m
+        fo = rest_force_n if observer_force_n is None else observer_force_n
+        vt.v, vt.d = 0.0, -(fo - off_dst) / dst._m
     else:
         # the same prediction: F_src/m + d_src = F_dst/m + d_dst
         vt.v, vt.d = vs.v, vs.d + (off_dst - off_src) / dst._m
@@ -232,7 +235,18 @@ class MoveRestController:
             target = rest
         else:
             target, rest = self._trial(old, meas, setpoint_m, 0.0).force_demand_n, None
-        _hand_over(old, new, rest)
+        fo = None
+        if rest is not None and not self._in_band_entry and \
+                abs(meas.position_m - self.move.prefilter.xd) > self._rest_band:
+            # an entry by the timeout with the error beyond the rest band: the observer balances
+            # this period's measured force, not the mean of the hold (the law still asks the
+            # mean). Balancing the mean, the difference (the move law's force noise, 20-40 N) made
+            # the slow observer predict an acceleration of a still axis: random plant 84/1 read
+            # -1 mm/s within 5 periods and the law pushed the axis 7 um further out. Balancing this
+            # period's force: 82/1 0.171 -> 0.030 s, 88/1 not settled -> 0.044 s; 84/1 still ends
+            # 22 um off (the rest law's creep, docs/controller.md change 22)
+            fo = self._fgs[self._fgi - 1]
+        _hand_over(old, new, rest, fo)
         self.active = new
         self.switches += 1
         # bumpless: move the integral so the new law asks the force the old one would have
