@@ -1628,3 +1628,66 @@ def test_move_rest_timeout_entry_beyond_the_rest_band_observer_balances_this_per
             vs.append(abs(ctl.rest.velocity.v))
         # a 30 N mismatch for 5 periods on the observer would be of the order of 30 / m * 5e-3
         assert max(vs) < 0.1 * abs(wiggle) / m * 5e-3
+
+
+# --- change 23 (issue 8): a held bristle force the axis shows to be more than the seal's ------------
+
+def _stiff_seal(sigma0: float, fc: float, fs: float, model_factor: float = 1.0):
+    base = SystemParams().replace(sensors__position_quantum_m=1e-9, sensors__pressure_quantum_pa=125.0)
+    m = base.cylinder.mass_kg
+    zeta = base.friction.sigma1_ns_per_m / (2.0 * math.sqrt(base.friction.sigma0_n_per_m * m))
+    plant = base.replace(friction__sigma0_n_per_m=sigma0, friction__sigma1_ns_per_m=zeta * 2.0 * math.sqrt(sigma0 * m),
+                         friction__coulomb_n=fc, friction__static_n=fs)
+    ctl = plant.replace(friction__coulomb_n=fc * model_factor, friction__static_n=fs * model_factor)
+    return ctl, plant
+
+
+@pytest.mark.parametrize("sigma0", [1e7, 1e8])
+def test_overshoot_past_the_presliding_range_drives_the_bristle_estimate_back(sigma0):
+    # an axis past the reference, in the direction the held bristle force pushes, by more than
+    # half the model's breakaway deflection Fs/sigma0 and still moving away slowly (|v| < 2 vs):
+    # z0 is driven back by k dz(e1, w) over the period; behind the reference, too fast, or within
+    # the presliding range, the step is the one without the correction
+    p, _ = _stiff_seal(sigma0, 600.0, 900.0)
+    T = 1e-3
+    vs = p.friction.stribeck_velocity_m_per_s
+    zb = LuGre(p.friction).z_bound()
+    w = 0.5 * zb
+
+    def z0_after(e1: float, v: float, z0: float) -> float:
+        ctl = AdaptiveLuGreController(p, T)
+        ctl.z0_hat = z0
+        ctl._v_seen = v
+        ctl.adapt(0.0, e1, 0.0, T)
+        return ctl.z0_hat
+
+    for sgn in (1.0, -1.0):
+        z0 = sgn * 0.9 * zb
+        free = z0_after(sgn * 0.2 * w, sgn * 0.5 * vs, z0)  # within w: no correction (vd = 0: z0 held)
+        assert free == pytest.approx(z0, rel=1e-9)
+        e1 = sgn * 3.0 * w
+        ctl = AdaptiveLuGreController(p, T)
+        got = z0_after(e1, sgn * 0.5 * vs, z0)
+        assert sgn * (got - z0) < 0.0  # driven back, towards the seal's side
+        # the drive is vr = -k dz(e1, w) through the LuGre step, z' = vr - |vr| z / g: against a
+        # held z of the other sign it moves at most (1 + |z|/g) |vr| <= 2 |vr|
+        assert abs(got - z0) <= 2.0 * ctl._k * (abs(e1) - w) * T * (1.0 + 1e-9)
+        assert abs(got - z0) >= 0.5 * ctl._k * (abs(e1) - w) * T
+        # behind the reference, moving back, or sliding faster than 2 vs: untouched
+        assert z0_after(-e1, sgn * 0.5 * vs, z0) == pytest.approx(z0, rel=1e-9)
+        assert z0_after(e1, -sgn * 0.5 * vs, z0) == pytest.approx(z0, rel=1e-9)
+        assert z0_after(e1, sgn * 3.0 * vs, z0) == pytest.approx(z0, rel=1e-9)
+
+
+def test_overestimated_friction_on_the_stiffest_seal_settles_the_1mm_step():
+    # issue 8's failing cell: 1e8 N/m, 600-900 N, the controller's Fc, Fs 30 % high; before
+    # change 23 the 1 mm step settled in 0.161 s with 18.6 % overshoot (the held 0.99 Fs_model
+    # bristle force pushed the creeping axis past the target)
+    from ehs_hil import scenarios
+    from ehs_hil.simulation import simulate
+
+    ctl, plant = _stiff_seal(1e8, 600.0, 900.0, 1.3)
+    res = simulate(scenarios.step(1e-3, 0.5), "compensated", ctl, plant_params=plant, period_s=1e-3)
+    assert res.quality["stable"]
+    assert res.metrics["settling_time_s"] <= 0.08
+    assert res.metrics["overshoot_pct"] < 10.0

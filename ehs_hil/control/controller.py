@@ -778,6 +778,16 @@ def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float,
 
 
 
+# change 23 (issue 8): an axis past the reference (not on a ramp), in the direction the held bristle force
+# pushes, by more than OVERSHOOT_BRISTLE_Z times the model's breakaway deflection Fs/sigma0 and
+# still moving away slower than OVERSHOOT_BRISTLE_VS vs (the Stribeck range, where the model's Fs
+# is what it feeds forward), shows that force is more than the seal's: z0 is driven back by
+# OVERSHOOT_BRISTLE_GAIN k dz(e1, w) (docs/controller.md, change 23)
+OVERSHOOT_BRISTLE_Z = 0.5
+OVERSHOOT_BRISTLE_GAIN = 1.0
+OVERSHOOT_BRISTLE_VS = 2.0
+
+
 def _deadzone(x: float, width: float) -> float:
     """Continuous dead zone: 0 inside +-width, x -+ width outside."""
     if x > width:
@@ -1235,6 +1245,7 @@ class AdaptiveLuGreController(_Cascade):
         self._vr_armed, self._vr_inside, self._vr_out = False, 0, 0
         self._ramp_cap_extra = 0.0
         self._slow_ramp = False
+        self._v_seen = 0.0
 
     def _z0(self) -> float:
         return self.z0_hat
@@ -1269,6 +1280,7 @@ class AdaptiveLuGreController(_Cascade):
         return self.bristle_force() - self.sigma1_hat * self.bristle_rate_term(vd) + self.beta_hat * vd
 
     def _friction(self, v: float, vd: float, e1: float, e2: float) -> float:
+        self._v_seen = v
         # change 21: the cap's extra follows the ramp flag (set by this period's prefilter update)
         self._ramp_cap_extra = self._ramp_cap_max if self.prefilter.ramp else self._ramp_cap_extra * self._ramp_cap_decay
         return self.friction_estimate(vd)
@@ -1331,6 +1343,14 @@ class AdaptiveLuGreController(_Cascade):
                     self._vr_out += 1
                     if self._vr_out >= self._vr_settle:
                         self._vr_armed, self._vr_inside, self._vr_out = True, 0, 0
+        if OVERSHOOT_BRISTLE_Z > 0.0 and not saturated and not self._slow_ramp and self._vr_c > 0.0:
+            # change 23: an axis past the reference in the direction the held bristle force pushes,
+            # by more than w = OVERSHOOT_BRISTLE_Z Fs/sigma0 (presliding cannot explain it), still
+            # moving away at |v| < OVERSHOOT_BRISTLE_VS vs, shows that force is more than the seal's
+            w = max(self._vr_band, OVERSHOOT_BRISTLE_Z * self.friction.z_bound())
+            if e1 * z0 > 0.0 and abs(e1) > w and not self.prefilter.ramp and self._v_seen * e1 > 0.0 \
+                    and abs(self._v_seen) < OVERSHOOT_BRISTLE_VS * self.params.friction.stribeck_velocity_m_per_s:
+                vr = vd - OVERSHOOT_BRISTLE_GAIN * self._k * _deadzone(e1, w)
         if RAMP_BRISTLE_GAIN > 0.0 and self._slow_ramp and not saturated:
             # change 21: on a ramp z0 is driven by the velocity the loop asks for beyond a band
             # of one quantum (c = RAMP_BRISTLE_GAIN); change 11's bookkeeping above runs as before
