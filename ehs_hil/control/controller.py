@@ -26,7 +26,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from .filters import Prefilter, SpoolLead, VelocityObserver
+from .filters import Prefilter, SpoolLead, VelocityObserver, ramp_increment
 from ..physics.friction import LuGre
 from ..physics.hydraulics import regularised_sqrt, valve_command
 from ..physics.params import FrictionParams, SystemParams
@@ -677,19 +677,13 @@ def stuck_presliding_fraction(params: SystemParams, velocity_rad_per_s: float) -
     return s0 / (s0 + mw2) if s0 > 0.0 else 0.0
 
 
-@functools.lru_cache(maxsize=256)
-def stuck_observer_fraction(params: SystemParams, T: float, d: float, kf: float, k: float, wv: float, alpha: float,
-                            gamma: float) -> float:
-    """Change 19: the largest c on `c0 * STUCK_FRACTION_STEP^i` (c0 = stuck_presliding_fraction,
-    i < 12) for which the law's stuck regime (observer force input (1 - c)(Fg - c_i Fi),
-    linearised) keeps the designed k stable with the design's gain margin on the robustness set
-    of _stable_k (bristles stuck at sigma0 x1, x2, /2, sliding, modelled spool +-20 %, delay
-    +-delay_error_s); 0 if none does."""
-    from .loop_design import LinearController, LinearPlant, force_constants, stable_outer_gain
+def _robustness_plants(params: SystemParams, T: float, d: float):
+    """The robustness set of linearised plant models the designs check k on: bristles stuck
+    (sigma0 x1, x2, /2) or sliding, x the modelled spool lag +-20 %, x the modelled delay
+    +-delay_error_s (below 0.95 T). Returns (plants, spool lags, delays)."""
+    from .loop_design import LinearPlant, force_constants
 
     cp, f = params.controller, params.friction
-    if cp.outer_gain_margin <= 0.0:
-        return 0.0
     m = params.cylinder.mass_kg
     kq, kh = force_constants(params)
     tau = params.valve.spool_time_constant_s
@@ -700,6 +694,26 @@ def stuck_observer_fraction(params: SystemParams, T: float, d: float, kf: float,
                                                                         0.5 * f.sigma0_n_per_m)]
     frictions.append((0.0, f.sigma2_ns_per_m))
     plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
+    return plants, taus, delays
+
+
+@functools.lru_cache(maxsize=256)
+def stuck_observer_fraction(params: SystemParams, T: float, d: float, kf: float, k: float, wv: float, alpha: float,
+                            gamma: float) -> float:
+    """Change 19: the largest c on `c0 * STUCK_FRACTION_STEP^i` (c0 = stuck_presliding_fraction,
+    i < 12) for which the law's stuck regime (observer force input (1 - c)(Fg - c_i Fi),
+    linearised) keeps the designed k stable with the design's gain margin on the robustness set
+    of _stable_k (bristles stuck at sigma0 x1, x2, /2, sliding, modelled spool +-20 %, delay
+    +-delay_error_s); 0 if none does."""
+    from .loop_design import LinearController, force_constants, stable_outer_gain
+
+    cp = params.controller
+    if cp.outer_gain_margin <= 0.0:
+        return 0.0
+    m = params.cylinder.mass_kg
+    kq, kh = force_constants(params)
+    tau = params.valve.spool_time_constant_s
+    plants, _, _ = _robustness_plants(params, T, d)
     n_i = integral_ratio(params, k)
     ki = m * k**3 / n_i if n_i > 0.0 else 0.0
     base = LinearController(T, m, k, kf, ki, wv, tau, alpha, kq, kh, d, gamma,
@@ -739,21 +753,14 @@ def _stable_k(params: SystemParams, T: float, d: float, kf: float, k_cap: float,
               gain_margin: float | None = None, partial_stick: tuple[float, ...] = (),
               partial_margin: float = 1.0) -> float:
     """The largest k <= k_cap stable on the linearised sampled-data loop (ehs_hil.control.loop_design)
-    with gain margin outer_gain_margin, for the robustness set of plant models: bristles
-    stuck (sigma0 x1, x2, /2) or sliding, modelled spool +-20 %, modelled delay +-delay_error_s."""
+    with gain margin outer_gain_margin, for the robustness set of plant models (_robustness_plants)."""
     from .loop_design import LinearController, LinearPlant, force_constants, stable_outer_gain
 
     cp, f = params.controller, params.friction
     m = params.cylinder.mass_kg
     kq, kh = force_constants(params)
     tau = params.valve.spool_time_constant_s
-    taus = (tau,) if tau <= 0.0 else (0.8 * tau, 1.2 * tau)
-    e = cp.delay_error_s
-    delays = (d,) if d <= 0.0 else tuple(sorted({max(0.0, d - e), d, min(0.95 * T, d + e)}))
-    frictions = [(s0, f.sigma1_ns_per_m + f.sigma2_ns_per_m) for s0 in (f.sigma0_n_per_m, 2.0 * f.sigma0_n_per_m,
-                                                                        0.5 * f.sigma0_n_per_m)]
-    frictions.append((0.0, f.sigma2_ns_per_m))
-    plants = [LinearPlant(m, kk, c, kq, kh, t, dd) for kk, c in frictions for t in taus for dd in delays]
+    plants, taus, delays = _robustness_plants(params, T, d)
     partial = tuple(LinearPlant(m, s * f.sigma0_n_per_m, s * f.sigma1_ns_per_m + f.sigma2_ns_per_m, kq, kh, t, dd)
                     for s in partial_stick for t in taus for dd in delays)
 
@@ -911,13 +918,13 @@ class _Cascade(_Base):
 
     def _schedule_slow_ramp(self, setpoint_m: float) -> None:
         """Change 20: the slow-ramp design while the raw setpoint moves as a slow ramp (the
-        same change, within Prefilter.rate_tolerance, in each of the last two periods, at most
+        same change, within filters.RAMP_RATE_TOLERANCE, in each of the last two periods, at most
         _slow_step per period), and for SLOW_RAMP_HOLD_PERIODS after; the main design otherwise
         (steps, rest)."""
         sp1, sp2 = self._sp1, self._sp2
         if sp1 is not None and sp2 is not None:
-            d1, d0 = setpoint_m - sp1, sp1 - sp2
-            if d1 != 0.0 and abs(d1 - d0) <= Prefilter.rate_tolerance * abs(d1) and abs(d1) <= self._slow_step:
+            d1 = ramp_increment(setpoint_m, sp1, sp2)
+            if d1 != 0.0 and abs(d1) <= self._slow_step:
                 self._slow_hold = SLOW_RAMP_HOLD_PERIODS
             elif self._slow_hold > 0:
                 self._slow_hold -= 1

@@ -37,6 +37,18 @@ def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
     return e[:n, :n], e[:n, n:]
 
 
+RAMP_RATE_TOLERANCE = 0.25  # |step_k - step_k-1| <= this * |step_k|: a ramp
+
+
+def ramp_increment(setpoint_m: float, previous_m: float, before_m: float) -> float:
+    """The raw setpoint's increment of this period if it moved by the same amount (within
+    RAMP_RATE_TOLERANCE) over the last two periods -- a ramp, as a setpoint stream sends it --
+    else 0. One test for every ramp detector of the laws (the prefilter's rate feedforward,
+    the slow-ramp design's schedule, the move/rest schedule)."""
+    d1, d0 = setpoint_m - previous_m, previous_m - before_m
+    return d1 if d1 != 0.0 and abs(d1 - d0) <= RAMP_RATE_TOLERANCE * abs(d1) else 0.0
+
+
 class Prefilter:
     """Critically damped reference prefilter of order 3 or 4, all poles at -p (rad/s).
 
@@ -55,7 +67,7 @@ class Prefilter:
     c_j = 0.168 for order 4 (the force rate m * jerk the valve must deliver).
 
     With `rate_feedforward` the filter tracks a ramp without its steady lag n/p (n the
-    order): when the raw setpoint moved by the same amount (within rate_tolerance) over the
+    order): when the raw setpoint moved by the same amount (within RAMP_RATE_TOLERANCE) over the
     last two periods -- a ramp of slope s, as a setpoint stream sends it -- the filter's input
     is the setpoint plus (n/p - T/2) s: xd is then on the sampled ramp at the samples (the
     held setpoint's half-period lead T s / 2 taken out too). A linear type-2 prefilter would
@@ -68,7 +80,6 @@ class Prefilter:
                  "_p", "_dt", "_amax", "_c", "_cache", "_p_now", "_last_sp", "_rate_ff", "_sp1",
                  "_sp2", "_fresh", "_jmax", "_cj", "ramp", "ramp_rate")
 
-    rate_tolerance = 0.25  # |step_k - step_k-1| <= this * |step_k|: a ramp
 
     def __init__(self, pole_rad_per_s: float, dt_s: float, order: int = 4, accel_limit_m_per_s2: float = 0.0,
                  rate_feedforward: bool = False, jerk_limit_m_per_s3: float = 0.0) -> None:
@@ -167,8 +178,8 @@ class Prefilter:
             if self._fresh > 0:
                 self._fresh -= 1
             else:
-                d1, d0 = setpoint_m - self._sp1, self._sp1 - self._sp2
-                if d1 != 0.0 and abs(d1 - d0) <= self.rate_tolerance * abs(d1):
+                d1 = ramp_increment(setpoint_m, self._sp1, self._sp2)
+                if d1 != 0.0:
                     # n/p - T/2: the continuous filter's lag less the held input's half-period
                     # lead, so xd is on the ramp at the samples (n/p alone left xd T s / 2
                     # ahead: 5 nm at 0.01 mm/s, which a tuned PID beat by lagging its xd).

@@ -41,7 +41,7 @@ import math
 from typing import Any
 
 from ..physics.params import SystemParams
-from .filters import Prefilter
+from .filters import ramp_increment
 from .controller import (OBSERVER_INTEGRAL_FRACTION, STUCK_WINDOW, AdaptiveLuGreController, ControlOutput,
                          Measurement)
 
@@ -179,8 +179,7 @@ class MoveRestController:
         pf = self.move.prefilter  # last period's reference
         sp1, sp2 = self._sp1, self._sp2
         if sp1 is not None and sp2 is not None:
-            d1, d0 = setpoint_m - sp1, sp1 - sp2
-            if d1 != 0.0 and abs(d1 - d0) <= Prefilter.rate_tolerance * abs(d1):
+            if ramp_increment(setpoint_m, sp1, sp2) != 0.0:
                 self._ramp_hold = RAMP_HOLD_PERIODS  # the raw setpoint moves as a ramp
             elif self._ramp_hold > 0:
                 self._ramp_hold -= 1
